@@ -4,7 +4,7 @@
 
 A simulated flight (IMU at --imu-rate) is played in real time by ``strapnav stream`` in
 a separate process onto 127.0.0.1; this process receives it with the live link layer
-(:class:`strapnav.io.live.Link`) and fuses it with :class:`strapnav.io.live.LiveFusion`,
+(:class:`strapnav.io.live.Link`) and fuses it with :class:`strapnav.pipeline.live.LiveFusion`,
 as ``strapnav live`` does. For every packet that produces or changes an output row, the
 time from the socket read (``perf_counter_ns`` right after ``recvfrom``) to the row is
 recorded. Baseline measured in the same run: arrival -> the packet parsed into a
@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from strapnav.io.live import Link, LiveFusion, parse_connection, warm_up
+from strapnav.io.live import Link, parse_connection
+from strapnav.pipeline.live import LiveFusion, warm_up
 from strapnav.sim import simulate
 
 

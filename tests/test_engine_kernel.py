@@ -9,23 +9,26 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
+from conftest import shared_log
 from strapnav.earth import geodetic_to_ned
 from strapnav.ekf.engine import StrapdownEKF
-from strapnav.ekf.runner import replay
 from strapnav.params import FilterParams
+from strapnav.pipeline import replay
 from strapnav.sim import simulate
 
 
-def _compare(a, b) -> None:  # noqa: ANN001
-    assert len(a) == len(b) > 100
+def _compare(a, b, min_rows: int = 100) -> None:  # noqa: ANN001
+    assert len(a) == len(b) > min_rows
     np.testing.assert_array_equal(a.t_us, b.t_us)
-    ned_a = geodetic_to_ned(a.x[:, :3], a.origin_llh)
-    ned_b = geodetic_to_ned(b.x[:, :3], a.origin_llh)
-    assert np.abs(ned_a - ned_b).max() <= 1e-3
-    assert np.abs(a.x[:, 3:6] - b.x[:, 3:6]).max() <= 1e-4
-    assert np.abs(a.x[:, 6:9] - b.x[:, 6:9]).max() <= 1e-6
+    ned_a = geodetic_to_ned(a.llh, a.origin_llh)
+    ned_b = geodetic_to_ned(b.llh, a.origin_llh)
+    assert np.abs(ned_a - ned_b).max() <= 1e-6
+    assert np.abs(a.vel_ned - b.vel_ned).max() <= 1e-6
+    assert np.abs(a.euler - b.euler).max() <= 1e-8
     np.testing.assert_allclose(a.sd, b.sd, rtol=1e-6, atol=1e-9)
+    np.testing.assert_array_equal(a.flags, b.flags)
 
 
 def test_filterpy_engine_matches_kernel() -> None:
@@ -46,7 +49,7 @@ def test_engine_is_a_filterpy_ekf() -> None:
     from filterpy.kalman import ExtendedKalmanFilter
 
     r = simulate("multirotor", seed=0, duration_s=30.0, imu_rate_hz=100.0)
-    from strapnav.ekf.runner import Navigator
+    from strapnav.pipeline import Navigator
 
     nav = Navigator(FilterParams())
     log = r.log
@@ -73,7 +76,7 @@ def test_plain_python_kernel_matches_compiled(tmp_path) -> None:  # noqa: ANN001
     code = (
         "import json,sys,numpy as np\n"
         "from strapnav.sim import simulate\n"
-        "from strapnav.ekf.runner import replay\n"
+        "from strapnav.pipeline import replay\n"
         "r=simulate('multirotor',seed=5,duration_s=25.0,imu_rate_hz=50.0)\n"
         "s=replay(r.log)\n"
         "json.dump({'x':s.x.tolist(),'t':s.t_us.tolist()},open(sys.argv[1],'w'))\n"
@@ -86,3 +89,32 @@ def test_plain_python_kernel_matches_compiled(tmp_path) -> None:  # noqa: ANN001
     s = replay(r.log)
     np.testing.assert_array_equal(np.array(plain["t"]), s.t_us)
     np.testing.assert_allclose(np.array(plain["x"]), s.x, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["PHX_2018-09-17_16-44-06.tlog", "UAVLV_vtol.tlog"])
+def test_filterpy_engine_matches_kernel_on_sparse_real_logs(name: str) -> None:
+    """The low-rate telemetry logs exercise sparse mode (level prior, raised motion
+    noise), rejects and resets: both paths must still give the same rows."""
+    from strapnav.io import open_log
+
+    log = open_log(shared_log(name), quiet=True)
+    k = replay(log, engine="kernel")
+    f = replay(log, engine="filterpy")
+    _compare(k, f, min_rows=400)
+    for name_, s in k.innovations.summary().items():
+        assert f.innovations.summary()[name_] == s
+
+
+def test_reinitialisation_same_on_both_paths() -> None:
+    """A diverging filter (GPS jumps 2 km for 20 s, twice: two resets) re-initialises
+    from a fresh alignment at the same row on the kernel and the streaming path."""
+    r = simulate("multirotor", seed=3, duration_s=90.0, imu_rate_hz=50.0)
+    log = r.log
+    g = log.gps
+    jump = (g.t_us > 40e6) & (g.t_us < 75e6)
+    g.lat[jump] += np.radians(2000.0 / 6.37e6)
+    k = replay(log, engine="kernel")
+    f = replay(log, engine="filterpy")
+    assert k.meta["reinit_s"], "the scenario must make the filter re-initialise"
+    assert k.meta["reinit_s"] == f.meta["reinit_s"]
+    _compare(k, f)

@@ -77,7 +77,7 @@ def test_gps_outage_drift_and_reconvergence(capsys: pytest.CaptureFixture[str]) 
     sol = replay(r.log, FilterParams())
     sc = score(sol, r.truth, skip_s=0.0)
     horiz = np.hypot(sc.err[:, 0], sc.err[:, 1])
-    sd_h = np.hypot(sc.sd[:, 0], sc.sd[:, 1])
+    sd_h = np.hypot(sc.sd[:, 0], sc.sd[:, 1])  # not-state: Score columns
     before = (sc.t_s > a - 30) & (sc.t_s < a)
     pre_rms = float(np.sqrt(np.mean(horiz[before] ** 2)))
     i_end = np.searchsorted(sc.t_s, b) - 1

@@ -17,6 +17,28 @@ from strapnav.ekf.aiding.gps import position_model, velocity_model
 from strapnav.ekf.aiding.mag import heading_model
 from strapnav.ekf.model import boxminus, boxplus, error_jacobian, error_jacobian_full, propagate
 from strapnav.ekf.packing import pack
+from strapnav.ekf.state import (
+    BA,
+    BARO_BIAS,
+    BG,
+    E_ATT,
+    E_BA,
+    E_BG,
+    E_PITCH,
+    E_ROLL,
+    E_VE,
+    E_VEL,
+    E_VN,
+    GPS_BIAS,
+    I_H,
+    I_LAT,
+    I_LON,
+    I_PITCH,
+    I_ROLL,
+    I_YAW,
+    POS,
+    VEL,
+)
 from strapnav.params import FilterParams
 
 PARAMS = pack(FilterParams())
@@ -29,16 +51,17 @@ NX = EPS.size
 
 def random_state(rng: np.random.Generator, fast: bool = False) -> np.ndarray:
     x = np.zeros(NX)
-    x[0] = rng.uniform(-1.3, 1.3)
-    x[1] = rng.uniform(-np.pi, np.pi)
-    x[2] = rng.uniform(-100, 3000)
-    x[3:6] = rng.normal(0, 80 if fast else 10, 3)
-    x[6] = rng.uniform(-np.pi, np.pi)
-    x[7] = rng.uniform(-1.2, 1.2)
-    x[8] = rng.uniform(-np.pi, np.pi)
-    x[9:12] = rng.normal(0, 0.2, 3)
-    x[12:15] = rng.normal(0, 0.01, 3)
-    x[15:19] = rng.normal(0, 1.0, 4)
+    x[I_LAT] = rng.uniform(-1.3, 1.3)
+    x[I_LON] = rng.uniform(-np.pi, np.pi)
+    x[I_H] = rng.uniform(-100, 3000)
+    x[VEL] = rng.normal(0, 80 if fast else 10, 3)
+    x[I_ROLL] = rng.uniform(-np.pi, np.pi)
+    x[I_PITCH] = rng.uniform(-1.2, 1.2)
+    x[I_YAW] = rng.uniform(-np.pi, np.pi)
+    x[BA] = rng.normal(0, 0.2, 3)
+    x[BG] = rng.normal(0, 0.01, 3)
+    x[GPS_BIAS] = rng.normal(0, 1.0, 3)
+    x[BARO_BIAS] = rng.normal(0, 1.0, 1)
     return x
 
 
@@ -85,14 +108,14 @@ def test_transition_matrix_matches_finite_differences(seed: int) -> None:
 def test_jacobian_has_expected_couplings() -> None:
     """Independent physics: velocity error grows as f_n x attitude error (small angles)."""
     x = np.zeros(NX)
-    x[0] = 0.8
+    x[I_LAT] = 0.8
     f_b = np.array([0.0, 0.0, -9.81])
     a = error_jacobian(x, np.zeros(3), f_b)
     # level, yaw 0: a roll error tilts -g into east: d(vE)/d(roll) = -f_z = +g ... sign from C^T
-    assert a[4, 6] == pytest.approx(9.81, rel=1e-12)
-    assert a[3, 7] == pytest.approx(-9.81, rel=1e-12)
-    np.testing.assert_allclose(a[3:6, 9:12], -np.eye(3), atol=1e-15)
-    np.testing.assert_allclose(a[6:9, 12:15], -np.eye(3), atol=1e-15)
+    assert a[E_VE, E_ROLL] == pytest.approx(9.81, rel=1e-12)
+    assert a[E_VN, E_PITCH] == pytest.approx(-9.81, rel=1e-12)
+    np.testing.assert_allclose(a[E_VEL, E_BA], -np.eye(3), atol=1e-15)
+    np.testing.assert_allclose(a[E_ATT, E_BG], -np.eye(3), atol=1e-15)
 
 
 def _fd_measurement(fun, x: np.ndarray, m: int) -> np.ndarray:
@@ -111,7 +134,7 @@ def _fd_measurement(fun, x: np.ndarray, m: int) -> np.ndarray:
 def test_measurement_jacobians(seed: int) -> None:
     rng = np.random.default_rng(100 + seed)
     x = random_state(rng)
-    ref = np.array([x[0] + rng.normal(0, 1e-3), x[1] + rng.normal(0, 1e-3), rng.uniform(0, 500)])
+    ref = np.array([x[I_LAT] + rng.normal(0, 1e-3), x[I_LON] + rng.normal(0, 1e-3), rng.uniform(0, 500)])
     ref_e = geodetic_to_ecef(ref)
     c_ref = C_n_e(ref[0], ref[1])
     z, H = position_model(x, ref_e, c_ref)
@@ -133,10 +156,10 @@ def test_position_model_is_eq_2_23() -> None:
     rng = np.random.default_rng(7)
     for _ in range(20):
         x = random_state(rng)
-        x[15:18] = 0.0
-        ref = x[:3] + np.array([1e-4, -2e-4, 30.0])
+        x[GPS_BIAS] = 0.0
+        ref = x[POS] + np.array([1e-4, -2e-4, 30.0])
         z, _ = position_model(x, geodetic_to_ecef(ref), C_n_e(ref[0], ref[1]))
-        np.testing.assert_allclose(z, geodetic_to_ned(x[:3], ref), atol=1e-6)
+        np.testing.assert_allclose(z, geodetic_to_ned(x[POS], ref), atol=1e-6)
 
 
 def test_boxplus_boxminus_round_trip() -> None:

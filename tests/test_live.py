@@ -24,12 +24,13 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from strapnav.earth import geodetic_to_ned
-from strapnav.ekf.packing import FLAG_GPS_COAST
-from strapnav.ekf.runner import replay
+from strapnav.ekf.state import FLAG_GPS_COAST
 from strapnav.errors import InputError
-from strapnav.io.live import LiveFusion, OnlineClock, parse_connection, reset_parser
+from strapnav.io.live import OnlineClock, parse_connection, reset_parser
 from strapnav.io.tlog import iter_tlog, read_tlog
 from strapnav.output import read_solution_csv
+from strapnav.pipeline import replay
+from strapnav.pipeline.live import LiveFusion
 from strapnav.sim import simulate
 from strapnav.stream import Record, VehicleStandIn
 
@@ -193,17 +194,24 @@ def test_short_imu_gap_is_predicted_across(flight) -> None:  # noqa: ANN001
     assert np.abs(err[after]).max() < 5.0
 
 
-def test_long_imu_gap_reinitialises(flight) -> None:  # noqa: ANN001
+def test_long_imu_gap_handled_as_replay_handles_it(flight) -> None:  # noqa: ANN001
+    """A 3 s IMU gap: the live path follows the pipeline's policy, exactly as replay of
+    the same data does (predict across; re-initialise only if the filter diverges)."""
+    from dataclasses import replace
+
     f, out = _fuse(_without(flight["msgs"], "HIGHRES_IMU", 20.0, 23.0))
-    assert f.stats.reinits == 1 and f.stats.imu_gaps == 1
+    log = read_tlog(flight["path"])
+    def cut(s):  # noqa: ANN001, ANN202 - HIGHRES_IMU carries the IMU and the magnetometer
+        return s.select((s.t_us < 20_000_000) | (s.t_us >= 23_000_000))
+
+    sol = replay(replace(log, imu=cut(log.imu), mag=cut(log.mag)))
+    _assert_same_as_replay(out, sol)
     t = out["t"] * 1e-6
-    assert t[-1] > SIM_SECONDS and not ((t > 20.0) & (t < 23.0)).any()
-    # same NED origin after the re-initialisation: positions continue near the truth
+    assert t[-1] > SIM_SECONDS - 1.0 and not ((t > 20.0) & (t < 23.0)).any()
     truth = flight["truth"]
     k = np.searchsorted(truth.t_us, out["t"])
     err = geodetic_to_ned(out["x"][:, :3], truth.origin_llh) - truth.ned[k]
-    assert np.abs(err[t > 25.0, :2]).max() < 5.0
-    assert np.allclose(f.origin, flight["replay"].origin_llh)
+    assert np.abs(err[t > 26.0, :2]).max() < 5.0
 
 
 def test_gps_loss_coasts_and_sigma_grows(flight) -> None:  # noqa: ANN001
@@ -403,11 +411,11 @@ def test_udp_forward_publishes_the_fused_state(flight, udp_noloss) -> None:  # n
     for m, a in zip(gpi[::50], att[::50], strict=True):
         k = int(np.searchsorted(t_ms, m.time_boot_ms))
         assert t_ms[k] == m.time_boot_ms == a.time_boot_ms
-        assert abs(m.lat * 1e-7 - math.degrees(sol.x[k, 0])) < 1.1e-7
-        assert abs(m.lon * 1e-7 - math.degrees(sol.x[k, 1])) < 1.1e-7
-        assert abs(m.alt * 1e-3 - sol.x[k, 2]) < 1.1e-3
-        assert abs(m.vx * 0.01 - sol.x[k, 3]) < 0.006
-        assert abs(a.yaw - sol.x[k, 8]) < 1e-6 and abs(a.roll - sol.x[k, 6]) < 1e-6
+        assert abs(m.lat * 1e-7 - math.degrees(sol.lat[k])) < 1.1e-7
+        assert abs(m.lon * 1e-7 - math.degrees(sol.lon[k])) < 1.1e-7
+        assert abs(m.alt * 1e-3 - sol.height[k]) < 1.1e-3
+        assert abs(m.vx * 0.01 - sol.vel_ned[k, 0]) < 0.006
+        assert abs(a.yaw - sol.yaw[k]) < 1e-6 and abs(a.roll - sol.roll[k]) < 1e-6
 
 
 def test_udp_five_percent_loss(flight, udp_noloss, tmp_path: Path) -> None:  # noqa: ANN001
@@ -439,7 +447,7 @@ def test_udp_signed_link(flight, tmp_path: Path) -> None:  # noqa: ANN001
     n = got["time_s"].shape[0]
     assert n > 100
     np.testing.assert_allclose(got["time_s"], sol.t_us[:n] * 1e-6, atol=1e-6)
-    np.testing.assert_allclose(got["north_sd_m"], sol.sd[:n, 0], atol=1e-4)
+    np.testing.assert_allclose(got["north_sd_m"], sol.sd_pos_ned[:n, 0], atol=1e-4)
     bad = tmp_path / "bad.csv"
     live, st = _pair(flight["path"], bad, live_extra=("--signing-key", "wrong", "--heartbeat-timeout", "2"),
                      stream_extra=key + ("--wait-timeout", "2.5"))

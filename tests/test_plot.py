@@ -8,6 +8,13 @@ import numpy as np
 import pytest
 
 from strapnav import earth
+from strapnav.ekf.state import (
+    E_ATT,
+    E_BA,
+    E_BG,
+    E_POS,
+    E_VEL,
+)
 from strapnav.errors import InputError
 from strapnav.plot import _wrap_deg, plot_compare, plot_solution
 
@@ -27,11 +34,11 @@ def _flight(n: int = 1500) -> dict[str, np.ndarray]:
     llh = earth.ned_to_geodetic(ned, origin)
     sd = np.empty((n, 15))
     decay = 1.0 + 20.0 * np.exp(-(t - t[0]) / 10.0)
-    sd[:, 0:3] = np.array([1.0, 1.0, 2.0]) * decay[:, None]
-    sd[:, 3:6] = np.array([0.1, 0.1, 0.2]) * decay[:, None]
-    sd[:, 6:9] = np.deg2rad([0.5, 0.5, 3.0]) * decay[:, None]
-    sd[:, 9:12] = 0.05
-    sd[:, 12:15] = 1e-3
+    sd[:, E_POS] = np.array([1.0, 1.0, 2.0]) * decay[:, None]
+    sd[:, E_VEL] = np.array([0.1, 0.1, 0.2]) * decay[:, None]
+    sd[:, E_ATT] = np.deg2rad([0.5, 0.5, 3.0]) * decay[:, None]
+    sd[:, E_BA] = 0.05
+    sd[:, E_BG] = 1e-3
     return {"t": t, "ned": ned, "llh": llh, "vel": vel, "euler": euler, "sd": sd}
 
 

@@ -315,8 +315,8 @@ def test_replay_values_finite(name: str) -> None:
     _, sol = replayed(name)
     assert np.isfinite(sol.x).all()
     assert np.isfinite(sol.sd).all()
-    assert (sol.sd[:, :9] > 0).all()
-    roll, pitch, yaw = sol.x[:, 6], sol.x[:, 7], sol.x[:, 8]
+    assert (sol.sd_pos_ned > 0).all() and (sol.sd_vel > 0).all() and (sol.sd_euler > 0).all()
+    roll, pitch, yaw = sol.roll, sol.pitch, sol.yaw
     assert (np.abs(roll) <= np.pi).all() and (np.abs(yaw) <= np.pi).all()
     assert (np.abs(pitch) < np.pi / 2).all()
     assert np.isfinite(sol.origin_llh).all()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from strapnav.ekf.runner import replay
+from strapnav.ekf.state import E_BB
 from strapnav.sim import simulate
 from strapnav.sim.evaluate import CHANNELS, score
 
@@ -26,9 +27,9 @@ def test_smoother_beats_the_filter_and_stays_consistent() -> None:
     # a smoothed estimate uses more data: its sigma is never larger than the filter's
     # (the baro offset state is left out: before the first baro sample it is a
     # placeholder that the first sample replaces, not a propagated state)
-    assert np.all(s.sd[:, :18] <= f.sd[:, :18] * (1 + 1e-6) + 1e-12)
+    assert np.all(s.sd[:, :E_BB] <= f.sd[:, :E_BB] * (1 + 1e-6) + 1e-12)
     # the last row has no later data: there both are the same estimate
-    np.testing.assert_allclose(s.x[-1], f.x[-1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(s.x[-1, :], f.x[-1, :], rtol=0, atol=1e-12)
 
 
 def test_smoother_bridges_a_gps_outage() -> None:
@@ -43,4 +44,4 @@ def test_smoother_bridges_a_gps_outage() -> None:
     drift_f = np.hypot(hf.err[:, 0], hf.err[:, 1]).max()
     drift_s = np.hypot(hs.err[:, 0], hs.err[:, 1]).max()
     assert drift_s < drift_f / 3, (drift_s, drift_f)
-    assert np.all(np.abs(hs.err[:, :2]) <= 3 * hs.sd[:, :2])
+    assert np.all(np.abs(hs.err[:, :2]) <= 3 * hs.sd[:, :2])  # not-state: Score columns

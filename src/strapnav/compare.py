@@ -109,9 +109,9 @@ def compare(sol, log: SensorLog, skip_s: float = 30.0, until_s: float | None = N
     params = log.meta.get("params") or {}
     t_sol = sol.t_us * 1e-6
     ned_sol = sol.ned
-    euler_u = vehicle_attitude(sol.x[:, 6:9], params)
+    euler_u = vehicle_attitude(sol.euler, params)
     euler_u[:, 2] = np.unwrap(euler_u[:, 2])
-    sol_cols = np.column_stack([ned_sol, sol.x[:, 3:6], euler_u])
+    sol_cols = np.column_stack([ned_sol, sol.vel_ned, euler_u])
     pos = _pick(log.reference, lambda r: r.lat)
     vel = _pick(log.reference, lambda r: r.vel_ned[:, 0])
     att = _pick(log.reference, lambda r: r.euler[:, 0],

@@ -10,7 +10,20 @@ from typing import TextIO
 import numpy as np
 
 from .earth import geodetic_to_ned
-from .ekf.packing import FLAG_GPS_COAST
+from .ekf.state import (
+    ATT,
+    BA,
+    BG,
+    E_ATT,
+    E_POS,
+    E_VEL,
+    FLAG_GPS_COAST,
+    I_H,
+    I_LAT,
+    I_LON,
+    POS,
+    VEL,
+)
 from .errors import InputError
 
 #: SPEC §3 columns, in this order, then strapnav's extra columns.
@@ -36,19 +49,20 @@ def csv_table(t_us: np.ndarray, x: np.ndarray, sd: np.ndarray, flags: np.ndarray
               origin_llh: np.ndarray) -> np.ndarray:
     """Rows of the output CSV as a float array (n, 29)."""
     n = t_us.shape[0]
-    ned = geodetic_to_ned(x[:, :3], origin_llh) if n else np.zeros((0, 3))
+    ned = geodetic_to_ned(x[:, POS], origin_llh) if n else np.zeros((0, 3))
     out = np.empty((n, len(CSV_COLUMNS) + len(EXTRA_COLUMNS)))
     out[:, 0] = t_us * 1e-6
-    out[:, 1] = np.degrees(x[:, 0])
-    out[:, 2] = np.degrees(x[:, 1])
-    out[:, 3] = x[:, 2]
+    out[:, 1] = np.degrees(x[:, I_LAT])
+    out[:, 2] = np.degrees(x[:, I_LON])
+    out[:, 3] = x[:, I_H]
     out[:, 4:7] = ned
-    out[:, 7:10] = x[:, 3:6]
-    out[:, 10:13] = np.degrees(x[:, 6:9])
-    out[:, 13:19] = sd[:, 0:6]
-    out[:, 19:22] = np.degrees(sd[:, 6:9])
-    out[:, 22:25] = x[:, 9:12]
-    out[:, 25:28] = np.degrees(x[:, 12:15])
+    out[:, 7:10] = x[:, VEL]
+    out[:, 10:13] = np.degrees(x[:, ATT])
+    out[:, 13:16] = sd[:, E_POS]
+    out[:, 16:19] = sd[:, E_VEL]
+    out[:, 19:22] = np.degrees(sd[:, E_ATT])
+    out[:, 22:25] = x[:, BA]
+    out[:, 25:28] = np.degrees(x[:, BG])
     out[:, 28] = flags
     return out
 
@@ -104,6 +118,12 @@ class StreamingCsv:
         self.fh.close()
 
 
+def final_sigma_line(sd_pos: np.ndarray, sd_vel: np.ndarray, sd_euler: np.ndarray) -> str:
+    """The summary's last-row 1-sigma line."""
+    return ("final 1-sigma: position N/E/D {:.2f}/{:.2f}/{:.2f} m, velocity {:.2f}/{:.2f}/{:.2f} m/s, "
+            "roll/pitch/yaw {:.2f}/{:.2f}/{:.2f} deg".format(*sd_pos, *sd_vel, *np.degrees(sd_euler)))
+
+
 def summary_lines(sol, log=None) -> list[str]:  # noqa: ANN001 - Solution / SensorLog
     """Human summary of a run: duration, updates accepted/rejected, final sigma."""
     lines = []
@@ -121,11 +141,7 @@ def summary_lines(sol, log=None) -> list[str]:  # noqa: ANN001 - Solution / Sens
             f"  {name:8s}: {s['accepted']:6d} accepted, {s['rejected']:5d} rejected, "
             f"mean NIS {s['mean_nis']:.2f} (dof {s['dof']:.0f})"
         )
-    sd = sol.sd[-1]
-    lines.append(
-        "final 1-sigma: position N/E/D {:.2f}/{:.2f}/{:.2f} m, velocity {:.2f}/{:.2f}/{:.2f} m/s, "
-        "roll/pitch/yaw {:.2f}/{:.2f}/{:.2f} deg".format(*sd[:6], *np.degrees(sd[6:9]))
-    )
+    lines.append(final_sigma_line(sol.sd_pos_ned[-1], sol.sd_vel[-1], sol.sd_euler[-1]))
     coast = float(np.mean((sol.flags & FLAG_GPS_COAST) != 0))
     if coast > 0:
         lines.append(f"  coasting without GPS position for {100 * coast:.1f} % of rows")
@@ -136,7 +152,7 @@ def summary_lines(sol, log=None) -> list[str]:  # noqa: ANN001 - Solution / Sens
                 f"  note: IMU rate is only {rate:.1f} Hz; propagation between samples is coarse and "
                 "limits the accuracy (process noise raised for the sample interval)"
             )
-    ned = geodetic_to_ned(sol.x[-1:, :3], sol.origin_llh)[0]
+    ned = sol.rows(slice(-1, None)).ned[0]
     if all(math.isfinite(v) for v in ned):
         lines.append(f"  final position N/E/D {ned[0]:.1f}/{ned[1]:.1f}/{ned[2]:.1f} m from the origin")
     return lines

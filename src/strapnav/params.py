@@ -38,6 +38,9 @@ class ImuParams:
     min_strapdown_rate_hz: float = 5.0
     #: set by the filter for logs below min_strapdown_rate_hz
     sparse: bool = False
+    #: an IMU gap longer than this is not predicted across: the filter re-initialises
+    #: after it (replay and live alike; not in sparse mode, where gaps are the norm) [s]
+    max_gap_s: float = 2.5
 
 
 @dataclass

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .ekf.state import E_ATT, E_POS, E_VEL
 from .errors import InputError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -317,12 +318,12 @@ def plot_solution(
     ax_att[2].set_yticks(np.arange(-180, 181, 90))
 
     # 1-sigma of the error state.
-    _sigma_axes(ax_sd[0], t, sd_a[:, 0:3], ("north", "east", "down"), "position 1-sigma", "m")
+    _sigma_axes(ax_sd[0], t, sd_a[:, E_POS], ("north", "east", "down"), "position 1-sigma", "m")
     _sigma_axes(
-        ax_sd[1], t, sd_a[:, 3:6], ("v north", "v east", "v down"), "velocity 1-sigma", "m/s"
+        ax_sd[1], t, sd_a[:, E_VEL], ("v north", "v east", "v down"), "velocity 1-sigma", "m/s"
     )
     _sigma_axes(
-        ax_sd[2], t, np.rad2deg(sd_a[:, 6:9]), ("roll", "pitch", "yaw"), "attitude 1-sigma", "deg"
+        ax_sd[2], t, np.rad2deg(sd_a[:, E_ATT]), ("roll", "pitch", "yaw"), "attitude 1-sigma", "deg"
     )
 
     _save(fig, path)

@@ -36,8 +36,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "or a vanished serial device is reopened")
     p.add_argument("--idle-exit", type=float, metavar="S",
                    help="end the session after S seconds of silence (default: keep waiting)")
-    p.add_argument("--max-imu-gap", type=float, default=1.0, metavar="S",
-                   help="predict across IMU gaps up to S seconds, re-initialise after longer ones (1)")
     p.add_argument("--no-request", action="store_true", help="do not ask the vehicle for message rates")
     p.add_argument("--signing-key", metavar="KEY",
                    help="MAVLink 2 signing key (64 hex digits or a passphrase): sign, and verify incoming")
@@ -47,11 +45,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..io.live import LiveConfig, LiveSession, signing_key
+    from ..io.live import signing_key
+    from ..pipeline.live import LiveConfig, LiveSession
     from .replay import load_params, parse_origin
 
     params = load_params(args)
-    for name in ("duration", "heartbeat_timeout", "link_timeout", "idle_exit", "max_imu_gap", "forward_rate"):
+    for name in ("duration", "heartbeat_timeout", "link_timeout", "idle_exit", "forward_rate"):
         v = getattr(args, name)
         if v is not None and not v > 0:
             raise InputError(f"--{name.replace('_', '-')} must be > 0, got {v}")
@@ -65,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         origin_llh=parse_origin(args.origin), forward=args.forward, forward_sysid=args.forward_sysid,
         forward_compid=args.forward_compid, forward_format=args.forward_format,
         forward_rate_hz=args.forward_rate, heartbeat_timeout_s=args.heartbeat_timeout,
-        link_timeout_s=args.link_timeout, idle_exit_s=args.idle_exit, max_imu_gap_s=args.max_imu_gap,
+        link_timeout_s=args.link_timeout, idle_exit_s=args.idle_exit,
         key=signing_key(args.signing_key) if args.signing_key else None,
         allow_unsigned=args.allow_unsigned, request=not args.no_request, quiet=args.quiet,
         status=True if args.status else None,

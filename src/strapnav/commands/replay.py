@@ -85,9 +85,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..ekf.runner import replay
     from ..io import open_log
     from ..output import summary_lines, write_solution_csv
+    from ..pipeline import replay
     from ..progress import Progress, note
 
     params = load_params(args)
@@ -136,5 +136,5 @@ def _plot(path: str, sol, log, params) -> None:  # noqa: ANN001
     good = log.gps.good(params.gps.min_fix)
     g = log.gps.select(good)
     gps_ned = (g.t_us * 1e-6, geodetic_to_ned(g.llh, sol.origin_llh)) if len(g) else None
-    plot_solution(path, sol.t_us * 1e-6, sol.ned, sol.x[:, :3], sol.x[:, 3:6], sol.x[:, 6:9], sol.sd,
+    plot_solution(path, sol.t_us * 1e-6, sol.ned, sol.llh, sol.vel_ned, sol.euler, sol.sd,
                   gps_ned=gps_ned, title=Path(log.meta.get("path", "log")).name)

@@ -37,10 +37,30 @@ from ..earth import geodetic_to_ned, ned_to_geodetic
 from ..frames import level_from_specific_force
 from ..params import FilterParams
 from .aiding.mag import magnetic_heading
+from .events import Origin
 from .model import C_nv_b, euler_rate, wrap
-from .packing import A_LAST_BARO, A_LAST_MAG, A_LAST_POS_OK, A_POS_REJECT_SINCE, N_AUX
-from .schedule import Origin
-from .state import ATT, BA, BARO_BIAS, BG, GPS_BIAS, N_STATES, POS, VEL
+from .state import (
+    A_LAST_BARO,
+    A_LAST_MAG,
+    A_LAST_POS_OK,
+    A_POS_REJECT_SINCE,
+    ATT,
+    BG,
+    E_ATT,
+    E_BA,
+    E_BARO_BIAS,
+    E_BG,
+    E_GB0,
+    E_GPS_BIAS,
+    E_POS,
+    E_POS0,
+    E_VEL,
+    N_AUX,
+    N_ERROR,
+    N_NOMINAL,
+    POS,
+    VEL,
+)
 
 ALIGN_HORIZON_S = 30.0
 COURSE_SPEED = 6.0
@@ -205,7 +225,7 @@ class Aligner:
         ip = self.params.init
         mp = self.params.mag
         if mp.use and self._mag is not None and abs(self._mag[0] - t_us) < 1_000_000:
-            x = np.zeros(N_STATES)
+            x = np.zeros(N_NOMINAL)
             x[ATT] = self._att
             yaw = wrap(magnetic_heading(x, self._mag[1]) + mp.declination)
             return self._finish(t_us, yaw - self._att[2], ip.yaw_sigma_mag, "magnetometer")
@@ -234,7 +254,7 @@ class Aligner:
         assert self._fix is not None and self.origin is not None
         ip = self.params.init
         fix = self._fix
-        x = np.zeros(N_STATES)
+        x = np.zeros(N_NOMINAL)
         lag = (t_us - fix.t_us) * 1e-6
         vel = fix.vel.copy() if fix.vel_dim >= 2 else np.zeros(3)
         if fix.vel_dim < 3:
@@ -244,23 +264,23 @@ class Aligner:
         x[VEL] = vel
         x[ATT] = [self._att[0], self._att[1], wrap(yaw0 + self._att[2])]
         x[BG] = self._bg
-        P = np.zeros((N_STATES, N_STATES))
-        sig = np.zeros(N_STATES)
-        sig[POS] = [fix.sigma_h, fix.sigma_h, fix.sigma_v]
-        sig[VEL] = ip.vel_sigma
-        sig[ATT] = [ip.tilt_sigma, ip.tilt_sigma, yaw_sigma]
-        sig[BA] = ip.accel_bias_sigma
-        sig[BG] = ip.gyro_bias_sigma
+        P = np.zeros((N_ERROR, N_ERROR))
+        sig = np.zeros(N_ERROR)
+        sig[E_POS] = [fix.sigma_h, fix.sigma_h, fix.sigma_v]
+        sig[E_VEL] = ip.vel_sigma
+        sig[E_ATT] = [ip.tilt_sigma, ip.tilt_sigma, yaw_sigma]
+        sig[E_BA] = ip.accel_bias_sigma
+        sig[E_BG] = ip.gyro_bias_sigma
         gp = self.params.gps
-        sig[GPS_BIAS] = [gp.bias_sigma_h, gp.bias_sigma_h, gp.bias_sigma_v]
-        sig[BARO_BIAS] = fix.sigma_v  # replaced at the first baro sample
+        sig[E_GPS_BIAS] = [gp.bias_sigma_h, gp.bias_sigma_h, gp.bias_sigma_v]
+        sig[E_BARO_BIAS] = fix.sigma_v  # replaced at the first baro sample
         np.fill_diagonal(P, sig**2)
         # the fix = position + GPS error state: the position inherits the error state's
         # variance with a negative cross-covariance (x = fix, error state = 0)
         for i in range(3):
-            gb = sig[GPS_BIAS][i] ** 2
-            P[i, i] += gb
-            P[i, 15 + i] = P[15 + i, i] = -gb
+            gb = sig[E_GB0 + i] ** 2
+            P[E_POS0 + i, E_POS0 + i] += gb
+            P[E_POS0 + i, E_GB0 + i] = P[E_GB0 + i, E_POS0 + i] = -gb
         aux = np.zeros(N_AUX)
         aux[A_LAST_POS_OK] = t_us * 1e-6
         aux[A_POS_REJECT_SINCE] = -1.0

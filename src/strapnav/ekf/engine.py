@@ -1,30 +1,60 @@
 """Step-by-step engine: a :class:`filterpy.kalman.ExtendedKalmanFilter` subclass.
 
 Users and tuning scripts get filterpy's ``x``, ``P``, ``F``, ``Q``, ``y``, ``S``, ``K``
-and ``log_likelihood``. Differences from plain filterpy, all forced by the model:
+and ``log_likelihood``. It calls the same step functions as the compiled kernel
+(:mod:`strapnav.ekf.step`). Differences from plain filterpy, all forced by the model:
 
-* ``x`` is the 19-element nominal state (a 1-D array, see :mod:`strapnav.ekf.state`);
-  ``P``, ``F``, ``Q``, ``K`` and ``H`` are over the error state, whose position block is
-  in NED metres. ``update`` therefore applies ``K y`` through
-  :func:`strapnav.ekf.model.boxplus` rather than ``x + K y``, and gates with a chi-square
-  test (``gate``); it keeps filterpy's Joseph form.
-* ``predict`` propagates the state at every IMU sample (``predict_x``) but the
-  covariance over the accumulated interval at most ``covariance_rate_hz`` times a second
-  (``flush`` forces it, and every update does).
+* ``x`` is the nominal state (a 1-D array, see :mod:`strapnav.ekf.state`); ``P``,
+  ``F``, ``Q``, ``K`` and ``H`` are over the error state, whose position block is in
+  NED metres. ``update`` therefore applies ``K y`` through
+  :func:`strapnav.ekf.model.boxplus` rather than ``x + K y``, and gates with a
+  chi-square test (``gate``); it keeps filterpy's Joseph form.
+* ``predict`` propagates the state at every IMU sample but the covariance over the
+  accumulated interval at most ``covariance_rate_hz`` times a second (``flush`` forces
+  it, and every update does).
+* :meth:`snapshot` / :meth:`restore` copy the whole filter memory (the live session
+  re-runs a step when a measurement arrives late).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from ..params import FilterParams
+from . import aiding
 from .innovation import Innovation
-from .kernel import HIST_LEN, history_state, shift_history
-from .model import error_jacobian_full, process_noise, propagate, propagate_covariance
-from .packing import KIND_NAMES, P_COV_PERIOD, P_GPS_DELAY, pack
-from .state import N_STATES
-from .update import after_event, event_due, kalman_update, prepare_event, residual
+from .model import error_jacobian_full, process_noise
+from .packing import pack
+from .state import (
+    KIND_NAMES,
+    N_ERROR,
+    N_NOMINAL,
+    W_ACCEL,
+    W_COV_ACC,
+    W_DT_IMU,
+    W_GYRO,
+)
+from .step import flush as step_flush
+from .step import fuse, imu_step, new_memory, output_row
+from .update import kalman_update
+
+_NO_PHI = np.zeros((0, 0))
+
+
+@dataclass
+class EngineSnapshot:
+    """Everything :class:`StrapdownEKF` needs to resume from a point."""
+
+    x: np.ndarray
+    P: np.ndarray
+    aux: np.ndarray
+    work: np.ndarray
+    hist_t: np.ndarray
+    hist_x: np.ndarray
+    t_us: int
 
 
 class StrapdownEKF(ExtendedKalmanFilter):
@@ -40,66 +70,66 @@ class StrapdownEKF(ExtendedKalmanFilter):
         aux0: np.ndarray,
         t0_us: int,
     ) -> None:
-        super().__init__(dim_x=N_STATES, dim_z=3)
+        super().__init__(dim_x=N_ERROR, dim_z=3)
         self.params = params
         self.p = pack(params)
         self.ref_e = np.asarray(ref_e, dtype=np.float64)
         self.c_ref = np.asarray(c_ref, dtype=np.float64)
-        self.x = np.array(x0, dtype=np.float64)
+        self.x = np.array(x0, dtype=np.float64).reshape(N_NOMINAL)
         self.P = np.array(P0, dtype=np.float64)
         self.aux = np.array(aux0, dtype=np.float64)
         self.t_us = int(t0_us)
-        self._cov_acc = 0.0
-        self._dt_imu = 0.01
-        self._g = np.zeros(3)
-        self._a = np.zeros(3)
-        self._hist_t = np.zeros(HIST_LEN, dtype=np.int64)
-        self._hist_x = np.zeros((HIST_LEN, 6))
-        self._hist_i = 0
-        self._hist_n = 0
+        self.work, self.hist_t, self.hist_x = new_memory()
         self.nis = float("nan")
         self.accepted = False
         self.gate = np.inf
-        self._push_history()
+        imu_step(self.x, self.P, self.work, self.hist_t, self.hist_x, self.t_us, 0.0,
+                 np.zeros(3), np.zeros(3), self.p, False, _NO_PHI)
+
+    # ---------------------------------------------------------------- snapshots
+    def snapshot(self) -> EngineSnapshot:
+        return EngineSnapshot(self.x.copy(), self.P.copy(), self.aux.copy(), self.work.copy(),
+                              self.hist_t.copy(), self.hist_x.copy(), self.t_us)
+
+    def restore(self, s: EngineSnapshot) -> None:
+        self.x = s.x.copy()
+        self.P = s.P.copy()
+        self.aux = s.aux.copy()
+        self.work = s.work.copy()
+        self.hist_t = s.hist_t.copy()
+        self.hist_x = s.hist_x.copy()
+        self.t_us = s.t_us
 
     # ------------------------------------------------------------------ predict
-    def predict_x(self, u: tuple[float, np.ndarray, np.ndarray] = (0.0, np.zeros(3), np.zeros(3))) -> None:  # type: ignore[override]
-        """Propagate the nominal state over ``dt`` with mean ``gyro`` and ``accel``."""
-        dt, gyro, accel = u
-        propagate(self.x, gyro, accel, float(dt), self.p)
-
     def predict(self, u: tuple[float, np.ndarray, np.ndarray], t_us: int | None = None) -> None:  # type: ignore[override]
         """One IMU step ``u = (dt, gyro_mean, accel_mean)`` ending at ``t_us``."""
         dt, gyro, accel = u
-        if dt > 0.0:
-            self.predict_x(u)
-            self._cov_acc += dt
-            self._dt_imu = dt
-            self._g = np.asarray(gyro, dtype=np.float64)
-            self._a = np.asarray(accel, dtype=np.float64)
-            if self._cov_acc >= self.p[P_COV_PERIOD] - 1e-9:
-                self.flush()
         if t_us is not None:
             self.t_us = int(t_us)
-        self._push_history()
+        before = self.work[W_COV_ACC]
+        imu_step(self.x, self.P, self.work, self.hist_t, self.hist_x, self.t_us, float(dt),
+                 np.asarray(gyro, dtype=np.float64), np.asarray(accel, dtype=np.float64), self.p,
+                 False, _NO_PHI)
+        if dt > 0.0 and self.work[W_COV_ACC] == 0.0:
+            self._filterpy_FQ(before + dt)
         self.x_prior = self.x.copy()
         self.P_prior = self.P.copy()
 
+    def _filterpy_FQ(self, cov: float) -> None:
+        """filterpy's ``F`` and ``Q`` attributes of the covariance step just taken over
+        ``cov`` seconds (for users; the step itself is sparse,
+        :func:`strapnav.ekf.model.propagate_covariance`)."""
+        g = self.work[W_GYRO:W_GYRO + 3].copy()
+        a = self.work[W_ACCEL:W_ACCEL + 3].copy()
+        self.F = np.eye(N_ERROR) + error_jacobian_full(self.x, g, a, self.p) * cov
+        self.Q = process_noise(self.x, cov, self.work[W_DT_IMU], self.p)
+
     def flush(self) -> None:
         """Propagate the covariance over the interval accumulated since the last flush."""
-        if self._cov_acc <= 0.0:
-            return
-        a = error_jacobian_full(self.x, self._g, self._a, self.p) * self._cov_acc
-        self.F = np.eye(N_STATES) + a
-        self.Q = process_noise(self.x, self._cov_acc, self._dt_imu, self.p)
-        self.P = propagate_covariance(self.P, self.x, self._g, self._a, self._cov_acc, self._dt_imu, self.p)
-        self._cov_acc = 0.0
-
-    def _push_history(self) -> None:
-        self._hist_t[self._hist_i] = self.t_us
-        self._hist_x[self._hist_i, :] = self.x[:6]
-        self._hist_i = (self._hist_i + 1) % HIST_LEN
-        self._hist_n = min(self._hist_n + 1, HIST_LEN)
+        cov = self.work[W_COV_ACC]
+        step_flush(self.x, self.P, self.work, self.p, False, _NO_PHI)
+        if cov > 0.0:
+            self._filterpy_FQ(cov)
 
     # ------------------------------------------------------------------- update
     def update(  # type: ignore[override]
@@ -108,7 +138,8 @@ class StrapdownEKF(ExtendedKalmanFilter):
         """filterpy's EKF update with the error-state correction and a chi-square gate.
 
         Sets ``y``, ``S``, ``SI``, ``K``, ``nis`` and ``accepted``; ``log_likelihood``
-        follows from ``y`` and ``S`` as in filterpy.
+        follows from ``y`` and ``S`` as in filterpy. (Scheduled sensor measurements go
+        through :meth:`process_event`, which runs the same update.)
         """
         if z is None:
             return
@@ -126,7 +157,11 @@ class StrapdownEKF(ExtendedKalmanFilter):
         hx = Hx(self.x, *hx_args)
         y = np.ascontiguousarray(residual(z, hx), dtype=np.float64)
         nis, acc, S, K = kalman_update(self.x, self.P, y, H, np.ascontiguousarray(R, dtype=np.float64), float(gate))
-        self.y, self.S, self.K = y, S, K
+        self._set_innovation(z, y, S, nis, acc)
+        self.K = K
+
+    def _set_innovation(self, z: np.ndarray, y: np.ndarray, S: np.ndarray, nis: float, acc: bool) -> None:
+        self.y, self.S = y, S
         self.SI = np.linalg.inv(S)
         self.nis, self.accepted = float(nis), bool(acc)
         self.z = z.copy()
@@ -138,37 +173,32 @@ class StrapdownEKF(ExtendedKalmanFilter):
 
     def process_event(
         self, kind: int, t_valid_us: int, z_in: np.ndarray, r_in: np.ndarray, dim: int
-    ) -> tuple[Innovation | None, bool]:
+    ) -> Innovation | None:
         """Fuse one scheduled measurement (see :mod:`strapnav.ekf.kernel` for semantics).
 
-        Returns (innovation record or None when the event was not used, reset flag).
+        Returns the innovation record, or None when the source skipped the event.
         """
-        t_s = self.t_us * 1e-6
-        if not event_due(kind, t_s, self.aux, self.p):
-            return None, False
-        self.flush()
-        x_eval = history_state(self.x, int(t_valid_us), self._hist_t, self._hist_x, self._hist_i, self._hist_n)
-        use, z, zp, H, R, gate, m = prepare_event(
-            kind, self.x, self.P, x_eval, z_in, r_in, dim, t_s, self.aux, self.p, self.ref_e, self.c_ref
-        )
-        if not use:
-            return None, False
-        x_before = self.x[:6].copy()
-        Hm, zpm = H[:m], zp[:m]
-        self.update(
-            z[:m], lambda _x: Hm, lambda _x: zpm, R=R[:m, :m],
-            residual=lambda _a, _b: residual(kind, z, zp, m), gate=gate,
-        )
-        rec = Innovation(
-            source=KIND_NAMES[kind], t_us=int(t_valid_us), z=z[:m].copy(), z_pred=zpm.copy(),
-            H=Hm.copy(), R=R[:m, :m].copy(), S=self.S.copy(), nis=self.nis, accepted=self.accepted,
-        )
-        reset = after_event(
-            kind, self.accepted, self.x, self.P, z, z_in, r_in, dim, t_s, self.aux, self.p,
-            self.ref_e, self.c_ref,
-        )
-        if self.accepted or reset:
-            back = int((self.p[P_GPS_DELAY] + 0.25) * 1e6) + int(2.5e6 * self._dt_imu)
-            shift_history(self.x, x_before, self._hist_t, self._hist_x, self._hist_i, self._hist_n,
-                          self.t_us - back)
-        return rec, reset
+        cov = self.work[W_COV_ACC]
+        used, acc, nis, m, z, zp, H, R, S = fuse(
+            self.x, self.P, self.aux, self.work, self.hist_t, self.hist_x, self.t_us, int(kind),
+            int(t_valid_us), np.asarray(z_in, dtype=np.float64), np.asarray(r_in, dtype=np.float64),
+            int(dim), self.p, self.ref_e, self.c_ref, False, _NO_PHI)
+        if used and cov > 0.0:
+            self._filterpy_FQ(cov)
+        if not used:
+            return None
+        zm, zpm = z[:m].copy(), zp[:m].copy()
+        y = aiding.residual(int(kind), z, zp, m)
+        self._set_innovation(zm, y, S[:m, :m].copy(), nis, acc)
+        return Innovation(source=KIND_NAMES[kind], t_us=int(t_valid_us), z=zm, z_pred=zpm,
+                          H=H[:m].copy(), R=R[:m, :m].copy(), S=S[:m, :m].copy(), nis=float(nis),
+                          accepted=bool(acc))
+
+    def output(self) -> tuple[bool, int, np.ndarray]:
+        """An output epoch: (diverged, flags, 1-sigma of the error state)."""
+        cov = self.work[W_COV_ACC]
+        sd = np.zeros(N_ERROR)
+        div, f = output_row(self.x, self.P, self.aux, self.work, self.t_us, self.p, False, _NO_PHI, sd)
+        if cov > 0.0:
+            self._filterpy_FQ(cov)
+        return bool(div), int(f), sd

@@ -6,8 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .packing import KIND_NAMES
-from .state import NX
+from .state import KIND_NAMES, NX
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,51 @@ from .packing import (
     P_POS_WALK,
     P_SPARSE,
 )
-from .state import NX
+from .state import (
+    E_ATT0,
+    E_BA0,
+    E_BAX,
+    E_BAY,
+    E_BAZ,
+    E_BB,
+    E_BGX,
+    E_BGY,
+    E_BGZ,
+    E_D,
+    E_E,
+    E_GB0,
+    E_GBD,
+    E_GBE,
+    E_GBN,
+    E_N,
+    E_PITCH,
+    E_POS0,
+    E_ROLL,
+    E_VD,
+    E_VE,
+    E_VEL0,
+    E_VN,
+    E_YAW,
+    I_BAX,
+    I_BAY,
+    I_BAZ,
+    I_BGX,
+    I_BGY,
+    I_BGZ,
+    I_GB0,
+    I_H,
+    I_LAT,
+    I_LON,
+    I_PITCH,
+    I_ROLL,
+    I_VD,
+    I_VE,
+    I_VEL0,
+    I_VN,
+    I_YAW,
+    N_ERROR,
+    NX,
+)
 
 HALF_PI = 0.5 * math.pi
 TWO_PI = 2.0 * math.pi
@@ -139,14 +183,14 @@ def wrap(a: float) -> float:
 @jit
 def normalize_euler(x: np.ndarray) -> None:
     """Bring Euler angles back into SPEC §1 bounds after a step crossed pitch = +-90 deg."""
-    p = wrap(x[7])
-    x[7] = p
+    p = wrap(x[I_PITCH])
+    x[I_PITCH] = p
     if p > HALF_PI or p < -HALF_PI:
-        x[7] = (math.pi - p) if p > 0 else (-math.pi - p)
-        x[6] += math.pi
-        x[8] += math.pi
-    x[6] = wrap(x[6])
-    x[8] = wrap(x[8])
+        x[I_PITCH] = (math.pi - p) if p > 0 else (-math.pi - p)
+        x[I_ROLL] += math.pi
+        x[I_YAW] += math.pi
+    x[I_ROLL] = wrap(x[I_ROLL])
+    x[I_YAW] = wrap(x[I_YAW])
 
 
 # ----------------------------------------------------------------------- propagation
@@ -174,13 +218,13 @@ def velocity_rate(
 @jit
 def nav_rotation_rate_body(x: np.ndarray) -> np.ndarray:
     """Earth + transport rate of the NED frame, in body axes (used only with earth_rate)."""
-    lat, h = x[0], x[2]
+    lat, h = x[I_LAT], x[I_H]
     m, n = radii(lat)
     w_n = np.empty(3)
-    w_n[0] = OMEGA_E * math.cos(lat) + x[4] / (n + h)
-    w_n[1] = -x[3] / (m + h)
-    w_n[2] = -OMEGA_E * math.sin(lat) - x[4] * math.tan(lat) / (n + h)
-    c = C_nv_b(x[6], x[7], x[8])
+    w_n[0] = OMEGA_E * math.cos(lat) + x[I_VE] / (n + h)
+    w_n[1] = -x[I_VN] / (m + h)
+    w_n[2] = -OMEGA_E * math.sin(lat) - x[I_VE] * math.tan(lat) / (n + h)
+    c = C_nv_b(x[I_ROLL], x[I_PITCH], x[I_YAW])
     return c.T @ w_n
 
 
@@ -197,16 +241,16 @@ def propagate(x: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt: float, p: 
     """
     earth_rate = p[P_EARTH_RATE] != 0.0
     # bias-corrected body rate and specific force (scalars: this runs at every sample)
-    wx, wy, wz = gyro[0] - x[12], gyro[1] - x[13], gyro[2] - x[14]
+    wx, wy, wz = gyro[0] - x[I_BGX], gyro[1] - x[I_BGY], gyro[2] - x[I_BGZ]
     if earth_rate:
         wn = nav_rotation_rate_body(x)
         wx, wy, wz = wx - wn[0], wy - wn[1], wz - wn[2]
-    fx, fy, fz = accel[0] - x[9], accel[1] - x[10], accel[2] - x[11]
+    fx, fy, fz = accel[0] - x[I_BAX], accel[1] - x[I_BAY], accel[2] - x[I_BAZ]
     # Euler angles through S^-1 (eq. 2.38), midpoint rule
-    r0, p0, y0 = _euler_rate3(x[6], x[7], wx, wy, wz)
-    roll_m = x[6] + 0.5 * dt * r0
-    pitch_m = x[7] + 0.5 * dt * p0
-    yaw_m = x[8] + 0.5 * dt * y0
+    r0, p0, y0 = _euler_rate3(x[I_ROLL], x[I_PITCH], wx, wy, wz)
+    roll_m = x[I_ROLL] + 0.5 * dt * r0
+    pitch_m = x[I_PITCH] + 0.5 * dt * p0
+    yaw_m = x[I_YAW] + 0.5 * dt * y0
     rr, pr, yr = _euler_rate3(roll_m, pitch_m, wx, wy, wz)
     # a_mea,nv = R_b/nv^T f (eqs. 2.34, 2.35) at the mid-interval attitude
     sr, cr = math.sin(roll_m), math.cos(roll_m)
@@ -215,7 +259,7 @@ def propagate(x: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt: float, p: 
     fn = cp * cy * fx + (sr * sp * cy - cr * sy) * fy + (cr * sp * cy + sr * sy) * fz
     fe = cp * sy * fx + (sr * sp * sy + cr * cy) * fy + (cr * sp * sy - sr * cy) * fz
     fd = -sp * fx + sr * cp * fy + cr * cp * fz
-    lat, h = x[0], x[2]
+    lat, h = x[I_LAT], x[I_H]
     g, _ = gravity(lat, h)
     if p[P_SPARSE] != 0.0:
         fn, fe, fd = 0.0, 0.0, -g
@@ -223,7 +267,7 @@ def propagate(x: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt: float, p: 
     m, n = radii(lat)
     rm_, rn_ = m + h, n + h
     tl = math.tan(lat)
-    vn, ve, vd = x[3], x[4], x[5]
+    vn, ve, vd = x[I_VN], x[I_VE], x[I_VD]
     an = -ve * ve * tl / rn_ + vn * vd / rm_ + fn
     ae = vn * ve * tl / rn_ + ve * vd / rn_ + fe
     ad = -ve * ve / rn_ - vn * vn / rm_ + g + fd
@@ -232,19 +276,19 @@ def propagate(x: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt: float, p: 
         an += 2.0 * OMEGA_E * sl * ve
         ae += -2.0 * OMEGA_E * (sl * vn + cl * vd)
         ad += 2.0 * OMEGA_E * cl * ve
-    x[3] = vn + dt * an
-    x[4] = ve + dt * ae
-    x[5] = vd + dt * ad
+    x[I_VN] = vn + dt * an
+    x[I_VE] = ve + dt * ae
+    x[I_VD] = vd + dt * ad
     # eqs. 2.25-2.27 with the mean velocity of the interval
-    x[0] += dt * 0.5 * (vn + x[3]) / rm_  # eq. 2.26
-    x[1] += dt * 0.5 * (ve + x[4]) / (rn_ * _guard_cos(math.cos(lat)))  # eq. 2.25
-    x[2] -= dt * 0.5 * (vd + x[5])  # eq. 2.27
-    x[6] += dt * rr
-    x[7] += dt * pr
-    x[8] += dt * yr
+    x[I_LAT] += dt * 0.5 * (vn + x[I_VN]) / rm_  # eq. 2.26
+    x[I_LON] += dt * 0.5 * (ve + x[I_VE]) / (rn_ * _guard_cos(math.cos(lat)))  # eq. 2.25
+    x[I_H] -= dt * 0.5 * (vd + x[I_VD])  # eq. 2.27
+    x[I_ROLL] += dt * rr
+    x[I_PITCH] += dt * pr
+    x[I_YAW] += dt * yr
     normalize_euler(x)
     decay = math.exp(-dt / p[P_GB_TAU])
-    for i in range(15, 18):
+    for i in range(I_GB0, I_GB0 + 3):
         x[i] *= decay
 
 
@@ -259,35 +303,35 @@ def error_jacobian(x: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> np.nda
     S^-1 (omega - b_g) (eq. 2.38).
     """
     a = np.zeros((NX, NX))
-    lat, h = x[0], x[2]
-    vn, ve, vd = x[3], x[4], x[5]
-    roll, pitch, yaw = x[6], x[7], x[8]
+    lat, h = x[I_LAT], x[I_H]
+    vn, ve, vd = x[I_VN], x[I_VE], x[I_VD]
+    roll, pitch, yaw = x[I_ROLL], x[I_PITCH], x[I_YAW]
     m, n = radii(lat)
     rm, rn = m + h, n + h
     t = math.tan(lat)
     # position rows (NED metres)
-    a[0, 3] = 1.0
-    a[1, 4] = 1.0
-    a[2, 5] = 1.0
-    a[0, 0] = -vd / rm
-    a[0, 2] = vn / rm
-    a[1, 0] = ve * t / rm
-    a[1, 1] = -(vn * t / rm + vd / rn)
-    a[1, 2] = ve / rn
+    a[E_N, E_VN] = 1.0
+    a[E_E, E_VE] = 1.0
+    a[E_D, E_VD] = 1.0
+    a[E_N, E_N] = -vd / rm
+    a[E_N, E_D] = vn / rm
+    a[E_E, E_N] = ve * t / rm
+    a[E_E, E_E] = -(vn * t / rm + vd / rn)
+    a[E_E, E_D] = ve / rn
     # velocity rows: transport terms of eqs. 2.28-2.30 w.r.t. velocity
-    a[3, 3] = vd / rm
-    a[3, 4] = -2.0 * ve * t / rn
-    a[3, 5] = vn / rm
-    a[4, 3] = ve * t / rn
-    a[4, 4] = (vn * t + vd) / rn
-    a[4, 5] = ve / rn
-    a[5, 3] = -2.0 * vn / rm
-    a[5, 4] = -2.0 * ve / rn
+    a[E_VN, E_VN] = vd / rm
+    a[E_VN, E_VE] = -2.0 * ve * t / rn
+    a[E_VN, E_VD] = vn / rm
+    a[E_VE, E_VN] = ve * t / rn
+    a[E_VE, E_VE] = (vn * t + vd) / rn
+    a[E_VE, E_VD] = ve / rn
+    a[E_VD, E_VN] = -2.0 * vn / rm
+    a[E_VD, E_VE] = -2.0 * ve / rn
     # gravity gradient: g decreases with height, dD = -dh
     _, dg_dh = gravity(lat, h)
-    a[5, 2] = -dg_dh
+    a[E_VD, E_D] = -dg_dh
     # specific force rotation, C = R_b/nv^T (eq. 2.35)
-    fx, fy, fz = accel[0] - x[9], accel[1] - x[10], accel[2] - x[11]
+    fx, fy, fz = accel[0] - x[I_BAX], accel[1] - x[I_BAY], accel[2] - x[I_BAZ]
     sr, cr = math.sin(roll), math.cos(roll)
     sp, cp = math.sin(pitch), math.cos(pitch)
     sy, cy = math.sin(yaw), math.cos(yaw)
@@ -295,36 +339,36 @@ def error_jacobian(x: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> np.nda
     c10, c11, c12 = cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy
     c20, c21, c22 = -sp, sr * cp, cr * cp
     # d(C f)/droll = C[:,2] f_y - C[:,1] f_z
-    a[3, 6] = c02 * fy - c01 * fz
-    a[4, 6] = c12 * fy - c11 * fz
-    a[5, 6] = c22 * fy - c21 * fz
+    a[E_VN, E_ROLL] = c02 * fy - c01 * fz
+    a[E_VE, E_ROLL] = c12 * fy - c11 * fz
+    a[E_VD, E_ROLL] = c22 * fy - c21 * fz
     # d(C f)/dpitch
-    a[3, 7] = -sp * cy * fx + sr * cp * cy * fy + cr * cp * cy * fz
-    a[4, 7] = -sp * sy * fx + sr * cp * sy * fy + cr * cp * sy * fz
-    a[5, 7] = -cp * fx - sr * sp * fy - cr * sp * fz
+    a[E_VN, E_PITCH] = -sp * cy * fx + sr * cp * cy * fy + cr * cp * cy * fz
+    a[E_VE, E_PITCH] = -sp * sy * fx + sr * cp * sy * fy + cr * cp * sy * fz
+    a[E_VD, E_PITCH] = -cp * fx - sr * sp * fy - cr * sp * fz
     # d(C f)/dyaw = [-(C f)_E, (C f)_N, 0]
-    a[3, 8] = -(c10 * fx + c11 * fy + c12 * fz)
-    a[4, 8] = c00 * fx + c01 * fy + c02 * fz
+    a[E_VN, E_YAW] = -(c10 * fx + c11 * fy + c12 * fz)
+    a[E_VE, E_YAW] = c00 * fx + c01 * fy + c02 * fz
     # d/d(b_a) = -C
-    a[3, 9], a[3, 10], a[3, 11] = -c00, -c01, -c02
-    a[4, 9], a[4, 10], a[4, 11] = -c10, -c11, -c12
-    a[5, 9], a[5, 10], a[5, 11] = -c20, -c21, -c22
+    a[E_VN, E_BAX], a[E_VN, E_BAY], a[E_VN, E_BAZ] = -c00, -c01, -c02
+    a[E_VE, E_BAX], a[E_VE, E_BAY], a[E_VE, E_BAZ] = -c10, -c11, -c12
+    a[E_VD, E_BAX], a[E_VD, E_BAY], a[E_VD, E_BAZ] = -c20, -c21, -c22
     # attitude rows: e' = S^-1(roll, pitch) w, w = gyro - b_g
-    w1, w2 = gyro[1] - x[13], gyro[2] - x[14]
+    w1, w2 = gyro[1] - x[I_BGY], gyro[2] - x[I_BGZ]
     cpg = _guard_cos(cp)
     tp = sp / cpg
     sec2 = 1.0 / (cpg * cpg)
     q = sr * w1 + cr * w2  # used by rows 0 and 2
     dq = cr * w1 - sr * w2  # d q / d roll
-    a[6, 6] = dq * tp
-    a[6, 7] = q * sec2
-    a[7, 6] = -sr * w1 - cr * w2
-    a[8, 6] = dq / cpg
-    a[8, 7] = q * sp * sec2
+    a[E_ROLL, E_ROLL] = dq * tp
+    a[E_ROLL, E_PITCH] = q * sec2
+    a[E_PITCH, E_ROLL] = -sr * w1 - cr * w2
+    a[E_YAW, E_ROLL] = dq / cpg
+    a[E_YAW, E_PITCH] = q * sp * sec2
     # d/d b_g = -S^-1
-    a[6, 12], a[6, 13], a[6, 14] = -1.0, -sr * tp, -cr * tp
-    a[7, 13], a[7, 14] = -cr, sr
-    a[8, 13], a[8, 14] = -sr / cpg, -cr / cpg
+    a[E_ROLL, E_BGX], a[E_ROLL, E_BGY], a[E_ROLL, E_BGZ] = -1.0, -sr * tp, -cr * tp
+    a[E_PITCH, E_BGY], a[E_PITCH, E_BGZ] = -cr, sr
+    a[E_YAW, E_BGY], a[E_YAW, E_BGZ] = -sr / cpg, -cr / cpg
     return a
 
 
@@ -332,11 +376,11 @@ def error_jacobian(x: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> np.nda
 def error_jacobian_full(x: np.ndarray, gyro: np.ndarray, accel: np.ndarray, p: np.ndarray) -> np.ndarray:
     """:func:`error_jacobian` plus the Gauss-Markov decay of the GPS error states."""
     a = error_jacobian(x, gyro, accel)
-    for i in range(15, 18):
+    for i in range(E_GB0, E_GB0 + 3):
         a[i, i] = -1.0 / p[P_GB_TAU]
     if p[P_SPARSE] != 0.0:
-        for i in range(3, 6):
-            for j in range(6, 12):
+        for i in range(E_VEL0, E_VEL0 + 3):
+            for j in range(E_ATT0, E_BA0 + 3):
                 a[i, j] = 0.0
     return a
 
@@ -356,18 +400,18 @@ def process_noise(x: np.ndarray, dt_cov: float, dt_imu: float, p: np.ndarray) ->
     qp = p[P_POS_WALK] ** 2
     for i in range(3):
         q[i, i] = qp * dt_cov
-        q[3 + i, 3 + i] = qa * dt_cov
-        q[9 + i, 9 + i] = p[P_ACC_WALK] ** 2 * dt_cov
-        q[12 + i, 12 + i] = p[P_GYR_WALK] ** 2 * dt_cov
+        q[E_VN + i, E_VN + i] = qa * dt_cov
+        q[E_BAX + i, E_BAX + i] = p[P_ACC_WALK] ** 2 * dt_cov
+        q[E_BGX + i, E_BGX + i] = p[P_GYR_WALK] ** 2 * dt_cov
     # GPS error: first-order Gauss-Markov, q = 2 sigma^2 / tau; baro offset: random walk
     tau = p[P_GB_TAU]
-    q[15, 15] = 2.0 * p[P_GB_SIGMA_H] ** 2 / tau * dt_cov
-    q[16, 16] = 2.0 * p[P_GB_SIGMA_H] ** 2 / tau * dt_cov
-    q[17, 17] = 2.0 * p[P_GB_SIGMA_V] ** 2 / tau * dt_cov
-    q[18, 18] = p[P_BARO_WALK] ** 2 * dt_cov
-    sr, cr = math.sin(x[6]), math.cos(x[6])
-    cp = _guard_cos(math.cos(x[7]))
-    tp = math.sin(x[7]) / cp
+    q[E_GBN, E_GBN] = 2.0 * p[P_GB_SIGMA_H] ** 2 / tau * dt_cov
+    q[E_GBE, E_GBE] = 2.0 * p[P_GB_SIGMA_H] ** 2 / tau * dt_cov
+    q[E_GBD, E_GBD] = 2.0 * p[P_GB_SIGMA_V] ** 2 / tau * dt_cov
+    q[E_BB, E_BB] = p[P_BARO_WALK] ** 2 * dt_cov
+    sr, cr = math.sin(x[I_ROLL]), math.cos(x[I_ROLL])
+    cp = _guard_cos(math.cos(x[I_PITCH]))
+    tp = math.sin(x[I_PITCH]) / cp
     si = np.zeros((3, 3))
     si[0, 0], si[0, 1], si[0, 2] = 1.0, sr * tp, cr * tp
     si[1, 1], si[1, 2] = cr, -sr
@@ -375,17 +419,19 @@ def process_noise(x: np.ndarray, dt_cov: float, dt_imu: float, p: np.ndarray) ->
     qatt = si @ si.T
     for i in range(3):
         for j in range(3):
-            q[6 + i, 6 + j] = qg * dt_cov * qatt[i, j]
+            q[E_ROLL + i, E_ROLL + j] = qg * dt_cov * qatt[i, j]
     return q
 
 
 def _a_pattern() -> tuple[np.ndarray, np.ndarray]:
     """Where :func:`error_jacobian_full` can be non-zero (rows, columns)."""
-    blocks = [(range(0, 3), range(0, 6)),  # position: transport terms, velocity
-              (range(3, 6), range(0, 12)),  # velocity: gravity gradient, transport, attitude, accel bias
-              (range(6, 9), (6, 7, 12, 13, 14))]  # attitude: Euler kinematics, gyro bias
+    blocks = [(range(E_POS0, E_POS0 + 3), range(E_POS0, E_VEL0 + 3)),  # position: transport, velocity
+              # velocity: gravity gradient, transport, attitude, accel bias
+              (range(E_VEL0, E_VEL0 + 3), range(E_POS0, E_BA0 + 3)),
+              # attitude: Euler kinematics, gyro bias
+              (range(E_ATT0, E_ATT0 + 3), (E_ROLL, E_PITCH, E_BGX, E_BGY, E_BGZ))]
     pairs = [(i, k) for rows, cols in blocks for i in rows for k in cols]
-    pairs += [(i, i) for i in range(15, 18)]  # GPS error decay
+    pairs += [(i, i) for i in range(E_GB0, E_GB0 + 3)]  # GPS error decay
     r, c = zip(*pairs, strict=True)
     return np.array(r, dtype=np.int64), np.array(c, dtype=np.int64)
 
@@ -402,17 +448,17 @@ def add_process_noise(P: np.ndarray, x: np.ndarray, dt_cov: float, dt_imu: float
     qp = p[P_POS_WALK] ** 2 * dt_cov
     for i in range(3):
         P[i, i] += qp
-        P[3 + i, 3 + i] += qa
-        P[9 + i, 9 + i] += p[P_ACC_WALK] ** 2 * dt_cov
-        P[12 + i, 12 + i] += p[P_GYR_WALK] ** 2 * dt_cov
+        P[E_VN + i, E_VN + i] += qa
+        P[E_BAX + i, E_BAX + i] += p[P_ACC_WALK] ** 2 * dt_cov
+        P[E_BGX + i, E_BGX + i] += p[P_GYR_WALK] ** 2 * dt_cov
     tau = p[P_GB_TAU]
-    P[15, 15] += 2.0 * p[P_GB_SIGMA_H] ** 2 / tau * dt_cov
-    P[16, 16] += 2.0 * p[P_GB_SIGMA_H] ** 2 / tau * dt_cov
-    P[17, 17] += 2.0 * p[P_GB_SIGMA_V] ** 2 / tau * dt_cov
-    P[18, 18] += p[P_BARO_WALK] ** 2 * dt_cov
-    sr, cr = math.sin(x[6]), math.cos(x[6])
-    cp = _guard_cos(math.cos(x[7]))
-    tp = math.sin(x[7]) / cp
+    P[E_GBN, E_GBN] += 2.0 * p[P_GB_SIGMA_H] ** 2 / tau * dt_cov
+    P[E_GBE, E_GBE] += 2.0 * p[P_GB_SIGMA_H] ** 2 / tau * dt_cov
+    P[E_GBD, E_GBD] += 2.0 * p[P_GB_SIGMA_V] ** 2 / tau * dt_cov
+    P[E_BB, E_BB] += p[P_BARO_WALK] ** 2 * dt_cov
+    sr, cr = math.sin(x[I_ROLL]), math.cos(x[I_ROLL])
+    cp = _guard_cos(math.cos(x[I_PITCH]))
+    tp = math.sin(x[I_PITCH]) / cp
     # S^-1 S^-T (eq. 2.38), symmetric
     s00 = 1.0 + (sr * tp) ** 2 + (cr * tp) ** 2
     s01 = sr * tp * cr - cr * tp * sr
@@ -420,15 +466,15 @@ def add_process_noise(P: np.ndarray, x: np.ndarray, dt_cov: float, dt_imu: float
     s11 = cr * cr + sr * sr
     s12 = (cr * sr - sr * cr) / cp
     s22 = (sr * sr + cr * cr) / (cp * cp)
-    P[6, 6] += qg * s00
-    P[7, 7] += qg * s11
-    P[8, 8] += qg * s22
-    P[6, 7] += qg * s01
-    P[7, 6] += qg * s01
-    P[6, 8] += qg * s02
-    P[8, 6] += qg * s02
-    P[7, 8] += qg * s12
-    P[8, 7] += qg * s12
+    P[E_ROLL, E_ROLL] += qg * s00
+    P[E_PITCH, E_PITCH] += qg * s11
+    P[E_YAW, E_YAW] += qg * s22
+    P[E_ROLL, E_PITCH] += qg * s01
+    P[E_PITCH, E_ROLL] += qg * s01
+    P[E_ROLL, E_YAW] += qg * s02
+    P[E_YAW, E_ROLL] += qg * s02
+    P[E_PITCH, E_YAW] += qg * s12
+    P[E_YAW, E_PITCH] += qg * s12
 
 
 @jit
@@ -497,28 +543,28 @@ def boxplus(x: np.ndarray, dx: np.ndarray) -> None:
     Position: dN, dE, dD metres -> latitude, longitude, height through M_E, N_E
     (eqs. 2.6, 2.7); everything else is additive; Euler angles re-normalised.
     """
-    m, n = radii(x[0])
-    h = x[2]
-    cl = _guard_cos(math.cos(x[0]))
-    x[0] += dx[0] / (m + h)
-    x[1] += dx[1] / ((n + h) * cl)
-    x[2] -= dx[2]
-    for i in range(3, NX):
-        x[i] += dx[i]
+    m, n = radii(x[I_LAT])
+    h = x[I_H]
+    cl = _guard_cos(math.cos(x[I_LAT]))
+    x[I_LAT] += dx[E_N] / (m + h)
+    x[I_LON] += dx[E_E] / ((n + h) * cl)
+    x[I_H] -= dx[E_D]
+    for i in range(E_VEL0, N_ERROR):  # the additive blocks: same positions in x and dx
+        x[I_VEL0 + i - E_VEL0] += dx[i]
     normalize_euler(x)
 
 
 @jit
 def boxminus(x1: np.ndarray, x0: np.ndarray) -> np.ndarray:
     """Error ``dx`` with ``boxplus(x0, dx) ~= x1`` (first order; exact in the additive blocks)."""
-    m, n = radii(x0[0])
-    h = x0[2]
-    d = np.empty(NX)
-    d[0] = (x1[0] - x0[0]) * (m + h)
-    d[1] = wrap(x1[1] - x0[1]) * (n + h) * math.cos(x0[0])
-    d[2] = -(x1[2] - x0[2])
-    for i in range(3, NX):
-        d[i] = x1[i] - x0[i]
-    d[6] = wrap(d[6])
-    d[8] = wrap(d[8])
+    m, n = radii(x0[I_LAT])
+    h = x0[I_H]
+    d = np.empty(N_ERROR)
+    d[E_N] = (x1[I_LAT] - x0[I_LAT]) * (m + h)
+    d[E_E] = wrap(x1[I_LON] - x0[I_LON]) * (n + h) * math.cos(x0[I_LAT])
+    d[E_D] = -(x1[I_H] - x0[I_H])
+    for i in range(E_VEL0, N_ERROR):
+        d[i] = x1[I_VEL0 + i - E_VEL0] - x0[I_VEL0 + i - E_VEL0]
+    d[E_ROLL] = wrap(d[E_ROLL])
+    d[E_YAW] = wrap(d[E_YAW])
     return d

@@ -1,4 +1,5 @@
-"""FilterParams -> the flat float64 vector the compiled code reads, and its indices."""
+"""FilterParams -> the flat float64 parameter vector ``p`` the compiled code reads, and
+its indices (positions in ``p``, not in the state: those are in :mod:`.state`)."""
 
 from __future__ import annotations
 
@@ -22,25 +23,9 @@ P_GPS_RESET, P_USE_MAG, P_USE_BARO, P_USE_GPS_VEL, P_GPS_DELAY, P_RESET_VEL_SIGM
 P_GB_SIGMA_H, P_GB_SIGMA_V, P_GB_TAU, P_BARO_WALK = 28, 29, 30, 31
 #: 1: the IMU is too sparse for strapdown velocity (specific force not integrated)
 P_SPARSE = 32
-N_P = 33
-
-#: aux (non-Kalman) filter memory, carried with the state
-A_MAG_OFFSET, A_BARO_OFFSET, A_LAST_MAG, A_LAST_BARO, A_LAST_POS_OK, A_BARO_VALID = range(6)
-A_POS_REJECT_SINCE, A_LAST_VEL_OK, A_RESETS = 6, 7, 8
-N_AUX = 9
-
-#: measurement kinds in the schedule
-K_GPS_POS, K_GPS_VEL, K_MAG, K_BARO, K_LEVEL = 0, 1, 2, 3, 4
-KIND_NAMES = ("gps_pos", "gps_vel", "mag", "baro", "level")
-#: 1-sigma of the level prior used for sparse IMU logs [rad]
-LEVEL_SIGMA = 0.3
-
-#: output flag bits
-FLAG_GPS_COAST = 1  #: no GPS position accepted in the last 2 s
-FLAG_GIMBAL = 2  #: |pitch| within 1 deg of 90 deg: Euler rates near singular (eq. 2.38)
-FLAG_RESET = 4  #: position/velocity reset to GPS since the previous row
-FLAG_MAG_USED = 8  #: a magnetometer heading was fused since the previous row
-
+#: an IMU gap longer than this re-initialises the filter (not in sparse mode) [s]
+P_MAX_GAP = 33
+N_P = 34
 
 def pack(params: FilterParams) -> np.ndarray:
     """The parameter vector the model, aiding and kernel functions take as ``p``."""
@@ -72,6 +57,7 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_GB_TAU] = gp.bias_tau_s
     p[P_BARO_WALK] = bp.bias_walk
     p[P_SPARSE] = 1.0 if ip.sparse else 0.0
+    p[P_MAX_GAP] = ip.max_gap_s
     p[P_BARO_PERIOD] = 1.0 / bp.max_rate_hz
     p[P_GPS_RESET] = gp.reset_after_s
     p[P_USE_MAG] = 1.0 if mp.use else 0.0

@@ -1,40 +1,77 @@
-"""The filter's state layout, defined once.
+"""The filter's state layout, defined once: the only place state positions are written.
 
-Nominal (total) state ``x`` (19): the 15 navigation states -- geodetic position
-``[lat, lon, h]`` (rad, rad, m), vehicle-carried NED velocity (m/s), Euler angles
-``[roll, pitch, yaw]`` (rad), accelerometer bias (m/s^2, body) and gyro bias (rad/s,
-body) -- plus four aiding-sensor error states: the time-correlated GPS position error
-in the takeoff-origin NED frame (first-order Gauss-Markov, SPEC §6: fixes are not
+Nominal (total) state ``x`` (:data:`N_NOMINAL`): the 15 navigation states -- geodetic
+position ``[lat, lon, h]`` (rad, rad, m), vehicle-carried NED velocity (m/s), Euler
+angles ``[roll, pitch, yaw]`` (rad), accelerometer bias (m/s^2, body) and gyro bias
+(rad/s, body) -- plus the aiding-sensor error states: the time-correlated GPS position
+error in the takeoff-origin NED frame (first-order Gauss-Markov: fixes are not
 independent) and the barometer's offset from the GPS height reference (random walk).
 
-Error state ``dx`` and the covariance ``P`` (19): the same blocks, except that the
-position error is expressed in local NED metres ``[dN, dE, dD]`` (SPEC §1 allows it;
-it keeps P well conditioned). :func:`strapnav.ekf.model.boxplus` applies an error to a
-nominal state.
+Error state ``dx`` and the covariance ``P`` (:data:`N_ERROR`): the same blocks, except
+that the position error is expressed in local NED metres ``[dN, dE, dD]`` (it keeps P
+well conditioned). :func:`strapnav.ekf.model.boxplus` applies an error to a nominal
+state. The two sizes are equal today; code that sizes a state vector uses
+``N_NOMINAL`` and code that sizes P, H, Phi or Q uses ``N_ERROR``.
+
+Besides the Kalman states, the filter carries a small ``aux`` vector of non-Kalman
+memory (rate-limit clocks, GPS reset bookkeeping), a ``work`` vector of step scalars,
+output flag bits and the measurement-source ids; all their positions are here too.
+Nothing outside this module indexes those arrays with a literal number
+(``tests/test_state_layout.py`` scans the sources for it).
 """
 
 from __future__ import annotations
 
-N_STATES = 19
-NX = N_STATES  #: short alias used in compiled code
+# ----------------------------------------------------------------- nominal state
+N_NOMINAL = 19
 N_NAV = 15  #: the navigation states (everything but the aiding-sensor errors)
 
-POS = slice(0, 3)  #: lat, lon, h  |  error: dN, dE, dD [m]
-VEL = slice(3, 6)  #: vN, vE, vD [m/s]
-ATT = slice(6, 9)  #: roll, pitch, yaw [rad]
-BA = slice(9, 12)  #: accelerometer bias, body [m/s^2]
-BG = slice(12, 15)  #: gyro bias, body [rad/s]
-GPS_BIAS = slice(15, 18)  #: GPS position error, origin NED [m]
-BARO_BIAS = slice(18, 19)  #: baro altitude minus height [m]
-
-# Scalar indices (handy in compiled code, which cannot take slices from module scope).
 I_LAT, I_LON, I_H = 0, 1, 2
 I_VN, I_VE, I_VD = 3, 4, 5
 I_ROLL, I_PITCH, I_YAW = 6, 7, 8
-I_BA = 9
-I_BG = 12
-I_GB = 15
+I_BAX, I_BAY, I_BAZ = 9, 10, 11
+I_BGX, I_BGY, I_BGZ = 12, 13, 14
+I_GBN, I_GBE, I_GBD = 15, 16, 17
 I_BB = 18
+
+POS = slice(I_LAT, I_H + 1)  #: lat, lon, h  |  error: dN, dE, dD [m]
+VEL = slice(I_VN, I_VD + 1)  #: vN, vE, vD [m/s]
+ATT = slice(I_ROLL, I_YAW + 1)  #: roll, pitch, yaw [rad]
+BA = slice(I_BAX, I_BAZ + 1)  #: accelerometer bias, body [m/s^2]
+BG = slice(I_BGX, I_BGZ + 1)  #: gyro bias, body [rad/s]
+GPS_BIAS = slice(I_GBN, I_GBD + 1)  #: GPS position error, origin NED [m]
+BARO_BIAS = slice(I_BB, I_BB + 1)  #: baro altitude minus height [m]
+POSVEL = slice(I_LAT, I_VD + 1)  #: position and velocity (what the state history keeps)
+N_POSVEL = 6
+
+# ------------------------------------------------------------------- error state
+N_ERROR = 19
+E_N, E_E, E_D = 0, 1, 2  #: position error in local NED metres
+E_VN, E_VE, E_VD = 3, 4, 5
+E_ROLL, E_PITCH, E_YAW = 6, 7, 8
+E_BAX, E_BAY, E_BAZ = 9, 10, 11
+E_BGX, E_BGY, E_BGZ = 12, 13, 14
+E_GBN, E_GBE, E_GBD = 15, 16, 17
+E_BB = 18
+#: first index of each 3-vector block of the error state (handy in compiled loops)
+E_POS0, E_VEL0, E_ATT0, E_BA0, E_BG0, E_GB0 = E_N, E_VN, E_ROLL, E_BAX, E_BGX, E_GBN
+#: first index of each 3-vector block of the nominal state
+I_POS0, I_VEL0, I_ATT0, I_BA0, I_BG0, I_GB0 = I_LAT, I_VN, I_ROLL, I_BAX, I_BGX, I_GBN
+
+E_POS = slice(E_N, E_D + 1)
+E_VEL = slice(E_VN, E_VD + 1)
+E_ATT = slice(E_ROLL, E_YAW + 1)
+E_BA = slice(E_BAX, E_BAZ + 1)
+E_BG = slice(E_BGX, E_BGZ + 1)
+E_GPS_BIAS = slice(E_GBN, E_GBD + 1)
+E_BARO_BIAS = slice(E_BB, E_BB + 1)
+
+# Backwards-compatible aliases (compiled code uses the scalar names above).
+N_STATES = N_NOMINAL
+NX = N_ERROR
+I_BA = I_BAX
+I_BG = I_BGX
+I_GB = I_GBN
 
 STATE_NAMES = (
     "lat", "lon", "h", "vn", "ve", "vd", "roll", "pitch", "yaw",
@@ -44,4 +81,34 @@ ERROR_NAMES = (
     "dN", "dE", "dD", "dvn", "dve", "dvd", "droll", "dpitch", "dyaw",
     "dbax", "dbay", "dbaz", "dbgx", "dbgy", "dbgz", "dgpsbn", "dgpsbe", "dgpsbd", "dbarob",
 )
-BLOCKS = {"pos": POS, "vel": VEL, "att": ATT, "ba": BA, "bg": BG, "gps_bias": GPS_BIAS, "baro_bias": BARO_BIAS}
+BLOCKS = {"pos": POS, "vel": VEL, "att": ATT, "ba": BA, "bg": BG, "gps_bias": GPS_BIAS,
+          "baro_bias": BARO_BIAS}
+
+# ------------------------------------------------------ aux (non-Kalman memory)
+A_MAG_OFFSET, A_BARO_OFFSET, A_LAST_MAG, A_LAST_BARO, A_LAST_POS_OK, A_BARO_VALID = range(6)
+A_POS_REJECT_SINCE, A_LAST_VEL_OK, A_RESETS = 6, 7, 8
+N_AUX = 9
+
+# -------------------------------------------- work (scalars of the step routine)
+W_COV_ACC = 0  #: covariance interval accumulated since the last flush [s]
+W_DT_IMU = 1  #: the latest IMU interval [s]
+W_HIST_I = 2  #: next slot of the state-history ring
+W_HIST_N = 3  #: filled slots of the state-history ring
+W_FLAGS = 4  #: output flags pending for the next row
+W_GYRO = 5  #: latest mean body rate (3) [rad/s]
+W_ACCEL = 8  #: latest mean specific force (3) [m/s^2]
+N_WORK = 11
+
+# ---------------------------------------------------------- measurement sources
+K_GPS_POS, K_GPS_VEL, K_MAG, K_BARO, K_LEVEL = 0, 1, 2, 3, 4
+KIND_NAMES = ("gps_pos", "gps_vel", "mag", "baro", "level")
+#: largest measurement dimension; innovation records are sized for it
+M_MAX = 3
+
+# ------------------------------------------------------------------ output flags
+FLAG_GPS_COAST = 1  #: no GPS position accepted in the last 2 s
+FLAG_GIMBAL = 2  #: |pitch| within 1 deg of 90 deg: Euler rates near singular (eq. 2.38)
+FLAG_RESET = 4  #: position/velocity reset to GPS, or re-initialised, since the previous row
+FLAG_MAG_USED = 8  #: a magnetometer heading was fused since the previous row
+FLAG_NAMES = {FLAG_GPS_COAST: "gps_coast", FLAG_GIMBAL: "gimbal", FLAG_RESET: "reset",
+              FLAG_MAG_USED: "mag_used"}

@@ -475,7 +475,7 @@ def _family(log: _Log, names: list[str]) -> list[tuple[int, _Msg]]:
             continue
         for inst, mask in m.split(k):
             out.append((inst, m.sub(mask)))
-    out.sort(key=lambda x: x[0])
+    out.sort(key=lambda item: item[0])
     return out
 
 

@@ -744,11 +744,11 @@ class _Builder:
                 und = und[np.isfinite(und) & (v[:, 3] >= 3)]
                 if und.size:
                     self.notes.setdefault("gps_geoid_separation_m", {})[inst] = round(float(np.median(und)), 2)
-        imus.sort(key=lambda x: (x[0], x[1]))
-        mags.sort(key=lambda x: (x[0], x[1]))
-        baros.sort(key=lambda x: (x[1], x[0]))
+        imus.sort(key=lambda s: (s[0], s[1]))
+        mags.sort(key=lambda s: (s[0], s[1]))
+        baros.sort(key=lambda s: (s[1], s[0]))
         gpss.sort(key=lambda g: g.instance)
-        imus = [x for x in imus if len(x[2]) >= 2]
+        imus = [s for s in imus if len(s[2]) >= 2]
 
         if not imus:
             raise InputError("no IMU messages (HIGHRES_IMU, RAW_IMU, SCALED_IMU*) from the vehicle")
@@ -758,7 +758,7 @@ class _Builder:
         if imu_instance is None:
             sel = imus[0]
         else:
-            cands = [x for x in imus if x[0] == imu_instance]
+            cands = [s for s in imus if s[0] == imu_instance]
             if not cands:
                 raise InputError(f"no IMU instance {imu_instance} (have {', '.join(map(str, have_imu))})")
             sel = cands[0]
@@ -794,8 +794,8 @@ class _Builder:
         meta = self._meta(clock)
         return SensorLog(
             imu=imu, gps=gps, mag=mag, baro=baro,
-            imus=[x[2] for x in imus], gpss=gpss,
-            mags=[x[2] for x in mags], baros=[x[2] for x in baros],
+            imus=[s[2] for s in imus], gpss=gpss,
+            mags=[s[2] for s in mags], baros=[s[2] for s in baros],
             reference=refs, meta=meta, warnings=self.warnings,
         )
 

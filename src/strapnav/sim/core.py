@@ -307,12 +307,12 @@ def _gauss_markov(rng: np.random.Generator, n: int, dt: float, sigma: F64, tau: 
     sigma = np.asarray(sigma, dtype=np.float64)
     phi = np.exp(-dt / tau)
     q = sigma * np.sqrt(1.0 - phi * phi)
-    x = np.empty((n, sigma.size))
-    x[0] = sigma * rng.standard_normal(sigma.size)
+    e = np.empty((n, sigma.size))
+    e[0] = sigma * rng.standard_normal(sigma.size)
     w = rng.standard_normal((n, sigma.size)) * q
     for k in range(1, n):
-        x[k] = phi * x[k - 1] + w[k]
-    return x
+        e[k] = phi * e[k - 1] + w[k]
+    return e
 
 
 def _check(name: str, value: float, lo: float, hi: float) -> float:

@@ -72,13 +72,13 @@ def score(sol, truth, skip_s: float = 0.0, t_range: tuple[float, float] | None =
     if t_range is not None:
         sel &= (t >= t_range[0]) & (t <= t_range[1])
     ti = idx[sel]
-    ned_sol = geodetic_to_ned(sol.x[sel, :3], sol.origin_llh)
+    ned_sol = geodetic_to_ned(sol.llh[sel], sol.origin_llh)
     ned_true = geodetic_to_ned(truth.llh[ti], sol.origin_llh)
     err = np.empty((int(sel.sum()), 9))
     err[:, 0:3] = ned_sol - ned_true
-    err[:, 3:6] = sol.x[sel, 3:6] - truth.vel_ned[ti]
-    err[:, 6:9] = wrap_pi(sol.x[sel, 6:9] - truth.euler[ti])
-    sd = sol.sd[sel, :9]
+    err[:, 3:6] = sol.vel_ned[sel] - truth.vel_ned[ti]
+    err[:, 6:9] = wrap_pi(sol.euler[sel] - truth.euler[ti])
+    sd = np.hstack([sol.sd_pos_ned[sel], sol.sd_vel[sel], sol.sd_euler[sel]])
     # raw GPS over the same window
     tg = truth.gps_t_us * 1e-6
     gsel = truth.gps_valid & (tg >= t[sel][0]) & (tg <= t[sel][-1]) if sel.any() else np.zeros(0, bool)

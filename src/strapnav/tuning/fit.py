@@ -71,7 +71,7 @@ from scipy.optimize import minimize, minimize_scalar
 from scipy.stats import chi2
 
 from ..ekf.innovation import InnovationLog
-from ..ekf.packing import K_GPS_POS, K_GPS_VEL, KIND_NAMES
+from ..ekf.state import K_GPS_POS, K_GPS_VEL, KIND_NAMES
 from ..errors import InputError
 from ..params import FilterParams
 from ..sensors import SensorLog

@@ -1,3 +1,143 @@
-"""Aiding sources. Each module gives, for its measurement, the predicted measurement and
-its Jacobian with respect to the error state (strapnav.ekf.state), as compiled-friendly
-functions; :mod:`strapnav.ekf.update` turns them into one uniform innovation record."""
+"""Aiding sources, one module each, registered in :data:`SOURCES`.
+
+Each source module holds everything about its measurement: how its events are built
+from the sensor containers (and their noise R), when an event is due (rate limits,
+switches), the model z(x) with its Jacobian H over the error state, its gate, and what
+follows a fusion or a rejection (offsets, resets). Control (``due``) is kept apart
+from fusion (``measure`` / ``after``), as PX4 EKF2's aid sources do.
+
+The compiled step (:mod:`strapnav.ekf.step`) reaches a source through the dispatchers
+below (numba cannot call through a table of functions): adding a source is its module,
+its id in :mod:`strapnav.ekf.state`, one entry in :data:`SOURCES` and one line in each
+dispatcher it takes part in.
+
+Every update yields the uniform innovation record
+(:class:`strapnav.ekf.innovation.Innovation`: z, predicted z, H, R, S, NIS, accepted).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...params import FilterParams
+from ...sensors import SensorLog
+from .._jit import jit
+from ..events import Events, Origin
+from ..state import (
+    K_BARO,
+    K_GPS_POS,
+    K_GPS_VEL,
+    K_LEVEL,
+    K_MAG,
+    KIND_NAMES,
+    M_MAX,
+    N_ERROR,
+)
+from . import baro, gps, level, mag
+
+
+@dataclass(frozen=True)
+class Source:
+    """One registered aiding source: its id(s), name and event builder."""
+
+    name: str
+    kinds: tuple[int, ...]
+    #: (log, origin, params) -> Events, empty when the source is switched off
+    events: Callable[[SensorLog, Origin, FilterParams], Events]
+
+
+SOURCES: tuple[Source, ...] = (
+    Source("gps", (K_GPS_POS, K_GPS_VEL), lambda log, o, p: gps.events(log.gps, o, p)),
+    Source("mag", (K_MAG,), lambda log, o, p: mag.events(log.mag) if p.mag.use else Events.empty()),
+    Source("baro", (K_BARO,), lambda log, o, p: baro.events(log.baro) if p.baro.use else Events.empty()),
+    Source("level", (K_LEVEL,), lambda log, o, p: level.events(log.imu.t_us, log.imu.accel, p)),
+)
+assert sorted(k for s in SOURCES for k in s.kinds) == list(range(len(KIND_NAMES)))
+
+
+def log_events(log: SensorLog, origin: Origin, params: FilterParams) -> Events:
+    """Every source's events of a whole log, in processing order."""
+    return Events.concat([s.events(log, origin, params) for s in SOURCES]).sorted()
+
+
+# ------------------------------------------------------------- dispatchers
+@jit
+def due(kind: int, t_s: float, aux: np.ndarray, p: np.ndarray) -> bool:
+    """False for events that are switched off or rate-limited away (checked before any
+    covariance work is spent on them)."""
+    if kind == K_GPS_POS:
+        return gps.pos_due(t_s, aux, p)
+    if kind == K_GPS_VEL:
+        return gps.vel_due(t_s, aux, p)
+    if kind == K_MAG:
+        return mag.due(t_s, aux, p)
+    if kind == K_BARO:
+        return baro.due(t_s, aux, p)
+    if kind == K_LEVEL:
+        return level.due(t_s, aux, p)
+    return False
+
+
+@jit
+def mark(kind: int, t_s: float, aux: np.ndarray) -> None:
+    """The rate-limit bookkeeping of a used event (also run by the pre-pass that drops
+    rate-limited events before the compiled loop, :func:`strapnav.ekf.kernel.due_mask`)."""
+    if kind == K_MAG:
+        mag.mark(t_s, aux)
+    elif kind == K_BARO:
+        baro.mark(t_s, aux)
+
+
+@jit
+def measure(
+    kind: int, x: np.ndarray, P: np.ndarray, x_eval: np.ndarray, z_in: np.ndarray, r_in: np.ndarray,
+    dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray
+) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, int]:
+    """(use, z, z_pred, H, R, gate, m): arrays sized M_MAX / M_MAX x N_ERROR of which the
+    first ``m`` rows count. ``x`` is the current state (Jacobians, tilt compensation),
+    ``x_eval`` the state at the measurement's time of validity (predicted z)."""
+    if kind == K_GPS_POS:
+        return gps.pos_measure(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    if kind == K_GPS_VEL:
+        return gps.vel_measure(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    if kind == K_MAG:
+        return mag.measure(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    if kind == K_BARO:
+        return baro.measure(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    if kind == K_LEVEL:
+        return level.measure(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    return False, np.zeros(M_MAX), np.zeros(M_MAX), np.zeros((M_MAX, N_ERROR)), np.zeros((M_MAX, M_MAX)), 0.0, 0
+
+
+@jit
+def residual(kind: int, z: np.ndarray, zp: np.ndarray, m: int) -> np.ndarray:
+    """Innovation z - z_pred (angles wrapped to (-pi, pi])."""
+    if kind == K_MAG:
+        return mag.residual(z, zp, m)
+    if kind == K_LEVEL:
+        return level.residual(z, zp, m)
+    y = np.empty(m)
+    for i in range(m):
+        y[i] = z[i] - zp[i]
+    return y
+
+
+@jit
+def after(
+    kind: int, accepted: bool, x: np.ndarray, P: np.ndarray, z: np.ndarray, z_in: np.ndarray,
+    r_in: np.ndarray, dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray,
+    c_ref: np.ndarray,
+) -> bool:
+    """What follows an update; True when it reset position and velocity."""
+    if kind == K_GPS_POS:
+        return gps.pos_after(accepted, x, P, z, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    if kind == K_GPS_VEL:
+        return gps.vel_after(accepted, x, P, z, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    if kind == K_MAG:
+        return mag.after(accepted, x, P, z, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    if kind == K_BARO:
+        return baro.after(accepted, x, P, z, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    return False

@@ -1,46 +1,234 @@
-"""GPS position and velocity.
+"""GPS receiver: position and velocity -- everything about when and how they are fused.
 
-Position: the fix is converted into the takeoff-origin NED frame, geodetic -> ECEF ->
-NED (eqs. 2.22-2.24), and compared with the state's position converted the same way.
-Velocity: GPS NED velocity (or north/east from ground speed and course) against the
-vehicle-carried NED velocity (eq. 2.39: the two NED frames share their axes).
+* **Events.** Good fixes (fix type >= ``gps.min_fix``) become position measurements in
+  the takeoff-origin NED frame (geodetic -> ECEF -> NED, eqs. 2.22-2.24) and velocity
+  measurements (full NED, or north/east from ground speed and course). A fix is
+  *available* at its stamp and *valid* ``gps.delay_s`` earlier.
+* **Noise.** Position: the receiver's reported accuracy (or the default), floored and
+  scaled by ``pos_scale`` -- the white part of the error; the slowly varying part is the
+  Gauss-Markov error state. Velocity: reported speed accuracy (vertical 1.5x).
+* **Model.** Position z = R_n/e(ref) (P_e(x) - P_e,ref) (eq. 2.23) + GPS error state;
+  velocity: the vehicle-carried NED velocity (eq. 2.39: both NED frames share axes).
+* **Gate.** Chi-square at ``gate_pos`` / ``gate_vel``.
+* **After.** Position: after ``reset_after_s`` with every fix rejected, position (and
+  its GPS error state) are reset to the fix and their covariance reopened.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from ...earth import geodetic_to_ned
+from ...params import FilterParams
+from ...sensors import GpsSamples
 from .._jit import jit
-from ..model import C_n_e, geodetic_to_ecef
-from ..state import NX
+from ..events import Events, Origin
+from ..model import C_n_e, boxplus, geodetic_to_ecef
+from ..packing import (
+    P_GATE_POS3,
+    P_GATE_VEL2,
+    P_GATE_VEL3,
+    P_GB_SIGMA_H,
+    P_GB_SIGMA_V,
+    P_GPS_RESET,
+    P_RESET_VEL_SIGMA,
+    P_USE_GPS_VEL,
+)
+from ..state import (
+    A_LAST_POS_OK,
+    A_LAST_VEL_OK,
+    A_POS_REJECT_SINCE,
+    A_RESETS,
+    E_GB0,
+    E_GBD,
+    E_GBE,
+    E_GBN,
+    E_POS0,
+    E_VEL0,
+    I_GB0,
+    I_H,
+    I_LAT,
+    I_LON,
+    I_VEL0,
+    K_GPS_POS,
+    K_GPS_VEL,
+    M_MAX,
+    N_ERROR,
+)
 
 
+# ------------------------------------------------------------------ events and R
+def sigmas(gps: GpsSamples, params: FilterParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """1-sigma horizontal position, vertical position and velocity per fix [m, m, m/s]."""
+    gp = params.gps
+    sh = np.where(np.isfinite(gps.hacc) & (gps.hacc > 0), gps.hacc, gp.pos_sigma_h)
+    sv = np.where(np.isfinite(gps.vacc) & (gps.vacc > 0), gps.vacc, gp.pos_sigma_v)
+    ss = np.where(np.isfinite(gps.sacc) & (gps.sacc > 0), gps.sacc, gp.vel_sigma)
+    sh = np.maximum(sh, gp.min_pos_sigma) * gp.pos_scale
+    sv = np.maximum(sv, gp.min_pos_sigma) * gp.pos_scale
+    ss = np.maximum(ss, gp.min_vel_sigma) * gp.vel_scale
+    return sh, sv, ss
+
+
+def velocity(gps: GpsSamples) -> tuple[np.ndarray, np.ndarray]:
+    """(n,3) NED velocity measurement and its dimension: 3 when the receiver gives NED
+    velocity, 2 (north, east from ground speed and course) when that is all it has, 0
+    when neither."""
+    n = len(gps)
+    z = np.zeros((n, 3))
+    dim = np.zeros(n, dtype=np.int64)
+    full = np.all(np.isfinite(gps.vel_ned), axis=1)
+    z[full] = gps.vel_ned[full]
+    dim[full] = 3
+    sc = ~full & np.isfinite(gps.speed) & np.isfinite(gps.course)
+    z[sc, 0] = gps.speed[sc] * np.cos(gps.course[sc])
+    z[sc, 1] = gps.speed[sc] * np.sin(gps.course[sc])
+    dim[sc] = 2
+    return z, dim
+
+
+def events(gps: GpsSamples | None, origin: Origin, params: FilterParams) -> Events:
+    """Position (NED in the takeoff-origin frame) and velocity events from good fixes."""
+    if gps is None or len(gps) == 0:
+        return Events.empty()
+    good = gps.good(params.gps.min_fix)
+    g = gps.select(good)
+    n = len(g)
+    if n == 0:
+        return Events.empty()
+    t_valid = g.t_us - np.int64(round(params.gps.delay_s * 1e6))
+    z_pos = geodetic_to_ned(g.llh, origin.llh)
+    sh, sv, ss = sigmas(g, params)
+    r_pos = np.stack([sh**2, sh**2, sv**2], axis=1)
+    z_vel, dim = velocity(g)
+    r_vel = np.stack([ss**2, ss**2, (1.5 * ss) ** 2], axis=1)
+    pos = Events(np.full(n, K_GPS_POS, np.int64), t_valid, z_pos, r_pos, np.full(n, 3, np.int64), g.t_us.copy())
+    hv = dim > 0
+    vel = Events(np.full(int(hv.sum()), K_GPS_VEL, np.int64), t_valid[hv], z_vel[hv], r_vel[hv], dim[hv],
+                 g.t_us[hv])
+    return Events.concat([pos, vel])
+
+
+# ---------------------------------------------------------------- model and H
 @jit
 def position_model(x: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted GPS fix in the takeoff-origin NED frame and d(z)/d(dx) (3 x NX).
+    """Predicted GPS fix in the takeoff-origin NED frame and d(z)/d(dx) (3 x N_ERROR).
 
     z = R_n/e(ref) (P_e(x) - P_e,ref) (eq. 2.23) plus the time-correlated GPS error
     state. A position error [dN, dE, dD] at the vehicle moves P_e by R_n/e(x)^T dp,
     hence H_pos = R_n/e(ref) R_n/e(x)^T; H for the GPS error state is the identity.
     """
-    pe = geodetic_to_ecef(x[0], x[1], x[2])
+    pe = geodetic_to_ecef(x[I_LAT], x[I_LON], x[I_H])
     z = c_ref @ (pe - ref_e)
-    h = np.zeros((3, NX))
-    hp = c_ref @ C_n_e(x[0], x[1]).T
+    h = np.zeros((M_MAX, N_ERROR))
+    hp = c_ref @ C_n_e(x[I_LAT], x[I_LON]).T
     for i in range(3):
-        z[i] += x[15 + i]
-        h[i, 15 + i] = 1.0
+        z[i] += x[I_GB0 + i]
+        h[i, E_GB0 + i] = 1.0
         for j in range(3):
-            h[i, j] = hp[i, j]
+            h[i, E_POS0 + j] = hp[i, j]
     return z, h
 
 
 @jit
 def velocity_model(x: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
     """Predicted NED velocity (first ``dim`` components) and its Jacobian."""
-    z = np.zeros(3)
-    h = np.zeros((3, NX))
+    z = np.zeros(M_MAX)
+    h = np.zeros((M_MAX, N_ERROR))
     for i in range(dim):
-        z[i] = x[3 + i]
-        h[i, 3 + i] = 1.0
+        z[i] = x[I_VEL0 + i]
+        h[i, E_VEL0 + i] = 1.0
     return z, h
+
+
+# ------------------------------------------------------------------- hooks
+@jit
+def pos_due(t_s: float, aux: np.ndarray, p: np.ndarray) -> bool:
+    return True
+
+
+@jit
+def vel_due(t_s: float, aux: np.ndarray, p: np.ndarray) -> bool:
+    return p[P_USE_GPS_VEL] != 0.0
+
+
+@jit
+def pos_measure(
+    x: np.ndarray, P: np.ndarray, x_eval: np.ndarray, z_in: np.ndarray, r_in: np.ndarray,
+    dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray
+) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, int]:
+    """Position: z, the prediction at the time of validity, H at the current state."""
+    z = z_in.copy()
+    zp, _ = position_model(x_eval, ref_e, c_ref)
+    _, H = position_model(x, ref_e, c_ref)
+    R = np.zeros((M_MAX, M_MAX))
+    for i in range(3):
+        R[i, i] = r_in[i]
+    return True, z, zp, H, R, p[P_GATE_POS3], 3
+
+
+@jit
+def vel_measure(
+    x: np.ndarray, P: np.ndarray, x_eval: np.ndarray, z_in: np.ndarray, r_in: np.ndarray,
+    dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray
+) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, int]:
+    z = z_in.copy()
+    zp, H = velocity_model(x_eval, dim)
+    R = np.zeros((M_MAX, M_MAX))
+    for i in range(dim):
+        R[i, i] = r_in[i]
+    gate = p[P_GATE_VEL3] if dim == 3 else p[P_GATE_VEL2]
+    return True, z, zp, H, R, gate, dim
+
+
+@jit
+def pos_after(
+    accepted: bool, x: np.ndarray, P: np.ndarray, z: np.ndarray, z_in: np.ndarray, r_in: np.ndarray,
+    dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray,
+) -> bool:
+    """After ``reset_after_s`` with every fix rejected, reset position (and velocity, on
+    the next velocity fix) to GPS and reopen their covariance; returns True on a reset."""
+    if accepted:
+        aux[A_LAST_POS_OK] = t_s
+        aux[A_POS_REJECT_SINCE] = -1.0
+        return False
+    if aux[A_POS_REJECT_SINCE] < 0.0:
+        aux[A_POS_REJECT_SINCE] = t_s
+    if t_s - aux[A_POS_REJECT_SINCE] >= p[P_GPS_RESET] and t_s - aux[A_LAST_POS_OK] >= p[P_GPS_RESET]:
+        zp, _ = position_model(x, ref_e, c_ref)
+        dx = np.zeros(N_ERROR)
+        # position error in NED at the origin ~ at the vehicle for small areas; one
+        # Gauss-Newton pass is exact enough for a reset. The GPS error state restarts.
+        for i in range(3):
+            dx[E_POS0 + i] = z_in[i] - zp[i]
+            dx[E_GB0 + i] = -x[I_GB0 + i]
+        boxplus(x, dx)
+        for i in range(E_POS0, E_VEL0 + 3):
+            for j in range(N_ERROR):
+                P[i, j] = 0.0
+                P[j, i] = 0.0
+        for i in range(E_GB0, E_GB0 + 3):
+            for j in range(N_ERROR):
+                P[i, j] = 0.0
+                P[j, i] = 0.0
+        for i in range(3):
+            P[E_POS0 + i, E_POS0 + i] = r_in[i]
+            P[E_VEL0 + i, E_VEL0 + i] = p[P_RESET_VEL_SIGMA] ** 2
+        P[E_GBN, E_GBN] = p[P_GB_SIGMA_H] ** 2
+        P[E_GBE, E_GBE] = p[P_GB_SIGMA_H] ** 2
+        P[E_GBD, E_GBD] = p[P_GB_SIGMA_V] ** 2
+        aux[A_POS_REJECT_SINCE] = -1.0
+        aux[A_LAST_POS_OK] = t_s
+        aux[A_RESETS] += 1.0
+        return True
+    return False
+
+
+@jit
+def vel_after(
+    accepted: bool, x: np.ndarray, P: np.ndarray, z: np.ndarray, z_in: np.ndarray, r_in: np.ndarray,
+    dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray,
+) -> bool:
+    if accepted:
+        aux[A_LAST_VEL_OK] = t_s
+    return False

@@ -1,0 +1,266 @@
+"""One step implementation: what the filter does at an IMU sample, a measurement and
+an output epoch. The compiled batch kernel (:mod:`strapnav.ekf.kernel`) and the
+filterpy engine (:mod:`strapnav.ekf.engine`) both call exactly these functions, so the
+two cannot drift apart.
+
+The filter's memory is a handful of arrays (``x``, ``P``, ``aux``, ``work``, the state
+history ``hist_t``/``hist_x``; positions in :mod:`strapnav.ekf.state`), so a snapshot is
+a copy of them.
+
+* :func:`imu_step`: propagate the nominal state over one IMU interval (every sample);
+  the covariance over the accumulated interval at most ``covariance_rate_hz`` times a
+  second; record the state history.
+* :func:`flush`: propagate the covariance over what has accumulated (before every
+  update and output row).
+* :func:`fuse`: one measurement -- rate limit, prediction at its time of validity from
+  the state history (delayed fusion), the source's model, the gated Joseph update,
+  what follows it, and the correction applied to the recent history.
+* :func:`output_row`: flags, 1-sigma, and the divergence test.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import aiding
+from ._jit import jit
+from .model import accumulate_transition, propagate, propagate_covariance
+from .packing import P_COV_PERIOD, P_GPS_DELAY, P_MAX_GAP, P_SPARSE
+from .state import (
+    A_LAST_POS_OK,
+    A_RESETS,
+    E_N,
+    E_VE,
+    E_VN,
+    FLAG_GIMBAL,
+    FLAG_GPS_COAST,
+    FLAG_MAG_USED,
+    FLAG_RESET,
+    I_PITCH,
+    I_VD,
+    I_VE,
+    I_VN,
+    K_MAG,
+    M_MAX,
+    N_AUX,
+    N_ERROR,
+    N_NOMINAL,
+    N_POSVEL,
+    N_WORK,
+    W_ACCEL,
+    W_COV_ACC,
+    W_DT_IMU,
+    W_FLAGS,
+    W_GYRO,
+    W_HIST_I,
+    W_HIST_N,
+)
+from .update import kalman_update
+
+#: slots of the state history (position/velocity) used for delayed measurements
+HIST_LEN = 512
+#: how far back a measurement may look beyond the GPS delay: fixes that fall between
+#: (possibly sparse) IMU samples [s]
+LOOKBACK_MARGIN_S = 0.25
+#: an update's correction is carried into this many IMU intervals of history beyond
+#: the look-back
+HISTORY_SHIFT_STEPS = 2.5
+#: divergence: position 1-sigma [m], velocity 1-sigma [m/s], speed [m/s], GPS resets
+DIVERGED_POS_SIGMA = 1000.0
+DIVERGED_VEL_SIGMA = 100.0
+DIVERGED_SPEED = 150.0
+DIVERGED_RESETS = 2.0
+#: no accepted GPS position for this long sets FLAG_GPS_COAST [s]
+COAST_AFTER_S = 2.0
+SIN_1DEG = math.sin(math.radians(1.0))
+
+
+def new_memory() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(work, hist_t, hist_x) of a filter that has not stepped yet."""
+    w = np.zeros(N_WORK)
+    w[W_DT_IMU] = 0.01
+    return w, np.zeros(HIST_LEN, dtype=np.int64), np.zeros((HIST_LEN, N_POSVEL))
+
+
+@jit
+def lookback_us(p: np.ndarray) -> int:
+    return int((p[P_GPS_DELAY] + LOOKBACK_MARGIN_S) * 1e6)
+
+
+@jit
+def push_history(x: np.ndarray, w: np.ndarray, hist_t: np.ndarray, hist_x: np.ndarray, t_us: int) -> None:
+    hl = hist_t.shape[0]
+    i = int(w[W_HIST_I])
+    hist_t[i] = t_us
+    for c in range(N_POSVEL):
+        hist_x[i, c] = x[c]
+    w[W_HIST_I] = (i + 1) % hl
+    if w[W_HIST_N] < hl:
+        w[W_HIST_N] += 1
+
+
+@jit
+def history_state(x: np.ndarray, t_valid: int, w: np.ndarray, hist_t: np.ndarray, hist_x: np.ndarray) -> np.ndarray:
+    """Copy of ``x`` with position/velocity at ``t_valid`` from the state history."""
+    out = x.copy()
+    hl = hist_t.shape[0]
+    hist_i, hist_n = int(w[W_HIST_I]), int(w[W_HIST_N])
+    newest = (hist_i - 1) % hl
+    if hist_n == 0 or t_valid >= hist_t[newest]:
+        return out
+    for j in range(1, hist_n):
+        i1 = (hist_i - j) % hl
+        i0 = (hist_i - j - 1) % hl
+        if hist_t[i0] <= t_valid:
+            span = hist_t[i1] - hist_t[i0]
+            a = 0.0 if span <= 0 else (t_valid - hist_t[i0]) / span
+            for c in range(N_POSVEL):
+                out[c] = hist_x[i0, c] + a * (hist_x[i1, c] - hist_x[i0, c])
+            return out
+    oldest = (hist_i - hist_n) % hl
+    for c in range(N_POSVEL):
+        out[c] = hist_x[oldest, c]
+    return out
+
+
+@jit
+def shift_history(x: np.ndarray, x_before: np.ndarray, w: np.ndarray, hist_t: np.ndarray,
+                  hist_x: np.ndarray, t_min: int) -> None:
+    """Apply an update's position/velocity correction to the recent history (back to
+    ``t_min``), so later delayed measurements are predicted from corrected states."""
+    hl = hist_t.shape[0]
+    hist_i, hist_n = int(w[W_HIST_I]), int(w[W_HIST_N])
+    for j in range(hist_n):
+        ii = (hist_i - 1 - j) % hl
+        if hist_t[ii] < t_min:
+            break
+        for c in range(N_POSVEL):
+            hist_x[ii, c] += x[c] - x_before[c]
+
+
+@jit
+def flush(x: np.ndarray, P: np.ndarray, w: np.ndarray, p: np.ndarray, smooth: bool, phi_acc: np.ndarray) -> None:
+    """Propagate the covariance over the interval accumulated since the last flush (and,
+    when smoothing, chain the transition into ``phi_acc``)."""
+    cov = w[W_COV_ACC]
+    if cov <= 0.0:
+        return
+    g = w[W_GYRO:W_GYRO + 3].copy()
+    a = w[W_ACCEL:W_ACCEL + 3].copy()
+    if smooth:
+        accumulate_transition(phi_acc, x, g, a, cov, p)
+    P[:, :] = propagate_covariance(P, x, g, a, cov, w[W_DT_IMU], p)
+    w[W_COV_ACC] = 0.0
+
+
+@jit
+def imu_step(x: np.ndarray, P: np.ndarray, w: np.ndarray, hist_t: np.ndarray, hist_x: np.ndarray,
+             t_us: int, dt: float, gyro: np.ndarray, accel: np.ndarray, p: np.ndarray,
+             smooth: bool, phi_acc: np.ndarray) -> None:
+    """One IMU interval of length ``dt`` ending at ``t_us`` with mean rate ``gyro`` and
+    mean specific force ``accel``."""
+    if dt > 0.0:
+        propagate(x, gyro, accel, dt, p)
+        w[W_COV_ACC] += dt
+        w[W_DT_IMU] = dt
+        for i in range(3):
+            w[W_GYRO + i] = gyro[i]
+            w[W_ACCEL + i] = accel[i]
+        if w[W_COV_ACC] >= p[P_COV_PERIOD] - 1e-9:
+            flush(x, P, w, p, smooth, phi_acc)
+    push_history(x, w, hist_t, hist_x, t_us)
+
+
+@jit
+def fuse(
+    x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_t: np.ndarray, hist_x: np.ndarray,
+    t_us: int, kind: int, t_valid: int, z_in: np.ndarray, r_in: np.ndarray, dim: int,
+    p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray, smooth: bool, phi_acc: np.ndarray,
+) -> tuple[bool, bool, float, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fuse one measurement event at the current step (time ``t_us``).
+
+    Returns (used, accepted, NIS, m, z, z_pred, H, R, S) -- the innovation record, with
+    ``used`` False when the source's rate limit or switch skipped the event. The arrays
+    are M_MAX-sized of which the first ``m`` rows count.
+    """
+    t_s = t_us * 1e-6
+    S3 = np.zeros((M_MAX, M_MAX))
+    if not aiding.due(kind, t_s, aux, p):
+        return False, False, np.nan, 0, np.zeros(M_MAX), np.zeros(M_MAX), np.zeros((M_MAX, N_ERROR)), S3, S3
+    flush(x, P, w, p, smooth, phi_acc)
+    x_eval = history_state(x, t_valid, w, hist_t, hist_x)
+    use, z, zp, H, R, gate, m = aiding.measure(kind, x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    if not use:
+        return False, False, np.nan, 0, z, zp, H, R, S3
+    y = aiding.residual(kind, z, zp, m)
+    x_before = x[:N_POSVEL].copy()
+    nis, acc, S, _ = kalman_update(x, P, y, np.ascontiguousarray(H[:m]), np.ascontiguousarray(R[:m, :m]), gate)
+    reset = aiding.after(kind, acc, x, P, z, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    f = int(w[W_FLAGS])
+    if reset:
+        f |= FLAG_RESET
+    if acc and kind == K_MAG:
+        f |= FLAG_MAG_USED
+    w[W_FLAGS] = f
+    if acc or reset:
+        back = lookback_us(p) + int(HISTORY_SHIFT_STEPS * 1e6 * w[W_DT_IMU])
+        shift_history(x, x_before, w, hist_t, hist_x, t_us - back)
+    for a in range(m):
+        for b in range(m):
+            S3[a, b] = S[a, b]
+    return True, acc, nis, m, z, zp, H, R, S3
+
+
+@jit
+def gap_too_long(dt: float, p: np.ndarray) -> bool:
+    """An IMU interval the filter must not predict across (the pipeline re-initialises
+    after it); sparse-mode logs are all gaps and never trigger it."""
+    return p[P_SPARSE] == 0.0 and dt > p[P_MAX_GAP]
+
+
+@jit
+def diverged(x: np.ndarray, P: np.ndarray, aux: np.ndarray) -> bool:
+    """The solution has left what the aiding can rescue: a non-finite state, a position
+    1-sigma over 1 km or velocity 1-sigma over 100 m/s, a speed over 150 m/s, or a second
+    GPS reset. The pipeline then re-initialises from a fresh alignment."""
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            return True
+    ps, vs = DIVERGED_POS_SIGMA**2, DIVERGED_VEL_SIGMA**2
+    if not (P[E_N, E_N] < ps and P[E_N + 1, E_N + 1] < ps and P[E_VN, E_VN] < vs and P[E_VE, E_VE] < vs):
+        return True
+    if x[I_VN] * x[I_VN] + x[I_VE] * x[I_VE] + x[I_VD] * x[I_VD] > DIVERGED_SPEED**2:
+        return True
+    return aux[A_RESETS] >= DIVERGED_RESETS
+
+
+@jit
+def state_flags(x: np.ndarray, aux: np.ndarray, t_s: float) -> int:
+    f = 0
+    if t_s - aux[A_LAST_POS_OK] > COAST_AFTER_S:
+        f |= FLAG_GPS_COAST
+    if abs(math.cos(x[I_PITCH])) < SIN_1DEG:
+        f |= FLAG_GIMBAL
+    return f
+
+
+@jit
+def output_row(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, t_us: int,
+               p: np.ndarray, smooth: bool, phi_acc: np.ndarray, sd: np.ndarray) -> tuple[bool, int]:
+    """An output epoch: (diverged, flags); writes the 1-sigma of every error state into
+    ``sd``. A diverged filter writes nothing (the pipeline re-initialises)."""
+    flush(x, P, w, p, smooth, phi_acc)
+    if diverged(x, P, aux):
+        return True, 0
+    for i in range(N_ERROR):
+        sd[i] = math.sqrt(max(P[i, i], 0.0))
+    f = state_flags(x, aux, t_us * 1e-6) | int(w[W_FLAGS])
+    w[W_FLAGS] = 0.0
+    return False, f
+
+
+# sizes the callers allocate with
+__all__ = ["HIST_LEN", "N_AUX", "N_ERROR", "N_NOMINAL", "new_memory", "imu_step", "flush", "fuse",
+           "output_row", "diverged", "kalman_update", "history_state", "shift_history", "lookback_us"]

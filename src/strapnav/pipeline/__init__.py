@@ -1,0 +1,17 @@
+"""The navigation pipeline: log or link -> time-ordered samples -> filter -> solution.
+
+One set of policies for every way the filter runs: the sample order
+(:mod:`.order`), output epochs (:mod:`.epochs`), log-specific parameters
+(:mod:`.profile`), alignment, re-initialisation after divergence, and the smoother's
+recording. :func:`replay` runs a whole log through the compiled kernel;
+:class:`Navigator` runs the same steps sample by sample (the filterpy engine), and the
+live session (:mod:`.live`) drives a Navigator from a MAVLink link.
+"""
+
+from __future__ import annotations
+
+from .replay import align_log, build_events, replay
+from .solution import OutputRow, Solution
+from .stream import Navigator, NavigatorSnapshot
+
+__all__ = ["replay", "align_log", "build_events", "Navigator", "NavigatorSnapshot", "Solution", "OutputRow"]

@@ -1,0 +1,67 @@
+"""Parameters that follow from the data itself -- one rule for every path.
+
+What the filter must know about a log before it starts: the GPS delay the autopilot
+was configured with (when the log records it), and how sparse the IMU is. The IMU part
+is measured on the first :data:`PROFILE_SAMPLES` IMU samples, which replay and the
+live link both have before the filter starts, so both derive the same parameters
+(the live session holds its first samples until then):
+
+* below :data:`LOW_RATE_HZ` the between-sample motion terms are raised to the robust
+  1-sigma of the sample-to-sample changes of specific force and body rate;
+* below ``imu.min_strapdown_rate_hz`` the filter runs in sparse mode (no specific-force
+  integration, a level prior; velocity a random walk that covers manoeuvring).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from ..params import FilterParams
+from ..sensors import SensorLog
+
+#: below this IMU rate the between-sample motion terms are raised from the data
+LOW_RATE_HZ = 20.0
+#: IMU samples the profile is measured on
+PROFILE_SAMPLES = 32
+#: fewer samples than this: no IMU profile
+MIN_PROFILE_SAMPLES = 11
+
+
+def apply_profile(params: FilterParams, t_us: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
+                  autopilot_gps_delay_s: object = None) -> FilterParams:
+    """A copy of ``params`` with the data's profile applied (see the module docstring):
+    ``t_us``/``gyro``/``accel`` are the first IMU samples (at most :data:`PROFILE_SAMPLES`
+    are used)."""
+    params = copy.deepcopy(params).validate()
+    d = autopilot_gps_delay_s
+    if params.gps.delay_auto and isinstance(d, float) and 0.0 <= d <= 1.0:
+        params.gps.delay_s = d
+    t_us, gyro, accel = t_us[:PROFILE_SAMPLES], gyro[:PROFILE_SAMPLES], accel[:PROFILE_SAMPLES]
+    n = t_us.shape[0]
+    span = (int(t_us[-1]) - int(t_us[0])) * 1e-6 if n > 1 else 0.0
+    if n < MIN_PROFILE_SAMPLES or span <= 0.0:
+        return params
+    rate = (n - 1) / span
+    if rate < LOW_RATE_HZ:
+        # sparse IMU: what the vehicle did between samples is unknown; the motion terms
+        # must cover how much specific force and body rate change from one sample to
+        # the next, measured from the data (robust 1-sigma of the differences)
+        da = np.diff(accel, axis=0)
+        dg = np.diff(gyro, axis=0)
+        sa = float(1.4826 * np.median(np.abs(da - np.median(da, axis=0))))
+        sg = float(1.4826 * np.median(np.abs(dg - np.median(dg, axis=0))))
+        params.imu.accel_motion = max(params.imu.accel_motion, sa)
+        params.imu.gyro_motion = max(params.imu.gyro_motion, sg)
+    if rate < params.imu.min_strapdown_rate_hz:
+        params.imu.sparse = True
+        # velocity between fixes: a random walk that covers manoeuvring (~3 m/s^2)
+        params.imu.accel_motion = max(params.imu.accel_motion, 3.0 / np.sqrt(1.0 / rate))
+    return params
+
+
+def log_specific(params: FilterParams, log: SensorLog) -> FilterParams:
+    """:func:`apply_profile` for a whole log."""
+    imu = log.imu
+    return apply_profile(params, imu.t_us, imu.gyro, imu.accel, log.meta.get("autopilot_gps_delay_s"))
