@@ -85,6 +85,14 @@ class InnovationLog:
     def __len__(self) -> int:
         return int(self.t_us.shape[0])
 
+    def __getitem__(self, source: str):  # noqa: ANN204 - one source as a DataFrame (strapnav.api)
+        from ..api import innovation_frame
+        return innovation_frame(self, source, getattr(self, "params", None))
+
+    def to_pandas(self) -> dict:  # {source: DataFrame} (strapnav.api)
+        from ..api import innovation_frames
+        return innovation_frames(self, getattr(self, "params", None))
+
     def record(self, i: int) -> Innovation:
         m = int(self.dof[i])
         return Innovation(

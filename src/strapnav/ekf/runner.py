@@ -50,8 +50,8 @@ class Solution:
     """The filter's output rows plus everything needed to interpret them."""
 
     t_us: np.ndarray  # (n,) int64 boot clock
-    x: np.ndarray  # (n, 15) nominal state
-    sd: np.ndarray  # (n, 15) 1-sigma of the error state (NED metres for position)
+    x: np.ndarray  # (n, N_STATES) nominal state, layout in ekf/state.py (lat/lon in rad)
+    sd: np.ndarray  # (n, N_STATES) 1-sigma of the error state (NED metres for position)
     flags: np.ndarray  # (n,) int64 bit flags (strapnav.ekf.packing.FLAG_*)
     origin_llh: np.ndarray  # (3,)
     innovations: InnovationLog
@@ -66,6 +66,14 @@ class Solution:
         from ..earth import geodetic_to_ned
 
         return geodetic_to_ned(self.x[:, :3], self.origin_llh)
+
+    def to_pandas(self, utc: bool = True):  # noqa: ANN201 - pandas.DataFrame (strapnav.api)
+        from ..api import solution_frame
+        return solution_frame(self, utc=utc)
+
+    def comparison(self, log: SensorLog | None = None):  # noqa: ANN201 - strapnav - onboard
+        from ..api import comparison_frame
+        return comparison_frame(self, log)
 
 
 def _merged_order(log: SensorLog) -> tuple[np.ndarray, np.ndarray]:

@@ -533,6 +533,24 @@ def _gps_utc_year(log: _Log) -> float | None:
     return None
 
 
+def _gps_utc_offset(log: _Log) -> int | None:
+    """Median UTC - boot clock [us] over the 3D fixes of the first GPS that logs its
+    week and time of week; None when none does. The boot stamp is when the fix was
+    logged, so the offset carries the receiver's output latency (~0.1 s)."""
+    from ..api import gps_to_unix_us
+
+    for _, m in _family(log, ["GPS", "GPS2", "GPS3"]):
+        wk = "GWk" if m.has("GWk") else ("Week" if m.has("Week") else None)
+        tow = "GMS" if m.has("GMS") else ("TimeMS" if m.has("TimeMS") and m.has("T") else None)
+        if wk is None or tow is None or not m.has("Status"):
+            continue
+        ok = (m.icol("Status") >= 3) & (m.col(wk) > 1000)
+        if ok.any():
+            unix = gps_to_unix_us(m.col(wk)[ok], m.col(tow)[ok])
+            return int(np.median(unix - m.t_us()[ok]))
+    return None
+
+
 def gps_time_to_year(week: float, tow_s: float) -> float:
     """Decimal calendar year of a GPS week / time of week (leap seconds ignored)."""
     unix_s = 315964800.0 + week * 604800.0 + tow_s
@@ -815,6 +833,10 @@ def read_dataflash(
         year = _gps_utc_year(log)
         if year is not None:
             meta["utc_year"] = year
+        utc_off = _gps_utc_offset(log)
+        if utc_off is not None:
+            meta["utc_minus_boot_us"] = utc_off
+            meta["utc_source"] = "GPS week/time of week"
         report_progress(progress, 0.8, size)
         refs = _references(log, prim_gps, meta)
         warnings = list(log.warnings)

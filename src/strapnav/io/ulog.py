@@ -202,6 +202,12 @@ def _gpss(topics: dict[str, list[_Topic]], meta: dict[str, Any]) -> list[GpsSamp
                 utc = utc[utc > 1e15]  # 0 until the receiver knows the time
                 if utc.size:
                     meta["utc_year"] = 1970.0 + float(utc[0]) * 1e-6 / (365.2425 * 86400.0)
+            if "utc_minus_boot_us" not in meta and tp.has("time_utc_usec"):
+                utc = tp.data["time_utc_usec"].astype(np.int64)
+                ok = utc > 10**15
+                if ok.any():  # UTC - boot clock, median over the fixes that carry UTC
+                    meta["utc_minus_boot_us"] = int(np.median(utc[ok] - tp.t_us[ok]))
+                    meta["utc_source"] = f"{tp.label}.time_utc_usec"
     if lags:
         meta["gps_sample_lag_ms"] = lags
     return out
