@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from . import __version__
 from .errors import InputError
 
-COMMANDS = ("replay", "info", "sim", "live", "stream", "tune", "allan")
+COMMANDS = ("replay", "info", "report", "export", "batch", "sim", "live", "stream", "tune", "allan")
 
 
 class _Parser(argparse.ArgumentParser):

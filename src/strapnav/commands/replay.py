@@ -71,7 +71,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", nargs="?", metavar="LOG",
                    help="DataFlash .bin, MAVLink .tlog or PX4 .ulg (default: data/demo.tlog)")
     p.add_argument("-o", "--output", metavar="OUT.csv",
-                   help="solution CSV (default: strapnav_out/<log name>.csv)")
+                   help="solution CSV, or Parquet when the name ends in .parquet "
+                        "(default: strapnav_out/<log name>.csv)")
     p.add_argument("--plot", metavar="OUT.png", help="also save a plot of the solution")
     p.add_argument("--imu", type=int, metavar="N", help="IMU instance (default: primary)")
     p.add_argument("--gps", type=int, metavar="N", help="GPS instance (default: primary)")
@@ -114,7 +115,14 @@ def run(args: argparse.Namespace) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"-o {out}: cannot create folder {out.parent} ({exc.strerror})") from None
-    write_solution_csv(out, sol.t_us, sol.x, sol.sd, sol.flags, sol.origin_llh)
+    if out.suffix.lower() == ".parquet":
+        from ..ekf.runner import log_specific
+        from ..export import write_parquet
+
+        sol.meta.update(log=log, params=log_specific(params, log), rate_hz=args.rate)
+        write_parquet(out, sol, log)
+    else:
+        write_solution_csv(out, sol.t_us, sol.x, sol.sd, sol.flags, sol.origin_llh)
     for line in summary_lines(sol, log):
         note(line, args.quiet)
     print(f"wrote {out} ({len(sol)} rows)")

@@ -1,0 +1,56 @@
+"""Shared by ``export`` and ``report``: read a log and run the filter from the command
+line's filter options (the same ones ``replay`` takes)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from ..errors import InputError
+
+
+def add_solve_arguments(p: argparse.ArgumentParser, rate: float) -> None:
+    from .replay import add_filter_arguments
+
+    p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog or PX4 .ulg")
+    p.add_argument("--imu", type=int, metavar="N", help="IMU instance (default: primary)")
+    p.add_argument("--gps", type=int, metavar="N", help="GPS instance (default: primary)")
+    p.add_argument("--smooth", action="store_true", help="use the Rauch-Tung-Striebel smoothed solution")
+    add_filter_arguments(p)
+    p.set_defaults(rate=rate)
+    for a in p._actions:  # show this command's own default rate in --help
+        if a.dest == "rate":
+            a.help = f"output rate (default {rate:g})"
+
+
+def solve(args: argparse.Namespace) -> Any:
+    """(log, solution) for the command's LOG and filter options."""
+    from .. import api
+    from ..progress import Progress, note
+    from .replay import load_params, parse_origin
+
+    params = load_params(args)
+    origin = parse_origin(args.origin)
+    log = api.open_log(args.log, imu=args.imu, gps=args.gps, quiet=args.quiet)
+    for w in log.warnings:
+        note(f"warning: {w}", args.quiet)
+    with Progress("filtering", 1.0, quiet=args.quiet) as prog:
+        sol = api.replay(log, params, smooth=args.smooth, rate_hz=args.rate, origin_llh=origin,
+                         progress=prog.update)
+    return log, sol
+
+
+def check_output(path: str, log_path: str, suffixes: tuple[str, ...], option: str) -> Path:
+    """An output path with one of ``suffixes`` that is not the input log; its folder is
+    created."""
+    p = Path(path)
+    if p.suffix.lower() not in suffixes:
+        raise InputError(f"{option} {path}: expected a {' or '.join(suffixes)} file name")
+    if p.exists() and p.resolve() == Path(log_path).resolve():
+        raise InputError(f"{option} {path}: refusing to overwrite the input log")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{option} {path}: cannot create folder {p.parent} ({exc.strerror})") from None
+    return p
