@@ -29,7 +29,7 @@ SPEC_COLUMNS = (
     "north_sd_m,east_sd_m,down_sd_m,vn_sd_mps,ve_sd_mps,vd_sd_mps,roll_sd_deg,pitch_sd_deg,yaw_sd_deg"
 ).split(",")
 
-COMMANDS = ("replay", "info", "sim", "live", "stream", "tune", "allan")
+COMMANDS = ("replay", "info", "report", "export", "batch", "sim", "live", "stream", "tune", "allan")
 
 pytestmark = pytest.mark.skipif(not DEMO.is_file(), reason="data/demo.tlog missing (scripts/make_demo.py)")
 

@@ -1,4 +1,4 @@
-"""``strapnav`` command line (SPEC §3). Thin: parsing and exit codes only.
+"""``strapnav`` command line: parsing and exit codes only (contract: docs/contracts.md).
 
 Each sub-command lives in ``strapnav.commands.<name>`` and provides ``HELP`` (one
 line), ``add_arguments(parser)`` and ``run(args) -> int``. Input errors
@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import textwrap
 from collections.abc import Sequence
 
 from . import __version__
@@ -19,13 +20,31 @@ from .errors import InputError
 COMMANDS = ("replay", "info", "report", "export", "batch", "sim", "live", "stream", "tune", "allan")
 
 
+DESCRIPTION = (
+    "Reprocess ArduPilot DataFlash (.bin), MAVLink telemetry (.tlog) and PX4 (.ulg) logs, or a "
+    "live MAVLink link, with a GPS/IMU strapdown navigation filter: a trajectory with 1-sigma "
+    "uncertainties, side by side with the autopilot's own estimate."
+)
+EPILOG = (
+    "Run 'strapnav COMMAND --help' for a command's options. With no LOG, 'strapnav replay' runs "
+    "the demo flight.\n"
+    "Output columns, units, time base and exit codes (0 ok, 2 bad input, 1 internal error) are "
+    "described in the README ('Output CSV') and docs/contracts.md. From Python: import strapnav "
+    "(open_log, replay, Solution.to_pandas)."
+)
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, exit 2 (argparse's own code)
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="strapnav", description=__doc__.splitlines()[0])
+    def wrap(text: str) -> str:
+        return "\n".join(textwrap.fill(para, 78) for para in text.split("\n"))
+
+    parser = _Parser(prog="strapnav", description=wrap(DESCRIPTION), epilog=wrap(EPILOG),
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"strapnav {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMANDS:
