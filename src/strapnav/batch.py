@@ -282,7 +282,9 @@ def run_batch(inputs: Iterable[str | Path], outdir: str | Path, opts: BatchOptio
     bar = LogProgress(len(tasks), quiet=quiet, stream=progress_stream)
 
     def on_row(i: int, row: dict[str, Any]) -> None:
-        row["log"] = str(logs[i])  # as the user named it
+        row["log"] = str(logs[i])  # as the user named it, in the message too
+        if row.get("error"):
+            row["error"] = row["error"].replace(tasks[i][0], str(logs[i]))
         rows[i] = row
         bar.update(row)
 
