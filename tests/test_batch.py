@@ -1,0 +1,85 @@
+"""``strapnav batch`` over every shared log plus one corrupted file, on a local process
+pool and on a ``dask.distributed.LocalCluster`` with 2 worker processes (issue 11).
+
+One test on purpose: both runs cover the same logs, and the second is only meaningful
+next to the first (the two summaries must be equal). A coarse output rate (1 Hz)
+keeps it to a few seconds; the filter itself runs at the IMU rate either way.
+
+References: the folder listing of the shared logs (every log is a row), the corrupted
+file's own bytes (a real DataFlash header, then noise), each output CSV read back
+(its row count is the summary's), and the log's own IMU time span.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import SHARED_LOGS
+
+pd = pytest.importorskip("pandas")
+pytest.importorskip("pyarrow")
+
+
+def test_batch_local_and_dask_agree_and_a_bad_log_is_a_row(shared_logs_dir: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture) -> None:
+    distributed = pytest.importorskip("distributed")
+    import strapnav
+    from strapnav.batch import LOG_SUFFIXES, SUMMARY_COLUMNS
+    from strapnav.cli import main
+
+    # a corrupted log: a real DataFlash header (formats, parameters) and then noise
+    head = (SHARED_LOGS / "DKLA_log171.bin").read_bytes()[:20000]
+    bad = tmp_path / "in" / "corrupted.bin"
+    bad.parent.mkdir()
+    bad.write_bytes(head + np.random.default_rng(0).bytes(60000))
+    logs = sorted(p for p in shared_logs_dir.iterdir() if p.suffix.lower() in LOG_SUFFIXES)
+    assert len(logs) >= 10
+
+    strapnav.replay(SHARED_LOGS / "ASCEND_test.ulg", rate_hz=1)  # kernel bound before forking
+    args = [str(shared_logs_dir), str(bad), "--rate", "1"]
+    t0 = time.perf_counter()
+    rc_local = main(["batch", *args, "-o", str(tmp_path / "local"), "--jobs", "2"])
+    t_local = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        t_up = time.perf_counter() - t0
+        rc_dask = main(["batch", *args, "-o", str(tmp_path / "dask"), "--scheduler",
+                        cluster.scheduler_address])
+    t_dask = time.perf_counter() - t0
+    err = capsys.readouterr().err
+    print(f"batch of {len(logs) + 1} logs: local {t_local:.1f} s, dask {t_dask:.1f} s "
+          f"(cluster start {t_up:.1f} s)")
+    assert rc_local == rc_dask == 2  # some logs failed: exit 2, after writing everything
+    assert "Traceback" not in err
+    assert f"[{len(logs) + 1}/{len(logs) + 1}]" in err  # progress over logs
+
+    local = pd.read_parquet(tmp_path / "local" / "summary.parquet")
+    dask = pd.read_parquet(tmp_path / "dask" / "summary.parquet")
+    pd.testing.assert_frame_equal(local, dask)
+    assert (tmp_path / "local" / "summary.csv").read_text() == (tmp_path / "dask" / "summary.csv").read_text()
+    assert list(local.columns) == list(SUMMARY_COLUMNS)
+
+    # every shared log is a row, in the order given, and the corrupted file is the last
+    assert [Path(v).name for v in local["log"]] == [p.name for p in logs] + [bad.name]
+    row = local.iloc[-1]
+    assert row["status"] == "error"
+    assert str(bad) in row["error"] and "DataFlash" in row["error"]
+    assert not (tmp_path / "local" / "corrupted.csv").exists()
+    ok = local[local["status"] == "ok"]
+    assert len(ok) >= 10
+    assert (local.loc[local["status"] != "ok", "error"].str.len() > 0).all()
+    for _, r in ok.iterrows():
+        out = tmp_path / "local" / r["output"]
+        n_lines = len(out.read_text().splitlines()) - 1
+        assert n_lines == r["rows"] > 0, r["log"]
+        assert r["gps_accepted"] > 0 and r["format"]
+    # durations within the logs' own IMU spans
+    span = {p.name: strapnav.open_log(p).imu.duration_s for p in logs[:3]}
+    for _, r in local.iterrows():
+        if Path(r["log"]).name in span and r["status"] == "ok":
+            assert 0 < r["duration_s"] <= span[Path(r["log"]).name]
