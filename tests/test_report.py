@@ -68,7 +68,7 @@ def test_report_is_self_contained_and_small(report: Path) -> None:
 
 def test_report_renders_in_headless_chromium(report: Path, tmp_path: Path) -> None:
     exe = chromium()
-    res = headless(exe, tmp_path / "profile", "--virtual-time-budget=10000", "--dump-dom", report.as_uri())
+    res = headless(exe, tmp_path / "profile", "--dump-dom", report.as_uri())
     assert res.returncode == 0, res.stderr[-2000:]
     dom = res.stdout
     assert "</html>" in dom

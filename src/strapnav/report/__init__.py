@@ -158,8 +158,7 @@ def _states_figure(sol: Any, log: Any, onboard: dict) -> Any:
                                            line={"color": _ORANGE, "width": 1, "dash": "dash"},
                                            name=f"onboard {group} ({name})", legendgroup=f"ob{key}",
                                            showlegend=(r == 0)), row=r + 1, col=c)
-    for x in _reset_times(sol):
-        fig.add_vline(x=x, line={"color": _RED, "width": 1, "dash": "dot"})
+    _mark_resets(fig, sol, 9)
     for col in range(1, 4):
         fig.update_xaxes(title_text="boot time [s]", row=3, col=col)
     fig.update_layout(title="Position, velocity and attitude (±3σ band; onboard dashed; resets dotted red)",
@@ -173,6 +172,19 @@ def _reset_times(sol: Any, limit: int = 60) -> list[float]:
     t = sol.t_us[(sol.flags & FLAG_RESET) != 0] * 1e-6
     out = sorted(set(np.round(t, 3).tolist()) | set(sol.meta.get("reinit_s") or []))
     return out[:limit]
+
+
+def _mark_resets(fig: Any, sol: Any, n_subplots: int) -> None:
+    """A dotted red vertical line at every reset, in each subplot (make_subplots names
+    the axes x, x2, ... row by row). One layout update: add_vline per line is slow."""
+    shapes = []
+    for x in _reset_times(sol):
+        for k in range(1, n_subplots + 1):
+            ax = "" if k == 1 else str(k)
+            shapes.append({"type": "line", "xref": f"x{ax}", "yref": f"y{ax} domain", "x0": x, "x1": x,
+                           "y0": 0, "y1": 1, "line": {"color": _RED, "width": 1, "dash": "dot"}})
+    if shapes:
+        fig.update_layout(shapes=shapes)
 
 
 def _innovation_figure(sol: Any) -> Any | None:
@@ -191,6 +203,7 @@ def _innovation_figure(sol: Any) -> Any | None:
     fig = make_subplots(rows=len(srcs), cols=2, shared_xaxes=True, subplot_titles=titles,
                         vertical_spacing=0.25 / max(len(srcs), 1), horizontal_spacing=0.06)
     colours = (_BLUE, _ORANGE, _GREEN)
+    shown_rej = False
     for r, name in enumerate(srcs, start=1):
         df = frames[name]
         t = df.index.to_numpy()
@@ -215,7 +228,9 @@ def _innovation_figure(sol: Any) -> Any | None:
             rs = rej[_dec(rej.size)]
             fig.add_trace(go.Scatter(x=t[rs], y=nis[rs], mode="markers",
                                        marker={"size": 7, "color": _RED, "symbol": "x"},
-                                       name="rejected", legendgroup="rej", showlegend=True), row=r, col=2)
+                                       name="rejected", legendgroup="rej", showlegend=not shown_rej),
+                          row=r, col=2)
+            shown_rej = True
         gate = df["gate"].to_numpy()
         if np.isfinite(gate).any() and t.size:
             gv = float(np.nanmax(gate[np.isfinite(gate)]))
@@ -223,8 +238,7 @@ def _innovation_figure(sol: Any) -> Any | None:
                                      line={"color": _RED, "dash": "dash", "width": 1},
                                      name=f"{name} gate {gv:.1f}", showlegend=False), row=r, col=2)
         fig.update_yaxes(type="log", row=r, col=2)
-    for x in _reset_times(sol):
-        fig.add_vline(x=x, line={"color": _RED, "width": 1, "dash": "dot"})
+    _mark_resets(fig, sol, 2 * len(srcs))
     fig.update_xaxes(title_text="boot time [s]", row=len(srcs), col=1)
     fig.update_xaxes(title_text="boot time [s]", row=len(srcs), col=2)
     fig.update_layout(title="Innovations and NIS per aiding source (resets dotted red)",
