@@ -96,6 +96,9 @@ def test_innovations_per_source_agree_with_the_filters_gate(demo_sol) -> None:  
 
     frames = demo_sol.innovations.to_pandas()
     assert set(frames) == {"gps_pos", "gps_vel", "mag", "baro"}
+    assert list(demo_sol.innovations) == list(frames) and "mag" in demo_sol.innovations
+    with pytest.raises(KeyError, match="unknown aiding source"):
+        demo_sol.innovations["gps"]
     params = demo_sol.meta["params"]
     prob = {"gps_pos": params.gps.gate_pos, "gps_vel": params.gps.gate_vel,
             "mag": params.mag.gate, "baro": params.baro.gate}
@@ -191,3 +194,25 @@ def test_replay_does_not_change_the_callers_params() -> None:
     before = p.to_dict()
     strapnav.replay(shared_log("ERLE_pxf_plane_5-12-2014_05_12_2014_E.BIN"), p, rate_hz=1)  # no mag in it
     assert p.to_dict() == before
+
+
+def test_gps_time_to_utc_leap_seconds() -> None:
+    """GPS - UTC from IERS Bulletin C: 15 s until 2012-06-30, 16 s from 2012-07-01,
+    17 s from 2015-07-01, 18 s from 2017-01-01; GPS week 0 began 1980-01-06."""
+    from datetime import UTC, datetime
+
+    from strapnav.api import gps_minus_utc_s, gps_to_unix_us
+
+    def unix(*ymd: int) -> float:
+        return datetime(*ymd, tzinfo=UTC).timestamp()
+
+    assert gps_minus_utc_s(unix(2012, 6, 30, 12)) == 15
+    assert gps_minus_utc_s(unix(2012, 7, 1, 12)) == 16
+    assert gps_minus_utc_s(unix(2016, 12, 31, 12)) == 17
+    assert gps_minus_utc_s(unix(2017, 1, 1, 12)) == 18
+    # the second GPS week-number rollover: week 2048 began 2019-04-07 00:00:00 GPS time,
+    # i.e. 2019-04-06 23:59:42 UTC; and the first, week 1024, at 1999-08-22 00:00:00 GPS
+    # (GPS - UTC was 13 s then)
+    t = gps_to_unix_us(np.array([2048, 1024]), np.array([0.0, 0.0]))
+    assert t[0] == int(unix(2019, 4, 6, 23, 59, 42) * 1e6)
+    assert t[1] == int(unix(1999, 8, 21, 23, 59, 47) * 1e6)

@@ -89,6 +89,16 @@ class InnovationLog:
         from ..api import innovation_frame
         return innovation_frame(self, source, getattr(self, "params", None))
 
+    def sources(self) -> list[str]:
+        """The aiding sources with at least one evaluated update (keys for ``[source]``)."""
+        return [name for k, name in enumerate(KIND_NAMES) if (self.used & (self.kind == k)).any()]
+
+    def __iter__(self):  # noqa: ANN204 - mapping-like: the sources, not the records
+        return iter(self.sources())
+
+    def __contains__(self, source: object) -> bool:
+        return source in self.sources()
+
     def to_pandas(self) -> dict:  # {source: DataFrame} (strapnav.api)
         from ..api import innovation_frames
         return innovation_frames(self, getattr(self, "params", None))
