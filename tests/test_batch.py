@@ -39,7 +39,6 @@ def test_batch_local_and_dask_agree_and_a_bad_log_is_a_row(shared_logs_dir: Path
     logs = sorted(p for p in shared_logs_dir.iterdir() if p.suffix.lower() in LOG_SUFFIXES)
     assert len(logs) >= 10
 
-    strapnav.replay(SHARED_LOGS / "ASCEND_test.ulg", rate_hz=1)  # kernel bound before forking
     args = [str(shared_logs_dir), str(bad), "--rate", "1"]
     t0 = time.perf_counter()
     rc_local = main(["batch", *args, "-o", str(tmp_path / "local"), "--jobs", "2"])

@@ -48,7 +48,7 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from strapnav.cli import main
 
     out = tmp_path_factory.mktemp("report") / "dkla.html"
-    assert main(["report", str(shared_log(LOG)), "-o", str(out), "--rate", "5", "-q"]) == 0
+    assert main(["report", str(shared_log(LOG)), "-o", str(out), "--rate", "2", "-q"]) == 0
     return out
 
 

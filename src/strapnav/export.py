@@ -145,8 +145,9 @@ def write_gpx(path: str | Path, sol: Any, log: Any = None) -> list[tuple[str, in
             t = None
             if off is not None:
                 t = datetime.fromtimestamp((int(tr.t_us[i]) + off) * 1e-6, tz=UTC)
-            pt = gg.GPXTrackPoint(float(tr.lat_deg[i]), float(tr.lon_deg[i]),
-                                  elevation=float(tr.alt_m[i]) if math.isfinite(tr.alt_m[i]) else None,
+            # 1e-9 deg is 0.1 mm, 1 mm in height: far below any σ
+            pt = gg.GPXTrackPoint(round(float(tr.lat_deg[i]), 9), round(float(tr.lon_deg[i]), 9),
+                                  elevation=round(float(tr.alt_m[i]), 3) if math.isfinite(tr.alt_m[i]) else None,
                                   time=t)
             ext = ET.Element(f"{{{GPX_NS}}}boot_time_s")
             ext.text = f"{tr.t_us[i] * 1e-6:.6f}"
