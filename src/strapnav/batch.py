@@ -208,7 +208,8 @@ def _run_local(tasks: list[tuple[str, str]], opts: BatchOptions, jobs: int,
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
     if ctx is not None:
         _warm_up()
-    with ProcessPoolExecutor(min(jobs, len(tasks)), mp_context=ctx) as pool:
+    pool = ProcessPoolExecutor(min(jobs, len(tasks)), mp_context=ctx)
+    try:
         futs = {pool.submit(process_log, p, o, opts): i for i, (p, o) in enumerate(tasks)}
         for f in as_completed(futs):
             i = futs[f]
@@ -218,6 +219,8 @@ def _run_local(tasks: list[tuple[str, str]], opts: BatchOptions, jobs: int,
                 row = empty_row(tasks[i][0])
                 row["status"], row["error"] = "failed", f"worker died: {type(exc).__name__}: {exc}"
             on_row(i, row)
+    finally:  # on Ctrl-C: do not start the logs still queued
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _warm_up() -> None:
