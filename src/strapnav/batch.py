@@ -22,7 +22,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -55,7 +55,6 @@ class BatchOptions:
     report: bool = False
     imu: int | None = None
     gps: int | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def find_logs(inputs: Sequence[str | Path]) -> list[Path]:
