@@ -54,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
                      quiet=args.quiet)
     bad = [r for r in rows if r["status"] != "ok"]
     out = Path(args.output)
-    print(f"wrote {len(rows) - len(bad)} outputs and {out / 'summary.csv'}, {out / 'summary.parquet'} "
+    summaries = [str(out / n) for n in ("summary.csv", "summary.parquet") if (out / n).exists()]
+    print(f"wrote {len(rows) - len(bad)} outputs and {', '.join(summaries)} "
           f"({len(rows)} logs, {len(bad)} failed)")
     if bad:
         print(f"strapnav batch: {len(bad)} of {len(rows)} logs failed (see the status and error "

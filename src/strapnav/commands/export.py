@@ -24,6 +24,12 @@ def run(args: argparse.Namespace) -> int:
 
     if not (args.kml or args.gpx or args.parquet):
         raise InputError("nothing to write: give --kml OUT.kml, --gpx OUT.gpx and/or --parquet OUT.parquet")
+    from ..api import require
+
+    if args.gpx:
+        require("gpxpy", "--gpx")  # before the work, not after
+    if args.parquet:
+        require("pyarrow", "--parquet")
     outs = []
     if args.kml:
         outs.append((check_output(args.kml, args.log, (".kml",), "--kml"), write_kml))

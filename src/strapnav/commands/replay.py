@@ -99,6 +99,10 @@ def run(args: argparse.Namespace) -> int:
             f"{log_path}: demo flight not found; regenerate it with `python scripts/make_demo.py`"
         )
     out = Path(args.output) if args.output else Path("strapnav_out") / f"{log_path.stem}.csv"
+    if out.suffix.lower() == ".parquet":
+        from ..api import require
+
+        require("pyarrow", "Parquet output")  # before the work, not after
     if args.plot and not args.plot.lower().endswith(".png"):
         raise InputError(f"--plot {args.plot}: only PNG output is supported")
     log = open_log(log_path, imu=args.imu, gps=args.gps, quiet=args.quiet)
