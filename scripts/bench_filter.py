@@ -24,7 +24,7 @@ from pathlib import Path
 PLAIN = """
 import json, sys, time
 from strapnav.sim import simulate
-from strapnav.ekf.runner import replay
+from strapnav.pipeline import replay
 r = simulate("multirotor", seed=0, duration_s=float(sys.argv[1]), imu_rate_hz=float(sys.argv[2]))
 t0 = time.perf_counter(); s = replay(r.log); el = time.perf_counter() - t0
 json.dump({"steps": len(r.log.imu), "s": el}, open(sys.argv[3], "w"))
@@ -40,7 +40,7 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3, help="runs of the fast paths; the best is reported")
     args = ap.parse_args()
 
-    from strapnav.ekf.runner import replay
+    from strapnav.pipeline import replay
     from strapnav.sim import simulate
 
     t0 = time.perf_counter()

@@ -111,9 +111,9 @@ def _event(log, t0: float, t1: float) -> tuple[float, float, float] | None:  # n
 def analyse(path: Path, skip_s: float) -> Row:
     from strapnav.compare import compare
     from strapnav.earth import geodetic_to_ned
-    from strapnav.ekf.runner import replay
     from strapnav.errors import InputError
     from strapnav.io import open_log
+    from strapnav.pipeline import replay
 
     row = Row(path.name)
     t_start = time.perf_counter()

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from strapnav.ekf.runner import replay
 from strapnav.params import FilterParams
+from strapnav.pipeline import replay
 from strapnav.sim import SimErrors, simulate
 from strapnav.sim.evaluate import score
 from strapnav.tuning.fit import DEFAULT_SOURCES, SOURCES, get_param, set_param, tune

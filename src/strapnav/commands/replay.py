@@ -71,7 +71,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", nargs="?", metavar="LOG",
                    help="DataFlash .bin, MAVLink .tlog or PX4 .ulg (default: data/demo.tlog)")
     p.add_argument("-o", "--output", metavar="OUT.csv",
-                   help="solution CSV (default: strapnav_out/<log name>.csv)")
+                   help="solution CSV, or Parquet when the name ends in .parquet "
+                        "(default: strapnav_out/<log name>.csv)")
     p.add_argument("--plot", metavar="OUT.png", help="also save a plot of the solution")
     p.add_argument("--imu", type=int, metavar="N", help="IMU instance (default: primary)")
     p.add_argument("--gps", type=int, metavar="N", help="GPS instance (default: primary)")
@@ -98,6 +99,10 @@ def run(args: argparse.Namespace) -> int:
             f"{log_path}: demo flight not found; regenerate it with `python scripts/make_demo.py`"
         )
     out = Path(args.output) if args.output else Path("strapnav_out") / f"{log_path.stem}.csv"
+    if out.suffix.lower() == ".parquet":
+        from ..api import require
+
+        require("pyarrow", "Parquet output")  # before the work, not after
     if args.plot and not args.plot.lower().endswith(".png"):
         raise InputError(f"--plot {args.plot}: only PNG output is supported")
     log = open_log(log_path, imu=args.imu, gps=args.gps, quiet=args.quiet)
@@ -114,7 +119,14 @@ def run(args: argparse.Namespace) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"-o {out}: cannot create folder {out.parent} ({exc.strerror})") from None
-    write_solution_csv(out, sol.t_us, sol.x, sol.sd, sol.flags, sol.origin_llh)
+    if out.suffix.lower() == ".parquet":
+        from ..export import write_parquet
+        from ..pipeline.profile import log_specific
+
+        sol.meta.update(log=log, params=log_specific(params, log), rate_hz=args.rate)
+        write_parquet(out, sol, log)
+    else:
+        write_solution_csv(out, sol.t_us, sol.x, sol.sd, sol.flags, sol.origin_llh)
     for line in summary_lines(sol, log):
         note(line, args.quiet)
     print(f"wrote {out} ({len(sol)} rows)")

@@ -84,6 +84,24 @@ class InnovationLog:
     def __len__(self) -> int:
         return int(self.t_us.shape[0])
 
+    def __getitem__(self, source: str):  # noqa: ANN204 - one source as a DataFrame (strapnav.api)
+        from ..api import innovation_frame
+        return innovation_frame(self, source, getattr(self, "params", None))
+
+    def sources(self) -> list[str]:
+        """The aiding sources with at least one evaluated update (keys for ``[source]``)."""
+        return [name for k, name in enumerate(KIND_NAMES) if (self.used & (self.kind == k)).any()]
+
+    def __iter__(self):  # noqa: ANN204 - mapping-like: the sources, not the records
+        return iter(self.sources())
+
+    def __contains__(self, source: object) -> bool:
+        return source in self.sources()
+
+    def to_pandas(self) -> dict:  # {source: DataFrame} (strapnav.api)
+        from ..api import innovation_frames
+        return innovation_frames(self, getattr(self, "params", None))
+
     def record(self, i: int) -> Innovation:
         m = int(self.dof[i])
         return Innovation(

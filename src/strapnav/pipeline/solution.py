@@ -32,6 +32,7 @@ from ..ekf.state import (
     POS,
     VEL,
 )
+from ..sensors import SensorLog
 
 
 class _StateAccess:
@@ -160,6 +161,18 @@ class Solution(_StateAccess):
         from ..earth import geodetic_to_ned
 
         return geodetic_to_ned(self.llh, self.origin_llh)
+
+    def to_pandas(self, utc: bool = True):  # noqa: ANN201 - pandas.DataFrame (strapnav.api)
+        """The CSV contract's columns by name, indexed by ``time_s`` (needs pandas)."""
+        from ..api import solution_frame
+
+        return solution_frame(self, utc=utc)
+
+    def comparison(self, log: SensorLog | None = None):  # noqa: ANN201 - strapnav - onboard
+        """strapnav - onboard estimate as a DataFrame (needs pandas)."""
+        from ..api import comparison_frame
+
+        return comparison_frame(self, log)
 
     def rows(self, sel: slice | np.ndarray) -> Solution:
         """The rows ``sel`` as a solution of their own (same origin and innovations)."""
