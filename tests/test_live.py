@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import socket
 import struct
@@ -23,6 +24,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
+from conftest import shared_log
 from strapnav.earth import geodetic_to_ned
 from strapnav.ekf.state import FLAG_GPS_COAST
 from strapnav.errors import InputError
@@ -231,26 +233,69 @@ def test_gps_loss_coasts_and_sigma_grows(flight) -> None:  # noqa: ANN001
 def test_online_clock_reboot_step_and_epoch() -> None:
     c = OnlineClock()
     arr0 = 1_700_000_000_000_000
+
+    def push(key: str, t_raw: int, t_arr: int) -> list[tuple[int | None, str]]:
+        return [(t, st) for _, t, st, _, _ in c.push(key, t_raw, (0.0,) * 12, t_arr)]
+
     for k in range(50):
         boot = 100_000_000 + k * 20_000
-        assert c.map("IMU:HIGHRES_IMU:0", boot, arr0 + boot + 50_000) == (boot, "ok")
+        assert push("IMU:HIGHRES_IMU:0", boot, arr0 + boot + 50_000) == [(boot, "ok")]
     # UNIX-epoch GPS time, mapped through SYSTEM_TIME
     unix0 = 1_690_000_000_000_000
     c.system_time(unix0 + 101_000_000, 101_000_000)
-    t, st = c.map("GPS:GPS_RAW_INT:0", unix0 + 100_500_000, arr0 + 100_500_000 + 80_000)
-    assert (t, st) == (100_500_000, "ok")
-    # GPS stamp 0: timed by arrival (minus the link offset)
-    t, st = c.map("GPS:GPS_RAW_INT:0", 0, arr0 + 100_700_000 + 50_000)
-    assert st == "arrival" and t == 100_700_000
-    # the ground station's clock steps 60 s: boot time goes on, nothing is lost but the
-    # three samples needed to confirm the step
-    res = [c.map("IMU:HIGHRES_IMU:0", 101_100_000 + k * 20_000, arr0 + 60_000_000 + 101_100_000 + k * 20_000)
-           for k in range(6)]
-    assert [r[1] for r in res[:3]] == ["junk"] * 3 and res[3][1] == "ok" and c.gcs_steps == 1
-    assert c.reboots == 0
-    # reboot: boot time restarts near zero
-    res = [c.map("IMU:HIGHRES_IMU:0", 1_000_000 + k * 20_000, arr0 + 200_000_000 + k * 20_000) for k in range(6)]
-    assert [r[1] for r in res[:4]] == ["junk", "junk", "junk", "reboot"] and c.reboots == 1
+    assert push("GPS:GPS_RAW_INT:0", unix0 + 100_500_000, arr0 + 100_500_000 + 80_000) == [(100_500_000, "ok")]
+    # GPS stamp 0: given the boot stamp of the boot-stamped sample received before it
+    # (whatever the link's pace)
+    assert push("GPS:GPS_RAW_INT:0", 0, arr0 + 100_700_000 + 50_000) == [(100_980_000, "ok")]
+    assert c.timed_by_arrival == 1
+    # the ground station's clock steps 60 s: boot time goes on; the samples are held
+    # until five more confirm the step, then all of them are released (none dropped)
+    out = []
+    for k in range(6):
+        b = 101_100_000 + k * 20_000
+        out += push("IMU:HIGHRES_IMU:0", b, arr0 + 60_000_000 + b)
+    assert [st for _, st in out] == ["ok"] * 6 and c.gcs_steps == 1 and c.holding == 0
+    # a lone junk stamp (d off for one sample only) is dropped, its neighbours kept
+    out = push("IMU:HIGHRES_IMU:0", 101_300_000, arr0 + 160_000_000 + 101_300_000)
+    for k in range(1, 6):
+        b = 101_300_000 + k * 20_000
+        out += push("IMU:HIGHRES_IMU:0", b, arr0 + 60_000_000 + b)
+    assert [st for _, st in out] == ["junk"] + ["ok"] * 5 and c.holding == 0 and c.junk == 1
+    # reboot: boot time restarts near zero; the first sample of the new boot is kept
+    out = []
+    for k in range(6):
+        out += push("IMU:HIGHRES_IMU:0", 1_000_000 + k * 20_000, arr0 + 200_000_000 + k * 20_000)
+    assert [st for _, st in out] == ["reboot"] + ["ok"] * 5 and c.reboots == 1 and out[0][0] == 1_000_000
+
+
+def test_online_clock_decides_as_the_tlog_reader(tmp_path: Path) -> None:
+    """A simulated tlog with an autopilot reboot and a junk stamp: the online clock keeps
+    exactly the samples, with exactly the stamps, that the tlog reader keeps."""
+    from strapnav.io.mavlink import message_rows
+    from strapnav.io.tlog import iter_tlog
+
+    res = simulate("multirotor", seed=2, duration_s=30.0, imu_rate_hz=50.0)
+    p1, p2 = tmp_path / "a.tlog", tmp_path / "b.tlog"
+    res.write_tlog(p1)
+    res.write_tlog(p2, unix_epoch_start_us=UNIX0 + 60_000_000)  # boots again a minute later
+    both = tmp_path / "reboot.tlog"
+    both.write_bytes(p1.read_bytes() + p2.read_bytes())
+    log = read_tlog(both)
+    assert len(log.boot_segments) == 2
+    c = OnlineClock()
+    kept: dict[int, list[int]] = {0: [], 1: []}
+    seg = 0
+    for ts, m in iter_tlog(both.read_bytes()):
+        for key, traw, row in message_rows(m):
+            for k, t, st, _, _ in c.push(key, traw, row, ts):
+                seg += st == "reboot"
+                if k == "IMU:HIGHRES_IMU:0" and t is not None:
+                    kept[seg].append(t)
+    for k, t, _st, _, _ in c.flush():
+        if k == "IMU:HIGHRES_IMU:0" and t is not None:
+            kept[seg].append(t)
+    for i, s in enumerate(log.boot_segments):
+        np.testing.assert_array_equal(np.array(kept[i]), s.imu.t_us)
 
 
 def test_stand_in_answers_requests_and_thins(flight) -> None:  # noqa: ANN001
@@ -392,6 +437,43 @@ def test_udp_stream_into_live_equals_replay(flight, udp_noloss) -> None:  # noqa
     assert "Traceback" not in live.stderr
     assert "acknowledged" in live.stderr  # SET_MESSAGE_INTERVAL answered by the stand-in
     _assert_csv_equals_replay(read_solution_csv(udp_noloss["csv"]), flight["replay"])
+
+
+@pytest.mark.parametrize(("name", "transport"), [("PHX_2018-09-17_16-44-06.tlog", "udp"),
+                                               ("UAVLV_vtol.tlog", "tcp")])
+def test_low_rate_real_tlog_streamed_live_equals_replay(name: str, transport: str, tmp_path: Path) -> None:
+    """The two low-rate telemetry logs (0.9 and 3.8 Hz IMU; PHX with an autopilot reboot,
+    a divergence and fixes without usable stamps), streamed at 100x with no loss: the
+    live CSV is replay's row for row, and the summary counts are replay's."""
+    from strapnav.io import open_log
+
+    path = shared_log(name)
+    sol = replay(open_log(path, quiet=True))
+    csv = tmp_path / "live.csv"
+    port = _free_port() if transport == "udp" else _free_tcp_port()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    here, there = (f"udpin:127.0.0.1:{port}", f"udpout:127.0.0.1:{port}") if transport == "udp" else \
+        (f"tcp:127.0.0.1:{port}", f"tcpin:127.0.0.1:{port}")
+    stream = subprocess.Popen(_cli("stream", str(path), there, "--speed", "100", "--wait-timeout", "40"),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        if transport == "tcp":
+            _wait_line(stream, "streaming", 30)  # the server listens before live connects
+        # --no-request: the stand-in would otherwise thin bursts to the requested rates
+        live = subprocess.run(_cli("live", here, "-o", str(csv), "--idle-exit", "2", "--heartbeat-timeout", "40",
+                                   "--no-request"), capture_output=True, text=True, timeout=120, env=env)
+        stream.communicate(timeout=60)
+    finally:
+        if stream.poll() is None:
+            stream.kill()
+            stream.communicate()
+    assert live.returncode == 0, live.stderr
+    _assert_csv_equals_replay(read_solution_csv(csv), sol)
+    for src, s in sol.innovations.summary().items():
+        assert re.search(rf"{src}\s*:\s*{s['accepted']} accepted,\s*{s['rejected']} rejected", live.stderr), src
+    n_reinit = len(sol.meta.get("reinit_s", []))
+    assert (f"{n_reinit} re-initialisation(s) after divergence" in live.stderr) == (n_reinit > 0)
+    assert len(sol.meta.get("segments", [])) == (2 if name.startswith("PHX") else 0)
 
 
 def test_udp_forward_publishes_the_fused_state(flight, udp_noloss) -> None:  # noqa: ANN001

@@ -161,9 +161,9 @@ def test_boot_time_gps_kept(tmp_path: Path) -> None:
     assert log.meta["gps_time"] == "boot"
 
 
-def test_reboot_keeps_longest_segment(tmp_path: Path) -> None:
+def test_reboot_gives_every_boot_segment(tmp_path: Path) -> None:
     w = TlogWriter()
-    synthetic_flight(w, boot0_us=300_000_000, seconds=5.0, seed=1)
+    first_truth = synthetic_flight(w, boot0_us=300_000_000, seconds=5.0, seed=1)
     # the autopilot reboots; its boot clock restarts at 20 s while the GCS clock goes on
     w2 = TlogWriter()
     second = synthetic_flight(w2, boot0_us=20_000_000, seconds=12.0, seed=2, gcs_noise=False)
@@ -175,9 +175,15 @@ def test_reboot_keeps_longest_segment(tmp_path: Path) -> None:
     path = tmp_path / "reboot.tlog"
     path.write_bytes(b"".join(w.records + recs))
     log = read_tlog(path)
+    # the main segment is the longest; each segment keeps its own boot clock
     np.testing.assert_array_equal(log.imu.t_us, second["imu_t"])
-    assert any("boot clock reset 1 time" in x and "kept segment 2 of 2" in x for x in log.warnings)
-    # the GPS of the kept segment is UNIX-stamped and maps with that segment's SYSTEM_TIME
+    assert any("boot clock reset 1 time" in x and "2 boot segments" in x and "use segment 2" in x
+               for x in log.warnings)
+    assert len(log.boot_segments) == 2 and log.boot_segments[1] is log
+    first = log.boot_segments[0]
+    np.testing.assert_array_equal(first.imu.t_us, first_truth["imu_t"])
+    np.testing.assert_array_equal(first.gps.t_us, first_truth["gps_t"])
+    # the GPS of each segment is UNIX-stamped and maps with that segment's SYSTEM_TIME
     np.testing.assert_array_equal(log.gps.t_us, second["gps_t"])
 
 

@@ -43,7 +43,7 @@ def log_year(log: SensorLog) -> float | None:
     meta = log.meta
     if isinstance(meta.get("utc_year"), (int, float)):
         return float(meta["utc_year"])
-    for key in ("unix_minus_boot_us", "arrival_minus_boot_us"):
+    for key in ("unix_minus_boot_first_us", "unix_minus_boot_us", "arrival_minus_boot_us"):
         year = year_from_unix_offset(meta.get(key))
         if year is not None:
             return year

@@ -129,13 +129,22 @@ def summary_lines(sol, log=None) -> list[str]:  # noqa: ANN001 - Solution / Sens
     lines = []
     if len(sol) == 0:
         return ["no output rows"]
-    dur = (sol.t_us[-1] - sol.t_us[0]) * 1e-6
     smoothed = " (RTS-smoothed)" if sol.meta.get("smoothed") else ""
-    lines.append(
-        f"solution{smoothed}: {len(sol)} rows over {dur:.1f} s from t={sol.t_us[0] * 1e-6:.2f} s "
-        f"(heading initialised from {sol.init.yaw_source}"
-        f"{', static start' if sol.init.static_start else ''})"
-    )
+    segs = sol.meta.get("segments") or []
+    if len(segs) > 1:
+        spans = ", ".join(f"{sg['segment']}: {sol.t_us[sg['rows'][0]] * 1e-6:.2f}-"
+                          f"{sol.t_us[sg['rows'][1] - 1] * 1e-6:.2f} s" for sg in segs)
+        lines.append(f"solution{smoothed}: {len(sol)} rows in {len(segs)} boot segments, each with its own "
+                     f"alignment (boot clock {spans}); heading of the first from {sol.init.yaw_source}")
+    else:
+        dur = (sol.t_us[-1] - sol.t_us[0]) * 1e-6
+        lines.append(
+            f"solution{smoothed}: {len(sol)} rows over {dur:.1f} s from t={sol.t_us[0] * 1e-6:.2f} s "
+            f"(heading initialised from {sol.init.yaw_source}"
+            f"{', static start' if sol.init.static_start else ''})"
+        )
+    for err in sol.meta.get("segment_errors") or []:
+        lines.append(f"  not filtered: {err}")
     for name, s in sol.innovations.summary().items():
         lines.append(
             f"  {name:8s}: {s['accepted']:6d} accepted, {s['rejected']:5d} rejected, "

@@ -245,6 +245,7 @@ class SensorLog:
     ``reference`` maps a name (e.g. ``"XKF1"``, ``"ATTITUDE+GLOBAL_POSITION_INT"``) to
     the onboard estimate. ``meta`` holds descriptive facts for ``strapnav info``
     (format, firmware, vehicle, parameters of interest, notes on what was skipped).
+    ``boot_segments``: see below.
     """
 
     imu: ImuSamples
@@ -258,6 +259,9 @@ class SensorLog:
     reference: dict[str, ReferenceSolution] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    #: after an autopilot reboot: every boot segment as a log on its own boot clock, in
+    #: arrival order (this log is one of them); empty for a log with one boot
+    boot_segments: list[SensorLog] = field(default_factory=list)
 
     @property
     def t0_us(self) -> int:

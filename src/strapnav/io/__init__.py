@@ -73,6 +73,7 @@ def open_log(
             from .ulog import read_ulog
 
             log = read_ulog(path, imu=imu, gps=gps, progress=prog.update)
-    log.meta.setdefault("format", fmt)
-    log.meta.setdefault("path", str(path))
+    for one in [log, *log.boot_segments]:
+        one.meta.setdefault("format", fmt)
+        one.meta.setdefault("path", str(path))
     return log

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import itertools
 import os
 import re
 import socket
@@ -461,69 +462,111 @@ def request_streams(link: Link, sysid: int, compid: int, rates_hz: dict[str, flo
 # the boot clock, online
 
 
+#: boot-stamped samples that decide whether a clock jump is real (as the tlog reader)
+LOOK_AHEAD = 5
+
+
 class OnlineClock:
-    """Streaming form of the tlog clock rules (:mod:`strapnav.io.mavlink` docstring).
+    """Streaming form of the tlog clock rules (:mod:`strapnav.io.mavlink` docstring),
+    deciding every sample exactly as the tlog reader does.
 
     Boot-stamped samples define ``d = arrival - boot``. A boot-stamped sample whose ``d``
-    jumps by more than ``REBOOT_JUMP_US`` from the running level is held as suspect;
-    when the next three agree with it the jump is confirmed: a reboot if its boot time
-    went back (``map`` then reports ``"reboot"``), else a ground-station clock step.
-    Until then the suspect samples are junk (dropped). UNIX-epoch ``time_usec`` is mapped
-    with the median ``time_unix_usec - boot`` of the SYSTEM_TIME messages seen;
-    GPS stamps that are 0, unmappable or far from the arrival estimate are timed by
-    arrival (arrival minus the last ``d``)."""
+    jumps by more than ``REBOOT_JUMP_US`` from the running level is held, with everything
+    that arrives after it, until the next :data:`LOOK_AHEAD` boot-stamped samples are in:
+    if at least three of them agree with it the jump is confirmed -- a reboot if its boot
+    time went back (status ``"reboot"``), else a ground-station clock step -- otherwise
+    it is junk (dropped). UNIX-epoch ``time_usec`` is mapped with the median
+    ``time_unix_usec - boot`` of the SYSTEM_TIME messages seen; GPS stamps that are 0,
+    unmappable or far from the arrival estimate get the boot stamp of the last
+    boot-stamped sample, as in the tlog reader. :meth:`push` returns the samples decided so far, in arrival order;
+    :meth:`flush` decides the rest at the end of the data."""
 
     def __init__(self) -> None:
         self.level: int | None = None
         self.max_boot = -(2**62)
-        self._suspect: list[tuple[int, int]] = []  # (d, boot)
+        self._q: deque[tuple[str, int, tuple, int, bool]] = deque()
         self._unix: deque[float] = deque(maxlen=64)
         self.unix_off: float | None = None
+        self.unix_first: float | None = None  # the boot segment's first UNIX offset (its date)
+        self.last_ref_boot: int | None = None  # boot stamp of the last boot-stamped sample
         self.gcs_steps = 0
         self.reboots = 0
         self.junk = 0
         self.timed_by_arrival = 0
 
-    def _boot_ref(self, boot: int, t_arr: int) -> str:
-        d = t_arr - boot
-        if self.level is None or abs(d - self.level) <= REBOOT_JUMP_US:
-            self.level = d
-            self.max_boot = max(self.max_boot, boot)
-            self._suspect.clear()
-            return "ok"
-        if self._suspect and abs(d - self._suspect[0][0]) > REBOOT_JUMP_US:
-            self._suspect.clear()
-        self._suspect.append((d, boot))
-        if len(self._suspect) < 4:
-            self.junk += 1
-            return "junk"
-        d0, b0 = self._suspect[0]
-        self._suspect.clear()
-        self.level = d
-        if b0 < self.max_boot - REBOOT_JUMP_US:
-            self.reboots += 1
-            self.max_boot = boot
-            self._unix.clear()
-            self.unix_off = None
-            return "reboot"
-        self.gcs_steps += 1
-        self.max_boot = max(self.max_boot, boot)
-        return "ok"
+    @staticmethod
+    def is_boot_ref(key: str, t_raw: int) -> bool:
+        """Samples whose stamp is boot time (the tlog reader's ``_boot_refs``)."""
+        return stream_is_boot_stamped(key) or (key.startswith(("IMU:", "MAG:", "BARO:"))
+                                               and 0 < t_raw < EPOCH_THRESHOLD_US)
 
-    def estimate(self, t_arr: int) -> int:
-        return t_arr - (self.level if self.level is not None else 0)
+    def push(self, key: str, t_raw: int, row: tuple, t_arr: int) -> list[tuple[str, int | None, str, tuple, int]]:
+        """One converted row; returns the rows decided now as (key, boot time or None
+        to drop, status, row, arrival)."""
+        self._q.append((key, int(t_raw), row, int(t_arr), self.is_boot_ref(key, int(t_raw))))
+        return self._drain(final=False)
 
-    def map(self, key: str, t_raw: int, t_arr: int) -> tuple[int | None, str]:
-        """``(boot time or None to drop, status)`` for one converted row."""
+    def flush(self) -> list[tuple[str, int | None, str, tuple, int]]:
+        """End of data: decide what is still held."""
+        return self._drain(final=True)
+
+    @property
+    def holding(self) -> int:
+        return len(self._q)
+
+    def _drain(self, final: bool) -> list[tuple[str, int | None, str, tuple, int]]:
+        out: list[tuple[str, int | None, str, tuple, int]] = []
+        q = self._q
+        while q:
+            key, t_raw, row, t_arr, ref = q[0]
+            status = "ok"
+            if ref:
+                d = t_arr - t_raw
+                if self.level is None or abs(d - self.level) <= REBOOT_JUMP_US:
+                    self.level = d
+                    self.max_boot = max(self.max_boot, t_raw)
+                    self.last_ref_boot = t_raw
+                else:
+                    nxt: list[int] = []
+                    for e in itertools.islice(q, 1, None):
+                        if e[4]:
+                            nxt.append(e[3] - e[1])
+                            if len(nxt) == LOOK_AHEAD:
+                                break
+                    if len(nxt) < LOOK_AHEAD and not final:
+                        break  # wait for the samples that decide it
+                    agree = sum(1 for v in nxt if abs(v - d) <= REBOOT_JUMP_US)
+                    if nxt and agree >= max(1, min(3, len(nxt))):
+                        if t_raw < self.max_boot - REBOOT_JUMP_US:
+                            self.reboots += 1
+                            self.max_boot = t_raw
+                            self._unix.clear()
+                            self.unix_off = None
+                            self.unix_first = None
+                            status = "reboot"
+                        else:
+                            self.gcs_steps += 1
+                            self.max_boot = max(self.max_boot, t_raw)
+                        self.level = d
+                        self.last_ref_boot = t_raw
+                    else:
+                        self.junk += 1
+                        status = "junk"
+            q.popleft()
+            if status == "junk":
+                out.append((key, None, status, row, t_arr))
+                continue
+            t = t_raw if ref else self._map_other(key, t_raw, t_arr)
+            if key == "SYSTEM_TIME":
+                self.system_time(row[0], t_raw)
+            out.append((key, t, status if t is not None else "junk", row, t_arr))
+        return out
+
+    def _map_other(self, key: str, t_raw: int, t_arr: int) -> int | None:
+        """A sample whose stamp is not boot time (UNIX time, 0, or none)."""
         src = stream_source(key)
-        if key == "SYSTEM_TIME":
-            return t_raw, self._boot_ref(t_raw, t_arr)
-        if stream_is_boot_stamped(key) or (0 < t_raw < EPOCH_THRESHOLD_US
-                                          and key.startswith(("IMU:", "MAG:", "BARO:"))):
-            st = self._boot_ref(t_raw, t_arr)
-            return (None, st) if st == "junk" else (t_raw, st)
         if src == "SIMSTATE":
-            return self.estimate(t_arr), "arrival"
+            return self.estimate(t_arr)
         t = t_raw
         fallback = t_raw <= 0
         if t_raw >= EPOCH_THRESHOLD_US:
@@ -535,12 +578,17 @@ class OnlineClock:
         if fallback or abs(t - est) > REBOOT_JUMP_US:
             if key.startswith("GPS:"):
                 self.timed_by_arrival += 1
-                return est, "arrival"
+                return self.last_ref_boot if self.last_ref_boot is not None else est
             self.junk += 1
-            return None, "junk"
-        return t, "ok"
+            return None
+        return t
+
+    def estimate(self, t_arr: int) -> int:
+        return t_arr - (self.level if self.level is not None else 0)
 
     def system_time(self, time_unix_usec: float, boot_us: int) -> None:
         if time_unix_usec > EPOCH_THRESHOLD_US:
+            if not self._unix:
+                self.unix_first = float(time_unix_usec - boot_us)
             self._unix.append(time_unix_usec - boot_us)
             self.unix_off = float(np.median(np.asarray(self._unix)))

@@ -53,12 +53,12 @@ Clock (SPEC §4). The output clock is the autopilot's boot clock in microseconds
 2. ``time_usec`` above 1e15 is UNIX time (e.g. ArduPilot's GPS_RAW_INT since ~2018):
    it is mapped with the median of ``time_unix_usec - time_boot_ms`` over the
    ``SYSTEM_TIME`` messages of the kept segment.
-3. A stamp that is 0, or that after mapping disagrees with the arrival-based estimate by
-   more than :data:`REBOOT_JUMP_US` (GPS-epoch time, junk), is replaced by the
-   arrival-based estimate: the arrival time minus ``d`` of the boot-stamped message
-   received just before it (same telemetry burst, so nearly the same link latency; on
-   the shared tlogs this estimate is within 0.5 s of the true GPS stamp for 95 % of
-   fixes, median +0.12 s).
+3. A GPS stamp that is 0, or that after mapping disagrees with the arrival-based
+   estimate (arrival minus ``d`` of the boot-stamped message received just before it) by
+   more than :data:`REBOOT_JUMP_US` (GPS-epoch time, junk), is replaced by the boot
+   stamp of that message (same telemetry burst). Unlike the arrival time itself, this
+   does not depend on the link's pace, so a live link streamed at any speed times the
+   fix as replay does.
 """
 
 from __future__ import annotations
@@ -505,7 +505,31 @@ class MavlinkSensorMapper:
         sid = self._pick_sysid()
         if sid is None:
             raise InputError("no MAVLink messages from a vehicle")
-        return _Builder(self._systems[sid], sid, self).build(imu_instance, gps_instance)
+        main = _Builder(self._systems[sid], sid, self)
+        log = main.build(imu_instance, gps_instance)
+        sg = main._segments()
+        if sg is None or sg["nseg"] < 2:
+            return log
+        # an autopilot reboot: every boot segment becomes a log of its own (on its own
+        # boot clock); the pipeline replays each with its own alignment
+        segments: list[SensorLog] = []
+        skipped = []
+        for k in range(sg["nseg"]):
+            if k == sg["keep"]:
+                segments.append(log)
+                continue
+            try:
+                segments.append(_Builder(self._systems[sid], sid, self).build(imu_instance, gps_instance, k))
+            except InputError as exc:
+                skipped.append(f"{k + 1} ({exc})")
+        log.boot_segments = segments
+        msg = (f"boot clock reset {sg['nseg'] - 1} time(s) (autopilot reboot?): {sg['nseg']} boot segments "
+               f"({'; '.join(sg['desc'])}); each is filtered with its own alignment, and info, --compare and "
+               f"tune use segment {sg['keep'] + 1}")
+        if skipped:
+            msg += f"; segments without IMU/GPS data skipped: {', '.join(skipped)}"
+        log.warnings.append(msg)
+        return log
 
 
 # ---------------------------------------------------------------------------------------
@@ -534,6 +558,7 @@ class _Clock:
     ref_d: np.ndarray  # arrival - boot for those
     win: tuple[int, int]  # receive-order window of the kept segment [lo, hi)
     unix_off: float | None  # median(time_unix_usec - boot) from SYSTEM_TIME
+    ref_b: np.ndarray | None = None  # their boot times
 
     def boot_from_arrival(self, seq: np.ndarray, t_arr: np.ndarray) -> np.ndarray:
         """Boot time estimate: arrival minus the offset of the boot-stamped message
@@ -543,6 +568,17 @@ class _Clock:
         idx = np.searchsorted(self.ref_seq, seq, side="right") - 1
         idx = np.clip(idx, 0, self.ref_seq.size - 1)
         return t_arr - self.ref_d[idx]
+
+    def last_boot_stamp(self, seq: np.ndarray, t_arr: np.ndarray) -> np.ndarray:
+        """Boot time of the boot-stamped message received last before (or, failing that,
+        first after) each message: the time a fix without a usable stamp is given. It
+        does not depend on how fast the packets arrive, so a link streamed at any speed
+        times such a fix as the log's replay does."""
+        if self.ref_seq.size == 0 or self.ref_b is None:
+            return t_arr.copy()
+        idx = np.searchsorted(self.ref_seq, seq, side="right") - 1
+        idx = np.clip(idx, 0, self.ref_seq.size - 1)
+        return self.ref_b[idx].copy()
 
 
 class _Builder:
@@ -557,6 +593,7 @@ class _Builder:
         self._arr: dict[str, np.ndarray] = {}
         self._seq: dict[str, np.ndarray] = {}
         self._raw: dict[str, np.ndarray] = {}
+        self._seg_cache: dict[str, Any] | None = None
         for key, st in sysm.streams.items():
             self._arr[key] = np.asarray(st.t_arr, dtype=np.int64)
             self._seq[key] = np.asarray(st.seq, dtype=np.int64)
@@ -590,12 +627,15 @@ class _Builder:
         order = np.argsort(q, kind="stable")
         return q[order], a[order], b[order]
 
-    def _clock(self) -> _Clock:
+    def _segments(self) -> dict[str, Any] | None:
+        """Boot segments of the boot-stamped samples: per sample its segment and whether
+        it is junk, the receive-order bounds of each segment, and the one kept as the
+        log's main segment (the longest on its own boot clock; the later on a tie)."""
+        if self._seg_cache is not None:
+            return self._seg_cache
         q, a, b = self._boot_refs()
         if a.size == 0:
-            self.warnings.append("no boot-time stamped messages: times are arrival times")
-            self.notes["clock"] = "arrival"
-            return _Clock(np.array([0]), np.array([0]), (-(2**62), 2**62), None)
+            return None
         d = a - b
         seg = np.zeros(a.size, dtype=np.int64)
         junk = np.zeros(a.size, dtype=bool)
@@ -628,35 +668,41 @@ class _Builder:
             else:
                 junk[i] = True
                 seg[i] = cur
-        if steps:
-            self.notes["gcs_clock_steps"] = steps
         nseg = cur + 1
-        bounds = [int(q[s]) for s in starts] + [2**62]
+        spans = []  # each segment's length on its own boot clock
+        desc = []
+        for k in range(nseg):
+            m = (seg == k) & ~junk
+            spans.append((int(b[m].max() - b[m].min()) if m.any() else -1, k))
+            if m.any():
+                desc.append(f"{k + 1}: boot {b[m].min() * 1e-6:.1f}-{b[m].max() * 1e-6:.1f} s")
+        self._seg_cache = {"q": q, "b": b, "d": d, "seg": seg, "junk": junk, "nseg": nseg, "steps": steps,
+                           "bounds": [int(q[s]) for s in starts] + [2**62], "keep": max(spans)[1], "desc": desc}
+        return self._seg_cache
+
+    def _clock(self, segment: int | None = None) -> _Clock:
+        """The arrival->boot clock of one boot segment (default: the kept one)."""
+        sg = self._segments()
+        if sg is None:
+            self.warnings.append("no boot-time stamped messages: times are arrival times")
+            self.notes["clock"] = "arrival"
+            return _Clock(np.array([0]), np.array([0]), (-(2**62), 2**62), None)
+        q, b, d, seg, junk, nseg = sg["q"], sg["b"], sg["d"], sg["seg"], sg["junk"], sg["nseg"]
+        if sg["steps"]:
+            self.notes["gcs_clock_steps"] = sg["steps"]
+        keep = sg["keep"] if segment is None else segment
         if nseg > 1:
-            spans = []  # each segment's length on its own boot clock
-            for k in range(nseg):
-                m = (seg == k) & ~junk
-                spans.append((int(b[m].max() - b[m].min()) if m.any() else -1, k))
-            keep = max(spans)[1]
-            desc = []
-            for k in range(nseg):
-                m = (seg == k) & ~junk
-                if m.any():
-                    desc.append(f"{k + 1}: boot {b[m].min() * 1e-6:.1f}-{b[m].max() * 1e-6:.1f} s")
-            self.warnings.append(
-                f"boot clock reset {nseg - 1} time(s) (autopilot reboot?): kept segment {keep + 1} "
-                f"of {nseg} ({'; '.join(desc)}); data of the other segments dropped")
-            self.notes["boot_segments"] = desc
-        else:
-            keep = 0
+            self.notes["boot_segments"] = sg["desc"]
+            self.notes["boot_segment"] = keep + 1
         nj = int(junk.sum())
         if nj:
             self.notes["junk_boot_stamps"] = nj
+        bounds = sg["bounds"]
         m = (seg == keep) & ~junk
         lo = bounds[keep] if keep > 0 else -(2**62)
         hi = bounds[keep + 1]
-        clock = _Clock(q[m], d[m], (lo, hi), None)
-        # UNIX offset from SYSTEM_TIME of the kept segment
+        clock = _Clock(q[m], d[m], (lo, hi), None, b[m])
+        # UNIX offset from SYSTEM_TIME of this segment
         if "SYSTEM_TIME" in self.s.streams:
             st = self.s.streams["SYSTEM_TIME"]
             unix = np.asarray([r[0] for r in st.rows], dtype=np.float64)
@@ -666,6 +712,9 @@ class _Builder:
                 off = unix[ok] - self._raw["SYSTEM_TIME"][ok]
                 clock.unix_off = float(np.median(off))
                 self.notes["unix_minus_boot_us"] = int(clock.unix_off)
+                # the date (magnetic declination) from the first one: what a live link
+                # knows when the filter starts (strapnav.geomag.log_year)
+                self.notes["unix_minus_boot_first_us"] = float(off[0])
         self.notes["arrival_minus_boot_us"] = int(np.median(clock.ref_d))
         return clock
 
@@ -691,9 +740,10 @@ class _Builder:
                     fallback |= epoch
         bad = np.abs(t - est) > REBOOT_JUMP_US
         if key.startswith("GPS:"):
-            # the fix is good even when its stamp is not: use the arrival estimate
+            # the fix is good even when its stamp is not: time it by the boot stamp of
+            # the message received just before it (same telemetry burst)
             fallback |= bad
-            t[fallback] = est[fallback]
+            t[fallback] = clock.last_boot_stamp(sq, ta)[fallback]
             nf = int((fallback & keep).sum())
             if nf:
                 self.arrival_mapped[src] += nf
@@ -709,8 +759,9 @@ class _Builder:
         rows = self.s.streams[key].rows
         return np.asarray(rows, dtype=np.float64)
 
-    def build(self, imu_instance: int | None, gps_instance: int | None) -> SensorLog:
-        clock = self._clock()
+    def build(self, imu_instance: int | None, gps_instance: int | None,
+              segment: int | None = None) -> SensorLog:
+        clock = self._clock(segment)
         autopilot = self.s.heartbeat[1] if self.s.heartbeat else None
         is_ardupilot = autopilot in (None, MAV_AUTOPILOT_ARDUPILOTMEGA)
 

@@ -285,4 +285,7 @@ def read_tlog(
         "unknown_ids": dict(stats.unknown_ids),
     }
     log.warnings[:0] = warnings
+    for seg in log.boot_segments:
+        if seg is not log:
+            seg.meta.update({k: log.meta[k] for k in ("format", "file", "tlog", "path") if k in log.meta})
     return log

@@ -178,7 +178,7 @@ class LiveFusion:
         """The vehicle's date (for the declination) from its SYSTEM_TIME, like replay."""
         from ..geomag import year_from_unix_offset
 
-        return year_from_unix_offset(self.clock.unix_off)
+        return year_from_unix_offset(self.clock.unix_first)
 
     def _new_nav(self) -> None:
         origin = self.origin_llh
@@ -271,21 +271,24 @@ class LiveFusion:
         self._seqs[k] = s
 
     def _row(self, key: str, traw: int, row: tuple, t_arr: int) -> OutputRow | None:
+        """One converted row: through the online clock (which may hold it while it
+        decides a clock jump), then into the filter."""
+        out = None
+        for dkey, t, st, drow, _ in self.clock.push(key, traw, row, t_arr):
+            r = self._timed_row(dkey, t, st, drow)
+            if r is not None:
+                out = r
+        return out
+
+    def _timed_row(self, key: str, t: int | None, st: str, row: tuple) -> OutputRow | None:
         kind = key.split(":", 1)[0]
-        if key == "SYSTEM_TIME":
-            st = self.clock._boot_ref(traw, t_arr)
-            if st == "reboot":
-                self._reboot()
-            if st != "junk":
-                self.clock.system_time(row[0], traw)
-            return None
-        if kind not in _ORDER:
-            return None
-        t, st = self.clock.map(key, traw, t_arr)
         if st == "reboot":
             self._reboot()
         if t is None:
-            self.stats.junk_stamps += 1
+            if kind in _ORDER:
+                self.stats.junk_stamps += 1
+            return None
+        if kind not in _ORDER:
             return None
         self._note_stream(key, kind)
         if self._chosen[kind] != key:
@@ -502,6 +505,8 @@ class LiveFusion:
 
     def finish(self) -> None:
         """End of data: release held samples and make every row final."""
+        for dkey, t, st, drow, _ in self.clock.flush():
+            self._timed_row(dkey, t, st, drow)
         if self._hold:
             hold = sorted(self._hold, key=_sample_key)
             self._hold = []
@@ -511,10 +516,12 @@ class LiveFusion:
         self.stats.reboots = self.clock.reboots
 
     def _reboot(self) -> None:
+        """An autopilot reboot: a new boot segment with its own alignment (as replay)."""
         self.stats.reinits += 1
         self._commit(all_rows=True)
         self._last_t.clear()
         self._new_nav()
+        self.nav.mark_restart()
 
     # ------------------------------------------------------------------ status
     def rates(self) -> dict[str, str | None]:

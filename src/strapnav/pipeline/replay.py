@@ -108,8 +108,55 @@ def replay(
 
     With ``smooth`` the rows are the Rauch-Tung-Striebel smoothed estimates
     (:mod:`strapnav.ekf.smoother`; compiled kernel only); the innovations stay those of
-    the forward pass.
+    the forward pass. A log with several boot segments (an autopilot reboot,
+    ``log.boot_segments``) is filtered segment by segment, each with its own alignment,
+    in one NED frame; the rows follow in arrival order, each segment on its own boot
+    clock, and the first row of every later segment carries ``FLAG_RESET``.
     """
+    if len(log.boot_segments) > 1:
+        return _replay_segments(log, params, rate_hz, engine, origin_llh, progress, smooth, max_smoother_bytes)
+    return _replay_one(log, params, rate_hz, engine, origin_llh, progress, smooth, max_smoother_bytes)
+
+
+def _replay_segments(log: SensorLog, params: FilterParams | None, rate_hz: float, engine: str,
+                     origin_llh: np.ndarray | None, progress: ProgressFn | None, smooth: bool,
+                     max_smoother_bytes: int) -> Solution:
+    sols: list[tuple[int, Solution]] = []
+    errors: list[str] = []
+    segs = log.boot_segments
+    for k, seg in enumerate(segs):
+        try:
+            s = _replay_one(seg, params, rate_hz, engine, origin_llh, None, smooth, max_smoother_bytes)
+        except NoUsableData as exc:
+            errors.append(f"segment {k + 1}: {exc}")
+            continue
+        origin_llh = s.origin_llh if origin_llh is None else origin_llh  # one NED frame for all
+        sols.append((k, s))
+        if progress:
+            progress((k + 1) / len(segs))
+    if not sols:
+        raise NoUsableData("; ".join(errors))
+    first = sols[0][1]
+    parts, meta_segs, reinits, row = [], [], [], 0
+    for k, s in sols:
+        flags = s.flags.copy()
+        if parts:
+            flags[:1] |= FLAG_RESET
+        parts.append((s.t_us, s.x, s.sd, flags, s.innovations))
+        meta_segs.append({"segment": k + 1, "rows": (row, row + len(s)), "main": segs[k] is log})
+        reinits.extend(s.meta.get("reinit_s", []))
+        row += len(s)
+    il = _concat_innovations([q[4] for q in parts])
+    meta = dict(first.meta)
+    meta.update({"reinit_s": reinits, "segments": meta_segs, "segment_errors": errors})
+    return Solution(np.concatenate([q[0] for q in parts]), np.concatenate([q[1] for q in parts]),
+                    np.concatenate([q[2] for q in parts]), np.concatenate([q[3] for q in parts]),
+                    first.origin_llh, il, first.init, meta=meta)
+
+
+def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, engine: str,
+                origin_llh: np.ndarray | None, progress: ProgressFn | None, smooth: bool,
+                max_smoother_bytes: int) -> Solution:
     if len(log.imu) < 2:
         raise NoUsableData(f"{log.meta.get('path', 'log')}: fewer than 2 IMU samples")
     if engine == "filterpy":

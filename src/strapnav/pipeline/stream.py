@@ -119,6 +119,10 @@ class Navigator:
     def aligned(self) -> bool:
         return self.ekf is not None
 
+    def mark_restart(self) -> None:
+        """The first row this navigator writes carries ``FLAG_RESET`` (a new boot segment)."""
+        self._reinit_flag = True
+
     # ------------------------------------------------------------- snapshots
     def snapshot(self) -> NavigatorSnapshot:
         """Everything that a later :meth:`restore` needs to resume from here (rows and
