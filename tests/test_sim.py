@@ -149,11 +149,14 @@ def short_multirotor():
     return simulate("multirotor", seed=3, duration_s=60.0, imu_rate_hz=200.0)
 
 
-@pytest.mark.parametrize("scenario", ["multirotor", "fixedwing"])
+@pytest.mark.parametrize("scenario", ["multirotor", "fixedwing", "fixedwing_wind"])
 def test_independent_strapdown_reproduces_truth(scenario, short_multirotor):  # noqa: ANN001
-    res = short_multirotor if scenario == "multirotor" else simulate(
-        "fixedwing", seed=3, duration_s=60.0, imu_rate_hz=200.0
-    )
+    if scenario == "multirotor":
+        res = short_multirotor
+    elif scenario == "fixedwing":
+        res = simulate("fixedwing", seed=3, duration_s=60.0, imu_rate_hz=200.0)
+    else:  # crabbing into a wind after lift-off: the IMU must follow the new attitude law
+        res = simulate("fixedwing", seed=3, duration_s=40.0, imu_rate_hz=200.0, wind_ne=(-4.0, 5.0))
     tr = res.truth
     # the run must really manoeuvre, or the check would prove little
     assert np.abs(tr.vel_ned).max() > 5.0

@@ -27,6 +27,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="GPS outage, seconds after the start (outage scenario: 90 120)")  # fmt: skip
     parser.add_argument("--no-mag", action="store_true", help="no magnetometer")
     parser.add_argument("--no-baro", action="store_true", help="no barometer")
+    mg = parser.add_argument_group("magnetometer errors and wind")
+    mg.add_argument("--mag-hard-iron-pct", type=float, default=None, metavar="PCT",
+                    help="hard iron of exactly PCT %% of the field, random direction "
+                         "(default: 0.02 gauss per axis, random)")  # fmt: skip
+    mg.add_argument("--mag-hard-iron", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                    help="hard iron in body axes [gauss] (overrides --mag-hard-iron-pct)")  # fmt: skip
+    mg.add_argument("--mag-soft-iron", type=float, nargs=6, default=None,
+                    metavar=("XX", "YY", "ZZ", "XY", "XZ", "YZ"),
+                    help="symmetric soft-iron matrix S in m_b = S m + hard iron (default identity)")  # fmt: skip
+    mg.add_argument("--mag-disturbance", type=float, nargs=3, default=None,
+                    metavar=("DEG", "START", "DURATION"),
+                    help="magnetic disturbance: a compass heading error of DEG from START for "
+                         "DURATION seconds (e.g. 30 14 20)")  # fmt: skip
+    mg.add_argument("--mag-failure", type=float, nargs=2, default=None, metavar=("TIME", "DEG"),
+                    help="magnetometer failure: from TIME seconds on the sensor reads as if "
+                         "rotated by DEG about body z (a persisting heading step)")  # fmt: skip
+    mg.add_argument("--wind", type=float, nargs=2, default=None, metavar=("NORTH", "EAST"),
+                    help="wind (air-mass velocity) in m/s, fixed wing only; the aircraft crabs "
+                         "into it once airborne")  # fmt: skip
     parser.add_argument("-o", "--output", required=True, metavar="OUT.tlog", help="tlog to write")
     parser.add_argument("--truth", default=None, metavar="TRUTH.csv",
                         help="truth CSV (default: OUT_truth.csv next to the tlog)")  # fmt: skip
@@ -39,7 +58,7 @@ def default_truth_path(tlog: Path) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..sim import simulate
+    from ..sim import SimErrors, simulate
 
     out = Path(args.output)
     truth = Path(args.truth) if args.truth else default_truth_path(out)
@@ -50,6 +69,18 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"{out}: the tlog and the truth CSV must be different files")
     if args.truth_rate < 0:
         raise InputError(f"--truth-rate must be >= 0, got {args.truth_rate:g}")
+    errors = SimErrors(
+        mag_hard_iron_pct=args.mag_hard_iron_pct,
+        mag_hard_iron_b=tuple(args.mag_hard_iron) if args.mag_hard_iron else None,
+        mag_soft_iron=tuple(args.mag_soft_iron) if args.mag_soft_iron else None,
+        **({} if args.mag_disturbance is None else dict(
+            mag_disturbance_deg=args.mag_disturbance[0], mag_disturbance_start_s=args.mag_disturbance[1],
+            mag_disturbance_duration_s=args.mag_disturbance[2])),
+        **({} if args.mag_failure is None else dict(
+            mag_failure_s=args.mag_failure[0], mag_failure_deg=args.mag_failure[1])),
+    )  # fmt: skip
+    if args.mag_disturbance is not None and args.mag_disturbance[0] == 0.0:
+        raise InputError("--mag-disturbance: the heading error DEG must not be 0")
     t0 = time.perf_counter()
     res = simulate(
         args.scenario,
@@ -60,6 +91,8 @@ def run(args: argparse.Namespace) -> int:
         outage=tuple(args.outage) if args.outage else None,
         with_mag=not args.no_mag,
         with_baro=not args.no_baro,
+        errors=errors,
+        wind_ne=tuple(args.wind) if args.wind else (0.0, 0.0),
     )
     try:
         nbytes = res.write_tlog(out)

@@ -43,10 +43,20 @@ Sensor models (parameters in :class:`SimErrors`)
   ``t`` (on the GPS rate grid) is stamped ``t + d``, i.e. the receiver reports late as
   real ones do (``truth.gps_t_us`` stays the time of validity). Heights are ellipsoidal
   (``alt_ref = "ellipsoid"``).
-* Magnetometer: ``m_b = R_b/nv m_n + hard_iron + w`` with the earth field
-  ``m_n = F [cos I cos D, cos I sin D, sin I]`` (defaults ~ WMM2020 for Zurich:
-  F = 0.48 gauss, inclination I = 63 deg, declination D = 3 deg), a fixed hard-iron
-  vector ``~ N(0, sigma^2)`` per axis and white noise (σ per sample).
+* Magnetometer: ``m_s = Rz(r(t))^T (S R_b/nv (m_n + d_n(t)) + hard_iron) + w`` with the
+  earth field ``m_n = F [cos I cos D, cos I sin D, sin I]`` (defaults ~ WMM2020 for
+  Zurich: F = 0.48 gauss, inclination I = 63 deg, declination D = 3 deg), a fixed
+  hard-iron vector (``~ N(0, sigma^2)`` per axis, or a set percentage of ``F`` in a
+  random direction, or given), a symmetric soft-iron matrix ``S`` (identity unless
+  set) and white noise (σ per sample). A disturbance adds
+  ``d_n = (Rz(-a(t)) - I) m_n``, which turns the horizontal field by ``-a`` about
+  down, so a compass is off by ``+a`` (``a(t)`` a smooth-edged pulse). A failure
+  turns the sensor's axes by ``r`` about body z from its start on (a wrong
+  orientation: a persisting heading step ``r``). ``Rz(x)`` is the rotation by ``x``
+  about z (north towards east).
+* Wind (fixed wing): a constant air-mass velocity ``w``; air velocity ``v - w``. In the
+  air the heading is the air velocity's azimuth (zero sideslip), so heading minus
+  course is the crab angle; the flight-path angle is taken relative to the air.
 * Barometer: ISA pressure (inverse of :func:`strapnav.sensors.pressure_altitude`) at
   the pressure altitude ``h + offset + drift(t) + w``, drift a random walk, w white (σ
   per sample, metres).
@@ -69,6 +79,7 @@ from .. import earth, frames
 from ..errors import InputError
 from ..sensors import BaroSamples, GpsSamples, ImuSamples, MagSamples, SensorLog
 from . import trajectory as trj
+from .profiles import smoothstep
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -119,6 +130,27 @@ class SimErrors:
     mag_declination_deg: float = 3.0
     #: magnetometer hard-iron offset per body axis [gauss] (drawn once per flight)
     mag_hard_iron_sigma: float = 0.02
+    #: hard-iron size as a percentage of the field intensity: when set, the offset has
+    #: exactly this norm (its direction is the random draw's); overrides the sigma
+    mag_hard_iron_pct: float | None = None
+    #: explicit hard-iron vector [gauss] in body axes; overrides both of the above
+    mag_hard_iron_b: tuple[float, float, float] | None = None
+    #: soft iron: the symmetric matrix ``S`` (xx, yy, zz, xy, xz, yz) in
+    #: ``m_b = S R_b/nv m_n + hard_iron``; None = identity (no soft iron)
+    mag_soft_iron: tuple[float, float, float, float, float, float] | None = None
+    #: magnetic disturbance: an added field that rotates the horizontal earth field so
+    #: that a compass heading is off by this angle [deg] (positive: reads clockwise of
+    #: true), from ``start`` for ``duration`` seconds after the start, with smooth ramps
+    #: of ``ramp`` seconds inside that window; 0 = none
+    mag_disturbance_deg: float = 0.0
+    mag_disturbance_start_s: float = 20.0
+    mag_disturbance_duration_s: float = 20.0
+    mag_disturbance_ramp_s: float = 1.0
+    #: magnetometer failure: from this time [s after the start] on, the sensor reads as
+    #: if mounted rotated by ``mag_failure_deg`` about body z (a wrong compass
+    #: orientation): a persisting heading step of that angle; None = no failure
+    mag_failure_s: float | None = None
+    mag_failure_deg: float = 45.0
     #: magnetometer white noise per sample [gauss]
     mag_noise: float = 0.002
     #: barometer white noise per sample, as altitude [m]
@@ -141,6 +173,55 @@ class SimErrors:
     def mag_field_ned(self) -> F64:
         i, d = np.radians(self.mag_inclination_deg), np.radians(self.mag_declination_deg)
         return self.mag_field_gauss * np.array([np.cos(i) * np.cos(d), np.cos(i) * np.sin(d), np.sin(i)])
+
+    def soft_iron_matrix(self) -> F64:
+        """The soft-iron matrix ``S`` (3x3, symmetric; identity when not set)."""
+        if self.mag_soft_iron is None:
+            return np.eye(3)
+        xx, yy, zz, xy, xz, yz = (float(v) for v in self.mag_soft_iron)
+        return np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
+
+    def mag_disturbance_angle(self, tau: F64) -> F64:
+        """Heading error [rad] the disturbance causes at ``tau`` (s after the start)."""
+        tau = np.asarray(tau, dtype=np.float64)
+        if self.mag_disturbance_deg == 0.0:
+            return np.zeros_like(tau)
+        t0, dur = self.mag_disturbance_start_s, self.mag_disturbance_duration_s
+        ramp = min(self.mag_disturbance_ramp_s, 0.5 * dur)
+        env = smoothstep((tau - t0) / ramp) - smoothstep((tau - (t0 + dur - ramp)) / ramp)
+        return np.radians(self.mag_disturbance_deg) * env
+
+    def mag_rotation_angle(self, tau: F64) -> F64:
+        """Sensor rotation about body z [rad] of the failure at ``tau``."""
+        tau = np.asarray(tau, dtype=np.float64)
+        if self.mag_failure_s is None:
+            return np.zeros_like(tau)
+        return np.where(tau >= self.mag_failure_s, np.radians(self.mag_failure_deg), 0.0)
+
+    def validate(self) -> None:
+        """Raise :class:`InputError` for magnetometer settings out of range."""
+        if self.mag_hard_iron_pct is not None:
+            _check("hard iron %", self.mag_hard_iron_pct, 0.0, 100.0)
+        if self.mag_hard_iron_b is not None:
+            hb = np.asarray(self.mag_hard_iron_b, dtype=np.float64)
+            if hb.shape != (3,) or not np.all(np.isfinite(hb)) or np.abs(hb).max() > 10.0:
+                raise InputError(f"sim: hard iron must be 3 finite numbers [gauss], got {self.mag_hard_iron_b}")
+        if self.mag_soft_iron is not None:
+            si = np.asarray(self.mag_soft_iron, dtype=np.float64)
+            if si.shape != (6,) or not np.all(np.isfinite(si)):
+                raise InputError(f"sim: soft iron must be 6 numbers (xx yy zz xy xz yz), got {self.mag_soft_iron}")
+            ev = np.linalg.eigvalsh(self.soft_iron_matrix())
+            if ev.min() < 0.2 or ev.max() > 5.0:
+                raise InputError(f"sim: soft-iron matrix must be positive definite with eigenvalues in "
+                                 f"[0.2, 5], got {', '.join(f'{v:.3g}' for v in ev)}")  # fmt: skip
+        if self.mag_disturbance_deg != 0.0:
+            _check("disturbance angle", self.mag_disturbance_deg, -180.0, 180.0)
+            _check("disturbance start", self.mag_disturbance_start_s, 0.0, 7200.0)
+            _check("disturbance duration", self.mag_disturbance_duration_s, 0.01, 7200.0)
+            _check("disturbance ramp", self.mag_disturbance_ramp_s, 0.0 + 1e-3, 60.0)
+        if self.mag_failure_s is not None:
+            _check("failure time", self.mag_failure_s, 0.0, 7200.0)
+            _check("failure angle", self.mag_failure_deg, -180.0, 180.0)
 
 
 @dataclass
@@ -176,6 +257,16 @@ class SimTruth:
     errors: SimErrors = field(default_factory=SimErrors)
     outage: tuple[float, float] | None = None
     seed: int = 0
+    #: soft-iron matrix S (3x3) of ``m_b = S R_b/nv m_n + hard_iron``
+    mag_soft_iron: F64 = field(default_factory=lambda: np.eye(3))
+    #: (n,) heading error [rad] of the magnetic disturbance at the IMU times
+    mag_disturbance: F64 = field(default_factory=lambda: np.zeros(0))
+    #: (n,) sensor rotation about body z [rad] (the magnetometer failure)
+    mag_rotation: F64 = field(default_factory=lambda: np.zeros(0))
+    #: (3,) wind, velocity of the air mass in the origin's local NED frame [m/s]
+    wind_ned: F64 = field(default_factory=lambda: np.zeros(3))
+    #: (n,3) velocity relative to the air in vehicle-carried NED (= vel_ned - wind)
+    air_vel_ned: F64 = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 @dataclass
@@ -215,16 +306,30 @@ class SimResult:
         """Truth CSV: the SPEC §3 columns (``time_s`` on the boot clock; ``alt_m``
         ellipsoidal like the GPS; ``north/east/down`` in the *simulation origin's*
         local NED frame, not the filter's first-fix origin — compare through
-        lat/lon/alt), then the origin (constant columns), the true biases and the
-        magnetometer hard iron. Returns the number of rows."""
+        lat/lon/alt), then the origin (constant columns), the true IMU biases, the
+        magnetometer's body-frame bias (hard iron, gauss) and soft-iron matrix
+        (constant columns), the heading error of the magnetic disturbance and the
+        sensor rotation of a magnetometer failure at that time [deg], and the wind
+        (north, east, m/s). Returns the number of rows."""
         tr = self.truth
         idx = self.truth_rows(rate_hz)
         head = ["time_s", "lat_deg", "lon_deg", "alt_m", "north_m", "east_m", "down_m",
                 "vn_mps", "ve_mps", "vd_mps", "roll_deg", "pitch_deg", "yaw_deg",
                 "origin_lat_deg", "origin_lon_deg", "origin_alt_m",
                 "accel_bias_x_mps2", "accel_bias_y_mps2", "accel_bias_z_mps2",
-                "gyro_bias_x_dps", "gyro_bias_y_dps", "gyro_bias_z_dps"]  # fmt: skip
+                "gyro_bias_x_dps", "gyro_bias_y_dps", "gyro_bias_z_dps",
+                "mag_bias_x_gauss", "mag_bias_y_gauss", "mag_bias_z_gauss",
+                "mag_soft_xx", "mag_soft_yy", "mag_soft_zz", "mag_soft_xy", "mag_soft_xz",
+                "mag_soft_yz", "mag_disturbance_deg", "mag_rotation_deg",
+                "wind_n_mps", "wind_e_mps"]  # fmt: skip
         o = tr.origin_llh
+        si = tr.mag_soft_iron
+        const = [*(f"{x:.6f}" for x in tr.mag_hard_iron),
+                 *(f"{x:.6f}" for x in (si[0, 0], si[1, 1], si[2, 2], si[0, 1], si[0, 2], si[1, 2]))]  # fmt: skip
+        wind = [f"{tr.wind_ned[0]:.4f}", f"{tr.wind_ned[1]:.4f}"]
+        n_all = tr.t_us.size
+        dist = np.degrees(tr.mag_disturbance) if tr.mag_disturbance.size == n_all else np.zeros(n_all)
+        rot = np.degrees(tr.mag_rotation) if tr.mag_rotation.size == n_all else np.zeros(n_all)
         with open(path, "w", newline="") as fh:
             w = csv.writer(fh, lineterminator="\n")
             w.writerow(head)
@@ -237,7 +342,8 @@ class SimResult:
                      *(f"{x:.4f}" for x in tr.vel_ned[i]), *(f"{x:.5f}" for x in e),
                      f"{np.degrees(o[0]):.9f}", f"{np.degrees(o[1]):.9f}", f"{o[2]:.4f}",
                      *(f"{x:.6f}" for x in tr.accel_bias[i]),
-                     *(f"{x:.6f}" for x in np.degrees(tr.gyro_bias[i]))]  # fmt: skip
+                     *(f"{x:.6f}" for x in np.degrees(tr.gyro_bias[i])),
+                     *const, f"{dist[i]:.5f}", f"{rot[i]:.5f}", *wind]  # fmt: skip
                 )
         return int(idx.size)
 
@@ -266,7 +372,7 @@ def _state(traj: trj.Trajectory, tau: F64, origin: F64) -> dict[str, F64]:
     c_nv_loc = cne @ c_loc_e.T
     euler = traj.attitude(tau, f_nv, v, c_nv_loc)
     return {"p": p, "v": v, "r_e": r_e, "v_e": v_e, "llh": llh, "v_nv": v_nv, "f_nv": f_nv,
-            "euler": euler}  # fmt: skip
+            "euler": euler, "c_nv_loc": c_nv_loc}  # fmt: skip
 
 
 def _imu_truth(traj: trj.Trajectory, tau: F64, origin: F64) -> dict[str, F64]:
@@ -336,6 +442,7 @@ def simulate(
     baro_rate_hz: float = 20.0,
     origin_llh: tuple[float, float, float] = DEFAULT_ORIGIN_LLH,
     gps_delay_s: float = 0.0,
+    wind_ne: tuple[float, float] = (0.0, 0.0),
 ) -> SimResult:
     """Simulate one flight; see the module docstring for the physics and error models.
 
@@ -347,7 +454,13 @@ def simulate(
     also the local NED origin of the truth. Magnetometer and barometer samples are
     taken on every ``round(imu_rate/rate)``-th IMU sample. Bad arguments raise
     :class:`~strapnav.errors.InputError`. ``gps_delay_s`` (0-2 s): GPS latency, each fix
-    is stamped that long after its time of validity.
+    is stamped that long after its time of validity. ``wind_ne`` = (north, east) m/s,
+    the velocity of the air mass (fixed wing only, at most 12 m/s): the scripted ground
+    track is kept, and once airborne the aircraft flies with zero sideslip relative
+    to the air, so its heading differs from its course by the crab angle (on the
+    runway it keeps the runway heading; the crab fades in at lift-off). Magnetometer
+    errors (hard and soft iron, disturbance, failure) are set in ``errors``
+    (:class:`SimErrors`).
     """
     if scenario not in SCENARIOS:
         raise InputError(f"sim: unknown scenario {scenario!r} (choose from {', '.join(SCENARIOS)})")
@@ -359,6 +472,12 @@ def simulate(
     _check("mag rate", mag_rate_hz, 1.0, imu_rate_hz)
     _check("baro rate", baro_rate_hz, 1.0, imu_rate_hz)
     _check("GPS delay", gps_delay_s, 0.0, 2.0)
+    errors.validate()
+    wind = np.asarray(wind_ne, dtype=np.float64)
+    if wind.shape != (2,) or not np.all(np.isfinite(wind)) or np.hypot(*wind) > 12.0:
+        raise InputError(f"sim: wind must be (north, east) m/s with speed <= 12, got {wind_ne}")
+    if np.any(wind != 0.0) and scenario != "fixedwing":
+        raise InputError("sim: wind is modelled for the fixed wing only (a multirotor has no drag model)")
     if outage is None and scenario == "outage":
         outage = DEFAULT_OUTAGE_S
     if outage is not None:
@@ -370,7 +489,8 @@ def simulate(
     if origin.shape != (3,) or not np.all(np.isfinite(origin)) or abs(origin[0]) > np.radians(85):
         raise InputError(f"sim: origin must be (lat rad, lon rad, h m) with |lat| <= 85 deg, got {origin_llh}")
 
-    traj = trj.fixedwing(dur) if scenario == "fixedwing" else trj.multirotor(dur)
+    traj = trj.fixedwing(dur, wind_ne=(float(wind[0]), float(wind[1]))) if scenario == "fixedwing" \
+        else trj.multirotor(dur)
     ss = np.random.SeedSequence(int(seed))
     r_imu, r_gps, r_mag, r_baro = (np.random.default_rng(s) for s in ss.spawn(4))
 
@@ -437,12 +557,31 @@ def simulate(
 
     # ---- magnetometer -----------------------------------------------------------
     m_n = errors.mag_field_ned()
-    hard = errors.mag_hard_iron_sigma * r_mag.standard_normal(3)
+    draw = r_mag.standard_normal(3)
+    hard = errors.mag_hard_iron_sigma * draw
+    if errors.mag_hard_iron_pct is not None:
+        hard = draw / np.linalg.norm(draw) * (errors.mag_hard_iron_pct / 100.0 * errors.mag_field_gauss)
+    if errors.mag_hard_iron_b is not None:
+        hard = np.asarray(errors.mag_hard_iron_b, dtype=np.float64).copy()
+    soft = errors.soft_iron_matrix()
+    dist = errors.mag_disturbance_angle(tau)
+    rot = errors.mag_rotation_angle(tau)
     mag = None
     if with_mag:
         im = np.arange(0, n, max(1, round(imu_rate_hz / mag_rate_hz)))
         cb = frames.C_b_nv(st["euler"][im])
-        mb = _mv(cb, np.broadcast_to(m_n, (im.size, 3))) + hard
+        field_n = np.broadcast_to(m_n, (im.size, 3))
+        if np.any(dist[im] != 0.0):
+            # the added field d_n = (Rz(-a) - I) m_n turns the horizontal field by -a about
+            # down, so a compass (nominal declination) reads the heading a too far clockwise
+            field_n = _mv(frames.C_int1_nv(dist[im]), field_n)  # = Rz(-a) m_n
+        mb = _mv(cb, field_n)
+        if errors.mag_soft_iron is not None:
+            mb = mb @ soft.T
+        mb = mb + hard
+        if np.any(rot[im] != 0.0):
+            # sensor axes turned by +r about body z: it reads Rz(r)^T m_b = C_int1_nv(r) m_b
+            mb = _mv(frames.C_int1_nv(rot[im]), mb)
         mb = mb + errors.mag_noise * r_mag.standard_normal((im.size, 3))
         mag = MagSamples(t_us=t_us[im], field_b=quantize_f32(mb), source="sim")
 
@@ -473,6 +612,7 @@ def simulate(
         "errors": asdict(errors),
         "gps_alt_ref": "ellipsoid",
         "gps_delay_s": float(gps_delay_s),
+        "wind_ne": (float(wind[0]), float(wind[1])),
     }
     log = SensorLog(imu=imu, gps=gps, mag=mag, baro=baro, imus=[imu], gpss=[gps],
                     mags=[mag] if mag is not None else [],
@@ -508,5 +648,10 @@ def simulate(
         errors=errors,
         outage=outage,
         seed=int(seed),
+        mag_soft_iron=soft,
+        mag_disturbance=dist,
+        mag_rotation=rot,
+        wind_ned=np.array([wind[0], wind[1], 0.0]),
+        air_vel_ned=st["v_nv"] - _mv(st["c_nv_loc"], np.array([wind[0], wind[1], 0.0])),
     )
     return SimResult(log=log, truth=truth)

@@ -22,6 +22,10 @@ receive the true specific force in vehicle-carried NED, ``f_nv``:
   ``atan2(-v_D, |v_H|)`` + angle of attack, roll such that the body y specific force is
   zero: with ``f2 = R_int2/int1(theta) R_int1/nv(psi) f_nv`` (eqs. 2.17-2.18),
   ``roll = atan2(f2_y, -f2_z)`` (eq. 2.19 row 2 set to zero).
+  With a wind ``w`` the heading becomes the azimuth of the air velocity ``v - w``
+  (still zero sideslip, now relative to the air: heading = course + crab angle) and
+  the flight-path angle is taken relative to the air; on the runway the heading is
+  the runway's, and the crab fades in at lift-off.
 """
 
 from __future__ import annotations
@@ -99,6 +103,11 @@ class FixedWingTrajectory(Trajectory):
     heading0: float = 0.0
     vd: StepProfile = field(default_factory=StepProfile)
     alpha: StepProfile = field(default_factory=StepProfile)  # angle of attack [rad]
+    #: air-mass velocity (north, east) in the local NED frame [m/s]
+    wind_ne: tuple[float, float] = (0.0, 0.0)
+    #: the crab angle fades in over [airborne_t, airborne_t + airborne_T] (lift-off)
+    airborne_t: float = 19.0
+    airborne_T: float = 2.0
     _knots: F64 = field(default_factory=lambda: np.zeros(0))
     _cum: F64 = field(default_factory=lambda: np.zeros((0, 2)))
 
@@ -150,7 +159,16 @@ class FixedWingTrajectory(Trajectory):
         u_nv = np.einsum("...ij,...j->...i", c_nv_loc, u)
         dpsi = frames.wrap_pi(np.arctan2(u_nv[..., 1], u_nv[..., 0]) - psi_loc)
         psi = psi_loc + dpsi
-        gamma = np.arctan2(-v_loc[..., 2], np.hypot(v_loc[..., 0], v_loc[..., 1]))
+        if self.wind_ne[0] != 0.0 or self.wind_ne[1] != 0.0:
+            # zero sideslip relative to the air: heading = azimuth of v - w once airborne
+            an = v_loc[..., 0] - self.wind_ne[0]
+            ae = v_loc[..., 1] - self.wind_ne[1]
+            crab = frames.wrap_pi(np.arctan2(ae, an) - psi_loc)
+            w = smoothstep((tau - self.airborne_t) / self.airborne_T)
+            psi = psi + w * crab
+            gamma = np.arctan2(-v_loc[..., 2], np.hypot(an, ae))
+        else:
+            gamma = np.arctan2(-v_loc[..., 2], np.hypot(v_loc[..., 0], v_loc[..., 1]))
         gr, gp = self._ground_tilt(tau)
         theta = gamma + self.alpha(tau) + gp
         f2 = np.einsum(
@@ -257,12 +275,14 @@ def multirotor(duration_s: float = 180.0) -> MultirotorTrajectory:
     return tr
 
 
-def fixedwing(duration_s: float = 240.0) -> FixedWingTrajectory:
+def fixedwing(duration_s: float = 240.0, wind_ne: tuple[float, float] = (0.0, 0.0)) -> FixedWingTrajectory:
     """Fixed wing: 10 s static on the runway (heading 75 deg), a 12 s take-off roll to
     17 m/s, rotation to 4 deg angle of attack, a climb at 3 m/s to 60 m, then
     rectangular circuits of coordinated 90-deg turns at 25 deg bank (15-20 m/s, speed
     changes on the downwind and base legs, a 20 m descent and re-climb) and a 360-deg
-    orbit at 35 deg bank on every second circuit, until ``duration_s``."""
+    orbit at 35 deg bank on every second circuit, until ``duration_s``. With a wind
+    ``wind_ne`` (m/s) the ground track stays the same; the aircraft crabs into the
+    wind once airborne (lift-off at 19-21 s)."""
     tr = FixedWingTrajectory(
         vehicle="fixedwing",
         duration_s=duration_s,
@@ -272,6 +292,9 @@ def fixedwing(duration_s: float = 240.0) -> FixedWingTrajectory:
         tilt_fade_t=19.0,
         tilt_fade_T=2.0,
         heading0=_deg(75.0),
+        wind_ne=(float(wind_ne[0]), float(wind_ne[1])),
+        airborne_t=19.0,
+        airborne_T=2.0,
     )
     v = 17.0
     tr.speed.add(10.0, 12.0, v)
