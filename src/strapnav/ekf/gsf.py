@@ -3,12 +3,15 @@
 A Gaussian-sum filter over ``N`` (default 5) yaw hypotheses. Each model ``k`` is
 
 * an AHRS, a complementary filter on gyro + accelerometer giving the model's own
-  attitude ``R_k`` (body -> NED), with a gyro-bias integrator. The accelerometer is
-  compared with the expected specific force ``R_k^T (a_GPS - g)``, where ``a_GPS``
-  is the horizontal acceleration from successive GPS velocities (low-passed): this
-  removes the manoeuvre acceleration, which otherwise tilts the AHRS in every
-  sustained turn or acceleration (multirotor thrust tilt, fixed-wing centripetal
-  acceleration). Tilt never comes from a magnetometer.
+  attitude ``R_k`` (body -> NED), with a gyro-bias integrator. The specific force,
+  rotated to NED with ``R_k`` and low-passed there, is compared with the expected
+  ``a_GPS - g``, where ``a_GPS`` is the horizontal acceleration from successive GPS
+  velocities (low-passed alike): this removes the manoeuvre acceleration, which
+  otherwise tilts the AHRS in every sustained turn or acceleration (multirotor
+  thrust tilt, fixed-wing centripetal acceleration); low-passing in NED rather than
+  body axes keeps the filter lag from turning with the body in a roll-in. While
+  the GPS speed says the vehicle stands still, the gyro bias is the running mean of
+  the gyro. Tilt never comes from a magnetometer.
 * a 3-state EKF ``x = [v_N, v_E, yaw]``: prediction ``v += (R_k Δv_b)_NE`` (the
   accelerometer's velocity increment rotated by the model's attitude), yaw from
   ``R_k``; update with GPS north/east velocity (``H = [I_2 0]``). The yaw correction
@@ -30,8 +33,9 @@ aligned from the accelerometer when ``|a|`` and its low-pass are within 0.9-1.1 
 innovations clipped at 5 σ (NIS 25); weight floor 1e-5; the composite yaw and
 variance formulas above; PX4's accel/yaw-rate process noise (2 m/s², 0.1 rad/s per
 step at ~100 Hz) is expressed here as rate-independent densities. Differences from
-PX4: GPS-acceleration compensation of the AHRS (PX4 compensates the fixed-wing
-centripetal acceleration from airspeed only), fusion starts at the first velocity
+PX4: GPS-acceleration compensation of the AHRS in NED (PX4 low-passes the body-frame
+accelerometer and compensates the fixed-wing centripetal acceleration from airspeed
+only), gyro-bias learning at rest, fusion starts at the first velocity
 after tilt alignment (weights do not move while the vehicle is at rest, so σ stays
 large), log-domain weights, and an exact rotation-vector attitude update.
 
@@ -54,10 +58,10 @@ Packed state ``s`` (float64, ``H_SIZE + N * M_SIZE``): header ``H_N`` model coun
 ``H_TILT_OK``, ``H_STARTED`` (0/1), ``H_NFUSE`` fusions so far, ``H_ACC`` (3)
 low-passed specific force, ``H_GACC`` (2) low-passed GPS acceleration N/E,
 ``H_GVEL`` (2) and ``H_GT`` previous GPS velocity and its time [s] (``H_GT`` < -1e9:
-none); then per model ``k`` at ``off = H_SIZE + k * M_SIZE``: ``M_R`` (9, row-major
+none), ``H_STILL`` (0/1) and ``H_NSTILL`` (still samples averaged); then per model ``k`` at ``off = H_SIZE + k * M_SIZE``: ``M_R`` (9, row-major
 R body->NED), ``M_BG`` (3) gyro bias, ``M_X`` (3) v_N, v_E, yaw, ``M_P`` (9,
 row-major 3x3 covariance), ``M_W`` weight, ``M_INN`` (2) last innovation, ``M_NIS``
-last normalised innovation squared.
+last normalised innovation squared, ``M_FN`` (3) low-passed NED specific force.
 """
 
 from __future__ import annotations
@@ -95,7 +99,8 @@ M_P = 15  # 9
 M_W = 24
 M_INN = 25  # 2
 M_NIS = 27
-M_SIZE = 28
+M_FN = 28  # 3: low-passed specific force in NED through this model's attitude
+M_SIZE = 32
 NO_TIME = -1e18
 
 # ---- tuning array -----------------------------------------------------------------
@@ -228,32 +233,42 @@ def _align_tilt(s: np.ndarray, f: np.ndarray) -> None:
         o = H_SIZE + k * M_SIZE
         for j in range(9):
             s[o + M_R + j] = r[j]
+        s[o + M_FN] = 0.0
+        s[o + M_FN + 1] = 0.0
+        s[o + M_FN + 2] = -fn
     s[H_TILT_OK] = 1.0
 
 
 @jit
-def _ahrs_step(s: np.ndarray, cfg: np.ndarray, o: int, dt: float, gyro: np.ndarray) -> None:
-    """Complementary-filter attitude step of one model."""
+def _ahrs_step(s: np.ndarray, cfg: np.ndarray, o: int, dt: float, gyro: np.ndarray, accel: np.ndarray) -> None:
+    """Complementary-filter attitude step of one model.
+
+    The specific force is rotated to NED with the model's attitude and low-passed there
+    (``M_FN``), so that the filter lag does not turn with the body in a roll-in; the
+    GPS acceleration (low-passed alike) is subtracted, leaving ``m`` ~ ``[0, 0, -g]``
+    when the attitude is right. The tilt correction is the rotation rate
+    ``k (d x m) / |m|`` (``d`` = down), expressed in body axes."""
     wx = gyro[0] - s[o + M_BG]
     wy = gyro[1] - s[o + M_BG + 1]
     wz = gyro[2] - s[o + M_BG + 2]
-    # specific force, less the GPS (kinematic) acceleration expressed in this model's body axes
-    fx, fy, fz = s[H_ACC], s[H_ACC + 1], s[H_ACC + 2]
+    c = min(dt / cfg[C_ACC_TAU], 1.0)
+    for i in range(3):
+        fi = s[o + M_R + 3 * i] * accel[0] + s[o + M_R + 3 * i + 1] * accel[1] + s[o + M_R + 3 * i + 2] * accel[2]
+        s[o + M_FN + i] += c * (fi - s[o + M_FN + i])
+    mx, my, mz = s[o + M_FN], s[o + M_FN + 1], s[o + M_FN + 2]
     if cfg[C_GPS_COMP] > 0.0:
-        an, ae = s[H_GACC], s[H_GACC + 1]
-        fx -= s[o + M_R] * an + s[o + M_R + 3] * ae
-        fy -= s[o + M_R + 1] * an + s[o + M_R + 4] * ae
-        fz -= s[o + M_R + 2] * an + s[o + M_R + 5] * ae
-    fn = math.sqrt(fx * fx + fy * fy + fz * fz)
+        mx -= s[H_GACC]
+        my -= s[H_GACC + 1]
+    fn = math.sqrt(mx * mx + my * my + mz * mz)
     cx = cy = cz = 0.0
     if fn > 1e-3:
         att = min(2.0 * abs(fn - G0) / G0, 1.0)
         k = cfg[C_TILT_GAIN] * (1.0 - att) * (1.0 - att) / fn
-        # down axis in body axes = third row of R; correction = k (down_b x f)
-        dx, dy, dz = s[o + M_R + 6], s[o + M_R + 7], s[o + M_R + 8]
-        cx = k * (dy * fz - dz * fy)
-        cy = k * (dz * fx - dx * fz)
-        cz = k * (dx * fy - dy * fx)
+        # NED correction k (d x m) = k [-m_y, m_x, 0], to body: R^T
+        en, ee = -k * my, k * mx
+        cx = s[o + M_R] * en + s[o + M_R + 3] * ee
+        cy = s[o + M_R + 1] * en + s[o + M_R + 4] * ee
+        cz = s[o + M_R + 2] * en + s[o + M_R + 5] * ee
     if math.sqrt(wx * wx + wy * wy + wz * wz) < cfg[C_SPIN_LIMIT]:
         lim = cfg[C_BIAS_LIMIT]
         g = cfg[C_BIAS_GAIN] * dt
@@ -344,7 +359,7 @@ def gsf_predict(s: np.ndarray, cfg: np.ndarray, dt: float, gyro: np.ndarray, acc
     qy = cfg[C_YAW_NOISE] * cfg[C_YAW_NOISE] * dt
     for k in range(n):
         o = H_SIZE + k * M_SIZE
-        _ahrs_step(s, cfg, o, dt, gyro)
+        _ahrs_step(s, cfg, o, dt, gyro, accel)
         _orthonormalise(s, o)
         if not started:
             continue
