@@ -174,7 +174,7 @@ def test_covariance_prediction_matches_finite_difference_jacobian():
         eps = 1e-6
         f = np.eye(3)
         f[:, 2] = wrap(pred(yaws[k] + eps) - pred(yaws[k] - eps)) / (2 * eps)
-        q = np.diag([0.3**2 * dt, 0.3**2 * dt, 0.01**2 * dt])
+        q = np.diag([0.3**2 * dt, 0.3**2 * dt, 0.02**2 * dt])
         np.testing.assert_allclose(_block(s, k, M_P, 9).reshape(3, 3), f @ pvar[k] @ f.T + q, atol=1e-8)
         # velocity: v + (R dv)_NE with the attitude at the start of the step (gyro-only AHRS)
         r0 = rz(yaws[k]) @ ry(-0.05) @ rx(0.1)

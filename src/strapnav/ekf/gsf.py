@@ -31,8 +31,10 @@ PX4-Autopilot, BSD-3; P. Riseborough's design; our code is written independently
 (0.5 s); accelerometer-fusion gain ``gain·(1 - min(2 |(|a| - g)/g|, 1))²``; tilt
 aligned from the accelerometer when ``|a|`` and its low-pass are within 0.9-1.1 g;
 innovations clipped at 5 σ (NIS 25); weight floor 1e-5; the composite yaw and
-variance formulas above; PX4's accel/yaw-rate process noise (2 m/s², 0.1 rad/s per
-step at ~100 Hz) is expressed here as rate-independent densities. Differences from
+variance formulas above. PX4 sets the process noise per step (2 m/s² and 0.1 rad/s
+times the step length; at 100 Hz that is 0.2 m/s/√s and 0.01 rad/√s as densities);
+here they are rate-independent densities, 0.3 m/s/√s and 0.02 rad/√s by default
+(the yaw one doubled after real logs showed σ too small against the onboard yaw). Differences from
 PX4: GPS-acceleration compensation of the AHRS in NED (PX4 low-passes the body-frame
 accelerometer and compensates the fixed-wing centripetal acceleration from airspeed
 only), gyro-bias learning at rest, fusion starts at the first velocity
@@ -136,7 +138,7 @@ def gsf_config(
     gps_acc_tau_s: float = 0.5,
     gps_acc_compensation: bool = True,
     vel_noise: float = 0.3,
-    yaw_noise: float = 0.01,
+    yaw_noise: float = 0.02,
     vel_min_sd: float = 0.3,
     gate_sigma: float = 5.0,
     weight_min: float = 1e-5,
