@@ -42,6 +42,7 @@ from strapnav.ekf.gsf import (
     gsf_fuse_velocity,
     gsf_new,
     gsf_predict,
+    gsf_step,
     gsf_yaw,
     run_gsf,
     run_gsf_log,
@@ -84,6 +85,12 @@ def _bank(yaws, vel, pvar, weights, tilt=(0.0, 0.0)):  # noqa: ANN001, ANN202
 def _block(s: np.ndarray, k: int, name: int, size: int = 1) -> np.ndarray:
     o = H_SIZE + k * M_SIZE + name
     return s[o : o + size].copy()
+
+
+def _yaw(s: np.ndarray, k: int) -> float:
+    """A model's current yaw: Z-Y-X yaw of its attitude matrix."""
+    r = _block(s, k, M_R, 9).reshape(3, 3)
+    return float(np.arctan2(r[1, 0], r[0, 0]))
 
 
 def test_velocity_fusion_is_a_kalman_update_with_gaussian_sum_weights():
@@ -166,7 +173,7 @@ def test_covariance_prediction_matches_finite_difference_jacobian():
         t = _bank([yaw0], [(1.0, 2.0)], [pvar[0]], [1.0], tilt=(0.1, -0.05))
         t[gsf.H_ACC : gsf.H_ACC + 3] = accel
         gsf_predict(t, cfg, dt, gyro, accel)
-        return np.array([_block(t, 0, M_VN)[0], _block(t, 0, M_VE)[0], _block(t, 0, M_YAW)[0]])
+        return np.array([_block(t, 0, M_VN)[0], _block(t, 0, M_VE)[0], _yaw(t, 0)])
 
     s[gsf.H_ACC : gsf.H_ACC + 3] = accel
     gsf_predict(s, cfg, dt, gyro, accel)
@@ -183,7 +190,7 @@ def test_covariance_prediction_matches_finite_difference_jacobian():
     t = _bank([0.0], [(0.0, 0.0)], [np.eye(3)], [1.0])
     for _ in range(100):
         gsf_predict(t, cfg, 0.01, np.array([0.0, 0.0, 0.3]), np.array([0.0, 0.0, -G]))
-    assert _block(t, 0, M_YAW)[0] == pytest.approx(0.3, abs=1e-12)
+    assert _yaw(t, 0) == pytest.approx(0.3, abs=1e-12)
 
 
 def _static_run(seconds: float, tilt: tuple[float, float], gyro_bias: np.ndarray, cfg: np.ndarray,
@@ -240,14 +247,14 @@ def first_manoeuvre(truth) -> float:  # noqa: ANN001
 
 
 @pytest.mark.parametrize(
-    "scenario, seed, duration, wind",
-    [("multirotor", 4, 50.0, (0.0, 0.0)), ("fixedwing", 3, 40.0, (3.0, -6.0))],
+    "scenario, seed, duration, wind, min_dt",
+    [("multirotor", 4, 50.0, (0.0, 0.0), 0.0), ("fixedwing", 3, 40.0, (3.0, -6.0), 0.02)],
 )
-def test_yaw_without_magnetometer_on_simulated_flights(scenario, seed, duration, wind):  # noqa: ANN001
+def test_yaw_without_magnetometer_on_simulated_flights(scenario, seed, duration, wind, min_dt):  # noqa: ANN001
     res = simulate(scenario, seed=seed, duration_s=duration, imu_rate_hz=100.0, with_mag=False,
                    with_baro=False, wind_ne=wind)  # fmt: skip
     tr = res.truth
-    trk = run_gsf_log(res.log)
+    trk = run_gsf_log(res.log, min_dt_s=min_dt)  # the fixed wing's bank at 50 Hz
     np.testing.assert_array_equal(trk.t_us, tr.t_us)
     t = (tr.t_us - tr.t_us[0]) * 1e-6
     err = np.degrees(wrap(trk.yaw - tr.euler[:, 2]))
@@ -335,6 +342,32 @@ def test_streaming_class_matches_runner_and_python_path(tmp_path):  # noqa: ANN0
     py = json.loads(out.read_text())
     np.testing.assert_allclose(py["yaw"], np.nan_to_num(trk.yaw, nan=99.0), atol=1e-9)
     np.testing.assert_allclose(py["sd"], np.nan_to_num(trk.yaw_sd, posinf=99.0), atol=1e-9)
+
+
+def test_step_accumulates_increments_and_fusion_flushes_them():
+    rng = np.random.default_rng(3)
+    cfg = gsf_config()
+    s = gsf_new(5)
+    ref = gsf_new(5)
+    f0 = np.array([0.3, -0.2, -9.7])
+    for _ in range(3):  # align both
+        gsf_predict(s, cfg, 0.01, np.zeros(3), f0)
+        gsf_predict(ref, cfg, 0.01, np.zeros(3), f0)
+    gsf_fuse_velocity(s, cfg, 0.0, 1.0, 0.5, 0.04)
+    gsf_fuse_velocity(ref, cfg, 0.0, 1.0, 0.5, 0.04)
+    dts = np.array([0.004, 0.005, 0.003, 0.006])
+    gy = rng.normal(size=(4, 3)) * 0.1
+    ac = f0 + rng.normal(size=(4, 3))
+    for k in range(3):  # 12 ms gathered: one prediction with the mean rate and force
+        gsf_step(s, cfg, dts[k], gy[k], ac[k], 0.012)
+    gsf_predict(ref, cfg, 0.012, (dts[:3, None] * gy[:3]).sum(0) / 0.012, (dts[:3, None] * ac[:3]).sum(0) / 0.012)
+    np.testing.assert_allclose(s, ref, rtol=0, atol=1e-12)
+    gsf_step(s, cfg, dts[3], gy[3], ac[3], 0.012)  # pending, not yet predicted
+    assert s[gsf.H_PEND] == pytest.approx(0.006)
+    gsf_fuse_velocity(s, cfg, 0.02, 1.1, 0.4, 0.04)  # flushes first
+    gsf_predict(ref, cfg, dts[3], gy[3], ac[3])
+    gsf_fuse_velocity(ref, cfg, 0.02, 1.1, 0.4, 0.04)
+    np.testing.assert_allclose(s, ref, rtol=0, atol=1e-12)
 
 
 def test_runner_arguments():

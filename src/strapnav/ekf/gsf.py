@@ -49,10 +49,13 @@ source runs as plain Python):
 * ``gsf_predict(s, cfg, dt, gyro, accel)``: one IMU increment (interval length [s],
   mean angular rate [rad/s], mean specific force [m/s²], body axes; the
   :func:`strapnav.ekf.schedule.imu_increments` convention).
+  ``gsf_step(s, cfg, dt, gyro, accel, min_dt)`` accumulates increments and predicts
+  once ``min_dt`` has gathered (a cheaper rate inside a filter loop); ``gsf_flush``.
 * ``gsf_fuse_velocity(s, cfg, t_s, vn, ve, var) -> bool``: one GPS velocity (time of
   validity [s], NE velocity [m/s], variance per axis [m²/s²]).
 * ``gsf_yaw(s) -> (yaw, sd)`` [rad] (NaN, inf before the first fusion);
-  ``gsf_ready(s, cfg) -> bool``; ``gsf_reset(s)``.
+  ``gsf_ready(s, cfg) -> bool``; ``gsf_output(s, cfg) -> (yaw, sd, ready)`` (one pass);
+  ``gsf_reset(s)``.
 * :class:`YawGsf` (streaming wrapper), :func:`run_gsf` (offline, compiled loop) and
   :func:`run_gsf_log` (from a :class:`~strapnav.sensors.SensorLog`).
 
@@ -60,8 +63,10 @@ Packed state ``s`` (float64, ``H_SIZE + N * M_SIZE``): header ``H_N`` model coun
 ``H_TILT_OK``, ``H_STARTED`` (0/1), ``H_NFUSE`` fusions so far, ``H_ACC`` (3)
 low-passed specific force, ``H_GACC`` (2) low-passed GPS acceleration N/E,
 ``H_GVEL`` (2) and ``H_GT`` previous GPS velocity and its time [s] (``H_GT`` < -1e9:
-none), ``H_STILL`` (0/1) and ``H_NSTILL`` (still samples averaged); then per model ``k`` at ``off = H_SIZE + k * M_SIZE``: ``M_R`` (9, row-major
-R body->NED), ``M_BG`` (3) gyro bias, ``M_X`` (3) v_N, v_E, yaw, ``M_P`` (9,
+none), ``H_STILL`` (0/1) and ``H_NSTILL`` (still samples averaged), ``H_PEND`` (7)
+increments pending in :func:`gsf_step`; then per model ``k`` at ``off = H_SIZE + k * M_SIZE``: ``M_R`` (9, row-major
+R body->NED), ``M_BG`` (3) gyro bias, ``M_X`` (3) v_N, v_E, yaw (the yaw entry is
+refreshed from R at each fusion; the current yaw is always ``atan2(R10, R00)``), ``M_P`` (9,
 row-major 3x3 covariance), ``M_W`` weight, ``M_INN`` (2) last innovation, ``M_NIS``
 last normalised innovation squared, ``M_FN`` (3) low-passed NED specific force.
 """
@@ -90,7 +95,8 @@ H_GVEL = 9  # 2
 H_GT = 11
 H_STILL = 12  # 1 while the last GPS speed says the vehicle stands still
 H_NSTILL = 13  # still IMU samples averaged into the gyro bias so far
-H_SIZE = 16
+H_PEND = 16  # 7: IMU increments accumulated by gsf_step: sum dt, sum gyro dt (3), sum accel dt (3)
+H_SIZE = 24
 M_R = 0  # 9
 M_BG = 9  # 3
 M_X = 12  # 3: v_N, v_E, yaw
@@ -280,8 +286,9 @@ def _ahrs_step(s: np.ndarray, cfg: np.ndarray, o: int, dt: float, gyro: np.ndarr
     # R <- R Exp([theta]x), theta = (w + correction) dt (Rodrigues)
     tx, ty, tz = (wx + cx) * dt, (wy + cy) * dt, (wz + cz) * dt
     th2 = tx * tx + ty * ty + tz * tz
-    if th2 < 1e-12:
-        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    if th2 < 1e-2:  # series of sin(t)/t and (1 - cos t)/t^2, error < 3e-9 below 0.1 rad
+        a = 1.0 - th2 / 6.0 * (1.0 - th2 / 20.0)
+        b = 0.5 - th2 / 24.0 * (1.0 - th2 / 30.0)
     else:
         th = math.sqrt(th2)
         a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
@@ -370,7 +377,6 @@ def gsf_predict(s: np.ndarray, cfg: np.ndarray, dt: float, gyro: np.ndarray, acc
         dve = (s[o + M_R + 3] * accel[0] + s[o + M_R + 4] * accel[1] + s[o + M_R + 5] * accel[2]) * dt
         s[o + M_VN] += dvn
         s[o + M_VE] += dve
-        s[o + M_YAW] = _model_yaw(s, o)
         # P <- F P F^T + Q, F = [[1, 0, -dve], [0, 1, dvn], [0, 0, 1]]
         p = s[o + M_P : o + M_P + 9]
         p00, p01, p02 = p[0], p[1], p[2]
@@ -385,6 +391,39 @@ def gsf_predict(s: np.ndarray, cfg: np.ndarray, dt: float, gyro: np.ndarray, acc
         p[0], p[1], p[2] = n00, n01, n02
         p[3], p[4], p[5] = n01, n11, n12
         p[6], p[7], p[8] = n02, n12, n22
+
+
+@jit
+def gsf_flush(s: np.ndarray, cfg: np.ndarray) -> None:
+    """Predict over the increments :func:`gsf_step` has accumulated, if any."""
+    t = s[H_PEND]
+    if t > 0.0:
+        g = np.empty(3)
+        a = np.empty(3)
+        for j in range(3):
+            g[j] = s[H_PEND + 1 + j] / t
+            a[j] = s[H_PEND + 4 + j] / t
+        for j in range(7):
+            s[H_PEND + j] = 0.0
+        gsf_predict(s, cfg, t, g, a)
+
+
+@jit
+def gsf_step(s: np.ndarray, cfg: np.ndarray, dt: float, gyro: np.ndarray, accel: np.ndarray, min_dt: float) -> None:
+    """Accumulate one IMU increment; predict once ``min_dt`` seconds have gathered (the
+    mean rate and specific force over them). ``min_dt`` <= 0: predict every call. A
+    velocity fusion first predicts over what is pending, so nothing is lost."""
+    if not dt > 0.0:
+        return
+    if min_dt <= 0.0 and s[H_PEND] == 0.0:
+        gsf_predict(s, cfg, dt, gyro, accel)
+        return
+    s[H_PEND] += dt
+    for j in range(3):
+        s[H_PEND + 1 + j] += gyro[j] * dt
+        s[H_PEND + 4 + j] += accel[j] * dt
+    if s[H_PEND] >= min_dt:
+        gsf_flush(s, cfg)
 
 
 @jit
@@ -434,6 +473,7 @@ def gsf_fuse_velocity(s: np.ndarray, cfg: np.ndarray, t_s: float, vn: float, ve:
     The first velocity after tilt alignment starts the bank (no weight change)."""
     if not (math.isfinite(vn) and math.isfinite(ve) and math.isfinite(t_s)):
         return False
+    gsf_flush(s, cfg)
     _gps_acceleration(s, cfg, t_s, vn, ve)
     s[H_STILL] = 1.0 if math.sqrt(vn * vn + ve * ve) < cfg[C_STILL_SPEED] else 0.0
     if s[H_TILT_OK] == 0.0:
@@ -447,6 +487,7 @@ def gsf_fuse_velocity(s: np.ndarray, cfg: np.ndarray, t_s: float, vn: float, ve:
     best = -1e300
     for k in range(n):
         o = H_SIZE + k * M_SIZE
+        s[o + M_YAW] = _model_yaw(s, o)  # the yaw state is the AHRS yaw (gyro-propagated)
         p = s[o + M_P : o + M_P + 9]
         s00, s01, s11 = p[0] + r, p[1], p[4] + r
         det = s00 * s11 - s01 * s01
@@ -510,47 +551,67 @@ def gsf_fuse_velocity(s: np.ndarray, cfg: np.ndarray, t_s: float, vn: float, ve:
 
 
 @jit
-def gsf_yaw(s: np.ndarray) -> tuple[float, float]:
-    """Composite yaw [rad] in (-π, π] and its σ [rad]; (NaN, inf) before the start."""
-    if s[H_STARTED] == 0.0:
-        return math.nan, math.inf
+def _composite(s: np.ndarray) -> tuple[float, float, float]:
+    """(yaw, σ, mean resultant length) of the bank; cos/sin of each model's yaw come
+    straight from R (no trigonometry for the mean)."""
     n = int(s[H_N])
     cs = sn = 0.0
     for k in range(n):
         o = H_SIZE + k * M_SIZE
-        yk = _model_yaw(s, o)
-        cs += s[o + M_W] * math.cos(yk)
-        sn += s[o + M_W] * math.sin(yk)
+        r00, r10 = s[o + M_R], s[o + M_R + 3]
+        h = math.sqrt(r00 * r00 + r10 * r10)
+        if h > 0.0:
+            cs += s[o + M_W] * r00 / h
+            sn += s[o + M_W] * r10 / h
     yaw = math.atan2(sn, cs)
+    cy, sy = math.cos(yaw), math.sin(yaw)
     var = 0.0
     for k in range(n):
         o = H_SIZE + k * M_SIZE
-        d = _wrap(_model_yaw(s, o) - yaw)
+        r00, r10 = s[o + M_R], s[o + M_R + 3]
+        d = math.atan2(r10 * cy - r00 * sy, r00 * cy + r10 * sy)  # wrap(yaw_k - yaw)
         var += s[o + M_W] * (s[o + M_P + 8] + d * d)
-    return yaw, math.sqrt(var)
+    return yaw, math.sqrt(var), math.sqrt(cs * cs + sn * sn)
+
+
+@jit
+def gsf_yaw(s: np.ndarray) -> tuple[float, float]:
+    """Composite yaw [rad] in (-π, π] and its σ [rad]; (NaN, inf) before the start."""
+    if s[H_STARTED] == 0.0:
+        return math.nan, math.inf
+    yaw, sd, _ = _composite(s)
+    return yaw, sd
 
 
 @jit
 def gsf_resultant(s: np.ndarray) -> float:
     """Mean resultant length of the weighted model yaws (1: all agree, ~0: spread)."""
-    n = int(s[H_N])
-    cs = sn = 0.0
-    for k in range(n):
-        o = H_SIZE + k * M_SIZE
-        yk = _model_yaw(s, o)
-        cs += s[o + M_W] * math.cos(yk)
-        sn += s[o + M_W] * math.sin(yk)
-    return math.sqrt(cs * cs + sn * sn)
+    return _composite(s)[2]
+
+
+@jit
+def _ready(s: np.ndarray, cfg: np.ndarray, sd: float, res: float) -> bool:
+    return (s[H_STARTED] != 0.0 and s[H_NFUSE] >= cfg[C_READY_NFUSE] and sd < cfg[C_READY_SD]
+            and res >= cfg[C_READY_R])  # fmt: skip
 
 
 @jit
 def gsf_ready(s: np.ndarray, cfg: np.ndarray) -> bool:
     """Converged: started, enough fusions, σ below ``C_READY_SD`` and the weights
     concentrated (mean resultant length of the model yaws >= ``C_READY_R``)."""
-    if s[H_STARTED] == 0.0 or s[H_NFUSE] < cfg[C_READY_NFUSE]:
+    if s[H_STARTED] == 0.0:
         return False
-    _, sd = gsf_yaw(s)
-    return sd < cfg[C_READY_SD] and gsf_resultant(s) >= cfg[C_READY_R]
+    _, sd, res = _composite(s)
+    return _ready(s, cfg, sd, res)
+
+
+@jit
+def gsf_output(s: np.ndarray, cfg: np.ndarray) -> tuple[float, float, bool]:
+    """(yaw, σ, ready) in one pass: what a filter step records."""
+    if s[H_STARTED] == 0.0:
+        return math.nan, math.inf, False
+    yaw, sd, res = _composite(s)
+    return yaw, sd, _ready(s, cfg, sd, res)
 
 
 # --------------------------------------------------------------------------------------
@@ -570,18 +631,19 @@ def _run(
     yaw: np.ndarray,
     sd: np.ndarray,
     ready: np.ndarray,
+    min_dt: float,
 ) -> None:
     ng = gps_t_us.shape[0]
     j = 0
     for i in range(t_us.shape[0]):
-        gsf_predict(s, cfg, dt[i], gyro[i], accel[i])
+        gsf_step(s, cfg, dt[i], gyro[i], accel[i], min_dt)
         while j < ng and gps_t_us[j] <= t_us[i]:
             gsf_fuse_velocity(s, cfg, gps_t_us[j] * 1e-6, gps_vel[j, 0], gps_vel[j, 1], gps_var[j])
             j += 1
-        y, e = gsf_yaw(s)
+        y, e, rd = gsf_output(s, cfg)
         yaw[i] = y
         sd[i] = e
-        ready[i] = gsf_ready(s, cfg)
+        ready[i] = rd
 
 
 class GsfTrack(NamedTuple):
@@ -604,6 +666,7 @@ def run_gsf(
     *,
     n_models: int = 5,
     cfg: np.ndarray | None = None,
+    min_dt_s: float = 0.0,
 ) -> GsfTrack:
     """Run the GSF over a whole log (compiled loop).
 
@@ -612,6 +675,9 @@ def run_gsf(
     ``t_us``). ``gps_t_us``: time of validity of each velocity (sorted),
     ``gps_vel_ne`` (m, 2) north/east velocity, ``gps_vel_var`` (m,) variance per axis.
     A fix is fused right after the first IMU step at or after its time.
+    ``min_dt_s`` > 0 predicts over increments accumulated to at least that long
+    (:func:`gsf_step`; e.g. 0.01 runs the bank at ~100 Hz, as PX4 does, at half
+    the cost on a 200 Hz IMU). Output is recorded at every IMU sample.
     """
     if n_models < 2:
         raise ValueError("the GSF needs at least 2 models")
@@ -627,11 +693,12 @@ def run_gsf(
     ready = np.zeros(n, dtype=np.bool_)
     s = gsf_new(n_models)
     _run(s, cfg, t_us, np.ascontiguousarray(dt, dtype=np.float64), np.ascontiguousarray(gyro, dtype=np.float64),
-         np.ascontiguousarray(accel, dtype=np.float64), gt, gv, gvar, yaw, sd, ready)  # fmt: skip
+         np.ascontiguousarray(accel, dtype=np.float64), gt, gv, gvar, yaw, sd, ready, float(min_dt_s))  # fmt: skip
     return GsfTrack(t_us, yaw, sd, ready)
 
 
-def run_gsf_log(log, params=None, *, n_models: int = 5, cfg: np.ndarray | None = None) -> GsfTrack:  # noqa: ANN001
+def run_gsf_log(log, params=None, *, n_models: int = 5, cfg: np.ndarray | None = None,  # noqa: ANN001
+                min_dt_s: float = 0.0) -> GsfTrack:
     """:func:`run_gsf` on a :class:`~strapnav.sensors.SensorLog` (primary IMU and GPS).
 
     GPS velocity from :func:`~strapnav.ekf.schedule.gps_velocity` of the good fixes,
@@ -648,7 +715,8 @@ def run_gsf_log(log, params=None, *, n_models: int = 5, cfg: np.ndarray | None =
     _, _, ss = gps_sigmas(g, params)
     ok = dim >= 2
     t_valid = g.t_us[ok] - np.int64(round(params.gps.delay_s * 1e6))
-    return run_gsf(log.imu.t_us, dt, gyro, accel, t_valid, z[ok, :2], ss[ok] ** 2, n_models=n_models, cfg=cfg)
+    return run_gsf(log.imu.t_us, dt, gyro, accel, t_valid, z[ok, :2], ss[ok] ** 2, n_models=n_models, cfg=cfg,
+                   min_dt_s=min_dt_s)
 
 
 # --------------------------------------------------------------------------------------
