@@ -1,6 +1,7 @@
 """EKF-GSF yaw study on simulated flights without a magnetometer (per-seed figures).
 
-    python scripts/gsf_study.py [--seeds 0 1 2 3 4] [--models 5] [--no-gps-comp]
+    python scripts/gsf_study.py [--seeds 0 1 2 3 4] [--models 5] [--min-dt S] [--no-gps-comp]
+                                [--no-still-bias] [--vel-noise Q] [--yaw-noise Q] [--tilt-gain K]
 
 For each seed of the multirotor, the fixed wing and the fixed wing in wind, prints:
 
@@ -42,10 +43,11 @@ def first_manoeuvre(truth) -> float:  # noqa: ANN001
     return float(t[k[0]]) if k.size else float("nan")
 
 
-def study(scenario: str, seed: int, n_models: int, cfg: np.ndarray, wind: tuple[float, float]) -> dict:
+def study(scenario: str, seed: int, n_models: int, cfg: np.ndarray, wind: tuple[float, float],
+          min_dt: float = 0.0) -> dict:
     res = simulate(scenario, seed=seed, with_mag=False, with_baro=False, wind_ne=wind)
     tr = res.truth
-    trk = run_gsf_log(res.log, n_models=n_models, cfg=cfg)
+    trk = run_gsf_log(res.log, n_models=n_models, cfg=cfg, min_dt_s=min_dt)
     t = (tr.t_us - tr.t_us[0]) * 1e-6
     err = np.degrees((trk.yaw - tr.euler[:, 2] + np.pi) % (2 * np.pi) - np.pi)
     sd = np.degrees(trk.yaw_sd)
@@ -72,6 +74,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--models", type=int, default=5)
+    ap.add_argument("--min-dt", type=float, default=0.0, help="predict over >= S of IMU increments (0: every sample)")
     ap.add_argument("--no-gps-comp", action="store_true", help="AHRS without GPS-acceleration compensation")
     ap.add_argument("--no-still-bias", action="store_true", help="no gyro-bias learning at rest")
     ap.add_argument("--vel-noise", type=float, default=None, help="velocity process noise [m/s/sqrt(s)]")
@@ -94,12 +97,16 @@ def main() -> int:
     cases = {"multirotor": ("multirotor", "multirotor", (0.0, 0.0)),
              "fixedwing": ("fixed wing", "fixedwing", (0.0, 0.0)),
              "wind": (f"fixed wing, wind {np.hypot(*WIND):.1f}", "fixedwing", WIND)}  # fmt: skip
-    if kw:
-        print("settings: " + ", ".join(f"{k}={v:g}" for k, v in kw.items()))
+    if args.min_dt:
+        kw_show = dict(kw, min_dt_s=args.min_dt)
+    else:
+        kw_show = kw
+    if kw_show:
+        print("settings: " + ", ".join(f"{k}={v:g}" for k, v in kw_show.items()))
     for case, scen, wind in (cases[c] for c in args.cases):
         rows = []
         for seed in args.seeds:
-            r = study(scen, seed, args.models, cfg, wind)
+            r = study(scen, seed, args.models, cfg, wind, args.min_dt)
             rows.append(r)
             print(f"{case:<22}{seed:>5}{r['t_man']:>7.1f}{r['ready']:>7.1f}{r['err_ready']:>9.2f}{r['t5']:>7.1f}"
                   f"{r['max15']:>7.2f}{r['rms']:>7.2f}{r['sd']:>7.2f}{100 * r['in3']:>6.1f}%")  # fmt: skip

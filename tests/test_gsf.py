@@ -4,7 +4,8 @@
   Gaussian-sum weights (scipy's multivariate normal) and the composite yaw/variance;
   the covariance prediction against a finite-difference Jacobian of the prediction;
 * the AHRS tilt source: recovers a known tilt from a wrong start, and learns the gyro
-  bias at rest (the yaw then does not drift; without it, it does);
+  bias at rest (the yaw then does not drift; without it, it does); holds through a
+  GPS outage;
 * simulated flights with no magnetometer (truth from the simulator): yaw within 5 deg
   of truth within 15 s of the first manoeuvre, error within 3σ after convergence, a
   large σ at rest; multirotor and fixed wing in wind;
@@ -275,6 +276,24 @@ def test_yaw_without_magnetometer_on_simulated_flights(scenario, seed, duration,
     after = slice(ready[0], None)
     assert np.all(np.abs(err[after]) < 3.0 * sd[after])
     assert np.median(sd[late]) < 6.0  # and σ is not uselessly wide
+
+
+def test_gps_outage_holds_yaw_and_recovers():
+    """30 s without GPS during the figure eight: the AHRS holds tilt on the gyro, the
+    velocity states restart from the first fix after it, yaw and σ stay honest."""
+    res = simulate("multirotor", seed=2, duration_s=110.0, imu_rate_hz=100.0, with_mag=False, with_baro=False,
+                   outage=(60.0, 90.0))  # fmt: skip
+    tr = res.truth
+    trk = run_gsf_log(res.log)
+    t = (tr.t_us - tr.t_us[0]) * 1e-6
+    err = np.degrees(wrap(trk.yaw - tr.euler[:, 2]))
+    sd = np.degrees(trk.yaw_sd)
+    after = t > 45.0
+    assert np.abs(err[after]).max() < 5.0
+    assert np.all(np.abs(err[after]) < 3.0 * sd[after])
+    # σ grows while yaw is unobserved, and shrinks again after GPS returns
+    i60, i89, i105 = (np.searchsorted(t, x) for x in (60.0, 89.0, 105.0))
+    assert sd[i89] > sd[i60] + 2.0 and sd[i105] < sd[i89] - 2.0
 
 
 def test_gps_acceleration_compensation_keeps_the_tilt_in_turns():

@@ -63,7 +63,8 @@ Packed state ``s`` (float64, ``H_SIZE + N * M_SIZE``): header ``H_N`` model coun
 ``H_TILT_OK``, ``H_STARTED`` (0/1), ``H_NFUSE`` fusions so far, ``H_ACC`` (3)
 low-passed specific force, ``H_GACC`` (2) low-passed GPS acceleration N/E,
 ``H_GVEL`` (2) and ``H_GT`` previous GPS velocity and its time [s] (``H_GT`` < -1e9:
-none), ``H_STILL`` (0/1) and ``H_NSTILL`` (still samples averaged), ``H_PEND`` (7)
+none), ``H_STILL`` (0/1) and ``H_NSTILL`` (still samples averaged), ``H_TSINCE``
+seconds predicted since the last GPS velocity, ``H_PEND`` (7)
 increments pending in :func:`gsf_step`; then per model ``k`` at ``off = H_SIZE + k * M_SIZE``: ``M_R`` (9, row-major
 R body->NED), ``M_BG`` (3) gyro bias, ``M_X`` (3) v_N, v_E, yaw (the yaw entry is
 refreshed from R at each fusion; the current yaw is always ``atan2(R10, R00)``), ``M_P`` (9,
@@ -95,6 +96,7 @@ H_GVEL = 9  # 2
 H_GT = 11
 H_STILL = 12  # 1 while the last GPS speed says the vehicle stands still
 H_NSTILL = 13  # still IMU samples averaged into the gyro bias so far
+H_TSINCE = 14  # seconds of IMU prediction since the last GPS velocity
 H_PEND = 16  # 7: IMU increments accumulated by gsf_step: sum dt, sum gyro dt (3), sum accel dt (3)
 H_SIZE = 24
 M_R = 0  # 9
@@ -131,6 +133,7 @@ C_GACC_MAX_DT = 15  # GPS fixes further apart than this [s] reset the GPS accele
 C_STILL_SPEED = 16  # GPS horizontal speed below which the vehicle may be at rest [m/s]
 C_STILL_RATE = 17  # ... and |gyro| below this [rad/s]: the gyro reading is its bias
 C_STILL_TAU = 18  # at rest the gyro bias is a running mean, then a low-pass of this [s]
+C_GAP = 19  # after a GPS gap longer than this [s] the velocity states restart from the fix
 N_CFG = 20
 
 
@@ -155,6 +158,7 @@ def gsf_config(
     still_speed: float = 0.3,
     still_rate_dps: float = 3.0,
     still_tau_s: float = 20.0,
+    gap_s: float = 3.0,
 ) -> np.ndarray:
     """Tuning array for the step functions (see the ``C_*`` indices)."""
     c = np.zeros(N_CFG)
@@ -177,6 +181,7 @@ def gsf_config(
     c[C_STILL_SPEED] = still_speed
     c[C_STILL_RATE] = math.radians(still_rate_dps)
     c[C_STILL_TAU] = still_tau_s
+    c[C_GAP] = gap_s
     return c
 
 
@@ -269,7 +274,10 @@ def _ahrs_step(s: np.ndarray, cfg: np.ndarray, o: int, dt: float, gyro: np.ndarr
         my -= s[H_GACC + 1]
     fn = math.sqrt(mx * mx + my * my + mz * mz)
     cx = cy = cz = 0.0
-    if fn > 1e-3:
+    # in a GPS gap after the start there is no acceleration to compensate with: the
+    # accelerometer would pull the tilt towards the manoeuvre, so hold it on the gyro
+    blind = s[H_STARTED] != 0.0 and s[H_TSINCE] > cfg[C_GACC_MAX_DT] and cfg[C_GPS_COMP] > 0.0
+    if fn > 1e-3 and not blind:
         att = min(2.0 * abs(fn - G0) / G0, 1.0)
         k = cfg[C_TILT_GAIN] * (1.0 - att) * (1.0 - att) / fn
         # NED correction k (d x m) = k [-m_y, m_x, 0], to body: R^T
@@ -353,6 +361,12 @@ def gsf_predict(s: np.ndarray, cfg: np.ndarray, dt: float, gyro: np.ndarray, acc
             _align_tilt(s, la)
         return
     n = int(s[H_N])
+    s[H_TSINCE] += dt
+    if s[H_TSINCE] > cfg[C_GACC_MAX_DT]:
+        # no GPS for a while: the last GPS acceleration is stale, and "still" unknown
+        s[H_GACC] = 0.0
+        s[H_GACC + 1] = 0.0
+        s[H_STILL] = 0.0
     if s[H_STILL] != 0.0 and cfg[C_STILL_TAU] > 0.0:
         # at rest the gyro measures its bias (earth rate, < 0.005 deg/s, neglected):
         # running mean over the still samples, then a low-pass of time constant C_STILL_TAU
@@ -474,6 +488,8 @@ def gsf_fuse_velocity(s: np.ndarray, cfg: np.ndarray, t_s: float, vn: float, ve:
     if not (math.isfinite(vn) and math.isfinite(ve) and math.isfinite(t_s)):
         return False
     gsf_flush(s, cfg)
+    gap = s[H_TSINCE]
+    s[H_TSINCE] = 0.0
     _gps_acceleration(s, cfg, t_s, vn, ve)
     s[H_STILL] = 1.0 if math.sqrt(vn * vn + ve * ve) < cfg[C_STILL_SPEED] else 0.0
     if s[H_TILT_OK] == 0.0:
@@ -483,6 +499,21 @@ def gsf_fuse_velocity(s: np.ndarray, cfg: np.ndarray, t_s: float, vn: float, ve:
         _start(s, vn, ve, r)
         return True
     n = int(s[H_N])
+    if gap > cfg[C_GAP]:
+        # after a GPS gap the velocity states have drifted with the integrated tilt
+        # error; restart them from this fix (their cross-covariance with yaw, built up
+        # unobserved, too) and keep yaw, its variance and the weights
+        for k in range(n):
+            o = H_SIZE + k * M_SIZE
+            s[o + M_VN] = vn
+            s[o + M_VE] = ve
+            pyy = s[o + M_P + 8]
+            for j in range(9):
+                s[o + M_P + j] = 0.0
+            s[o + M_P] = r
+            s[o + M_P + 4] = r
+            s[o + M_P + 8] = pyy
+        return True
     gate2 = cfg[C_GATE] * cfg[C_GATE]
     best = -1e300
     for k in range(n):
