@@ -10,7 +10,9 @@
   of truth within 15 s of the first manoeuvre, error within 3σ after convergence, a
   large σ at rest; multirotor and fixed wing in wind;
 * the streaming class and the compiled runner agree, and so does the plain-Python
-  path (STRAPNAV_NO_NUMBA=1).
+  path (STRAPNAV_NO_NUMBA=1);
+* real copter logs: once converged, the GSF yaw (no magnetometer) agrees with the
+  autopilot's own (magnetometer-aided) yaw to a few degrees.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
+from conftest import shared_log
 from strapnav.ekf import gsf
 from strapnav.ekf.gsf import (
     H_SIZE,
@@ -402,3 +405,25 @@ def test_runner_arguments():
     trk8 = run_gsf(t, np.full(100, 0.01), np.zeros((100, 3)), np.tile([0.0, 0.0, -G], (100, 1)),
                    t[::20], np.zeros((5, 2)), np.full(5, 0.01), n_models=8)  # fmt: skip
     assert np.isfinite(trk8.yaw[-1]) and np.degrees(trk8.yaw_sd[-1]) > 90.0
+
+
+@pytest.mark.parametrize(
+    "name, ref, median_max",
+    # measured: DKLA median 3.3 deg (p95 15), ERLE copter median 4.2 deg (p95 12; ATT, since
+    # AHRS_EKF_USE=0 there)
+    [("DKLA_log171.bin", "EKF1", 5.0), ("ERLE_pxf_copter_5-12-2014_218.BIN", "ATT", 6.0)],
+)
+def test_real_copter_logs_agree_with_the_onboard_yaw(name, ref, median_max):  # noqa: ANN001
+    from strapnav.io import open_log
+
+    log = open_log(shared_log(name), quiet=True)
+    trk = run_gsf_log(log)
+    r = log.reference[ref]
+    ok = np.isfinite(r.euler[:, 2])
+    t_ref = r.t_us[ok]
+    i = np.clip(np.searchsorted(trk.t_us, t_ref), 0, trk.t_us.size - 1)
+    ready = trk.ready[i]
+    assert ready.mean() > 0.5  # converged for most of the flight
+    d = np.degrees(np.abs(wrap(trk.yaw[i] - r.euler[ok, 2])))[ready]
+    assert np.median(d) < median_max, np.median(d)
+    assert np.mean(d < 3.0 * np.degrees(trk.yaw_sd[i][ready]) + 3.0) > 0.9  # σ (plus the reference's own few deg)
