@@ -12,7 +12,9 @@ For each seed of the multirotor, the fixed wing and the fixed wing in wind, prin
 * ``t5``: seconds from ``t_man`` after which |error| <= 5 deg for the rest of the flight;
 * ``max15``: max |error| from ``t_man + 15 s`` to the end [deg];
 * ``rms``: yaw RMS from ``ready`` to the end [deg]; ``sd``: median σ over it [deg];
-* ``in3σ``: fraction of samples with |error| <= 3σ from ``ready`` to the end.
+* ``in3σ``: fraction of samples with |error| <= 3σ from ``ready`` to the end;
+* ``nees``: mean of (error/σ)^2 over it (1 for an exactly consistent σ; below 1: σ
+  conservative).
 """
 
 from __future__ import annotations
@@ -67,6 +69,7 @@ def study(scenario: str, seed: int, n_models: int, cfg: np.ndarray, wind: tuple[
         "rms": float(np.sqrt(np.mean(e_after**2))),
         "sd": float(np.median(s_after)),
         "in3": float(np.mean(np.abs(e_after) <= 3.0 * s_after)),
+        "nees": float(np.mean((e_after / s_after) ** 2)),
     }
 
 
@@ -90,7 +93,7 @@ def main() -> int:
     cfg = gsf_config(gps_acc_compensation=not args.no_gps_comp, **kw)
     print(f"EKF-GSF, {args.models} models, GPS-acceleration compensation {'off' if args.no_gps_comp else 'on'}; "
           "no magnetometer; full-length flights (multirotor 180 s, fixed wing 240 s)")  # fmt: skip
-    head = f"{'case':<22}{'seed':>5}{'t_man':>7}{'ready':>7}{'err@rdy':>9}{'t5':>7}{'max15':>7}{'rms':>7}{'sd':>7}{'in3σ':>7}"
+    head = f"{'case':<22}{'seed':>5}{'t_man':>7}{'ready':>7}{'err@rdy':>9}{'t5':>7}{'max15':>7}{'rms':>7}{'sd':>7}{'in3σ':>7}{'nees':>6}"
     print(head)
     print("-" * len(head))
     t0 = time.perf_counter()
@@ -109,7 +112,7 @@ def main() -> int:
             r = study(scen, seed, args.models, cfg, wind, args.min_dt)
             rows.append(r)
             print(f"{case:<22}{seed:>5}{r['t_man']:>7.1f}{r['ready']:>7.1f}{r['err_ready']:>9.2f}{r['t5']:>7.1f}"
-                  f"{r['max15']:>7.2f}{r['rms']:>7.2f}{r['sd']:>7.2f}{100 * r['in3']:>6.1f}%")  # fmt: skip
+                  f"{r['max15']:>7.2f}{r['rms']:>7.2f}{r['sd']:>7.2f}{100 * r['in3']:>6.1f}%{r['nees']:>6.2f}")  # fmt: skip
         worst = {k: max(r[k] for r in rows) for k in ("ready", "t5", "max15", "rms")}
         print(f"{'  worst':<27}{'':>7}{worst['ready']:>7.1f}{'':>9}{worst['t5']:>7.1f}{worst['max15']:>7.2f}"
               f"{worst['rms']:>7.2f}{'':>7}{100 * min(r['in3'] for r in rows):>6.1f}%")  # fmt: skip
