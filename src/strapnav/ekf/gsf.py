@@ -10,8 +10,8 @@ A Gaussian-sum filter over ``N`` (default 5) yaw hypotheses. Each model ``k`` is
   otherwise tilts the AHRS in every sustained turn or acceleration (multirotor
   thrust tilt, fixed-wing centripetal acceleration); low-passing in NED rather than
   body axes keeps the filter lag from turning with the body in a roll-in. While
-  the GPS speed says the vehicle stands still, the gyro bias is the running mean of
-  the gyro. Tilt never comes from a magnetometer.
+  the GPS speed says the vehicle stands still before it first moves, the gyro bias
+  is the running mean of the gyro. Tilt never comes from a magnetometer.
 * a 3-state EKF ``x = [v_N, v_E, yaw]``: prediction ``v += (R_k Δv_b)_NE`` (the
   accelerometer's velocity increment rotated by the model's attitude), yaw from
   ``R_k``; update with GPS north/east velocity (``H = [I_2 0]``). The yaw correction
@@ -33,13 +33,16 @@ aligned from the accelerometer when ``|a|`` and its low-pass are within 0.9-1.1 
 innovations clipped at 5 σ (NIS 25); weight floor 1e-5; the composite yaw and
 variance formulas above. PX4 sets the process noise per step (2 m/s² and 0.1 rad/s
 times the step length; at 100 Hz that is 0.2 m/s/√s and 0.01 rad/√s as densities);
-here they are rate-independent densities, 0.3 m/s/√s and 0.02 rad/√s by default
-(the yaw one doubled after real logs showed σ too small against the onboard yaw). Differences from
-PX4: GPS-acceleration compensation of the AHRS in NED (PX4 low-passes the body-frame
-accelerometer and compensates the fixed-wing centripetal acceleration from airspeed
-only), gyro-bias learning at rest, fusion starts at the first velocity
-after tilt alignment (weights do not move while the vehicle is at rest, so σ stays
-large), log-domain weights, and an exact rotation-vector attitude update.
+here they are rate-independent densities, 0.3 m/s/√s and 0.02 rad/√s by default (the
+yaw one doubled after real logs showed σ too small against the onboard yaw).
+
+Differences from PX4: GPS-acceleration compensation of the AHRS, in NED (PX4
+low-passes the body-frame accelerometer and compensates only the fixed-wing
+centripetal acceleration, from airspeed); gyro-bias learning at rest; in a GPS gap
+the AHRS holds tilt on the gyro and the velocity states restart from the first fix
+after it; fusion starts at the first velocity after tilt alignment (at rest the
+weights barely move, so σ stays large); log-domain weights; a rotation-vector
+(Rodrigues) attitude update.
 
 Interfaces (all step functions are ``@jit``; with ``STRAPNAV_NO_NUMBA=1`` the same
 source runs as plain Python):
@@ -64,12 +67,14 @@ Packed state ``s`` (float64, ``H_SIZE + N * M_SIZE``): header ``H_N`` model coun
 low-passed specific force, ``H_GACC`` (2) low-passed GPS acceleration N/E,
 ``H_GVEL`` (2) and ``H_GT`` previous GPS velocity and its time [s] (``H_GT`` < -1e9:
 none), ``H_STILL`` (0/1) and ``H_NSTILL`` (still samples averaged), ``H_TSINCE``
-seconds predicted since the last GPS velocity, ``H_PEND`` (7)
-increments pending in :func:`gsf_step`; then per model ``k`` at ``off = H_SIZE + k * M_SIZE``: ``M_R`` (9, row-major
-R body->NED), ``M_BG`` (3) gyro bias, ``M_X`` (3) v_N, v_E, yaw (the yaw entry is
-refreshed from R at each fusion; the current yaw is always ``atan2(R10, R00)``), ``M_P`` (9,
-row-major 3x3 covariance), ``M_W`` weight, ``M_INN`` (2) last innovation, ``M_NIS``
-last normalised innovation squared, ``M_FN`` (3) low-passed NED specific force.
+seconds predicted since the last GPS velocity, ``H_MOVED`` (0/1, the rest
+calibration is over), ``H_PEND`` (7) increments pending in
+:func:`gsf_step`. Then per model ``k``, at ``off = H_SIZE + k * M_SIZE``: ``M_R`` (9,
+row-major R body->NED), ``M_BG`` (3) gyro bias, ``M_X`` (3) = ``M_VN``, ``M_VE``,
+``M_YAW`` (the yaw entry is refreshed from R at each fusion; the current yaw is
+always ``atan2(R10, R00)``), ``M_P`` (9, row-major 3x3 covariance), ``M_W`` weight,
+``M_INN`` (2) last innovation, ``M_NIS`` last normalised innovation squared,
+``M_FN`` (3) low-passed NED specific force.
 """
 
 from __future__ import annotations
@@ -97,6 +102,7 @@ H_GT = 11
 H_STILL = 12  # 1 while the last GPS speed says the vehicle stands still
 H_NSTILL = 13  # still IMU samples averaged into the gyro bias so far
 H_TSINCE = 14  # seconds of IMU prediction since the last GPS velocity
+H_MOVED = 15  # 1 once a GPS speed above C_MOVED_SPEED was seen (ends the rest calibration)
 H_PEND = 16  # 7: IMU increments accumulated by gsf_step: sum dt, sum gyro dt (3), sum accel dt (3)
 H_SIZE = 24
 M_R = 0  # 9
@@ -134,7 +140,8 @@ C_STILL_SPEED = 16  # GPS horizontal speed below which the vehicle may be at res
 C_STILL_RATE = 17  # ... and |gyro| below this [rad/s]: the gyro reading is its bias
 C_STILL_TAU = 18  # at rest the gyro bias is a running mean, then a low-pass of this [s]
 C_GAP = 19  # after a GPS gap longer than this [s] the velocity states restart from the fix
-N_CFG = 20
+C_MOVED_SPEED = 20  # the gyro-bias rest calibration ends at the first GPS speed above this [m/s]
+N_CFG = 24
 
 
 def gsf_config(
@@ -159,8 +166,17 @@ def gsf_config(
     still_rate_dps: float = 3.0,
     still_tau_s: float = 20.0,
     gap_s: float = 3.0,
+    moved_speed: float = 1.0,
 ) -> np.ndarray:
     """Tuning array for the step functions (see the ``C_*`` indices)."""
+    for name, v in (("acc_tau_s", acc_tau_s), ("gps_acc_tau_s", gps_acc_tau_s), ("vel_min_sd", vel_min_sd),
+                    ("gate_sigma", gate_sigma), ("gps_acc_max_dt_s", gps_acc_max_dt_s), ("gap_s", gap_s)):  # fmt: skip
+        if not v > 0.0:
+            raise ValueError(f"gsf_config: {name} must be > 0, got {v}")
+    for name, v in (("tilt_gain", tilt_gain), ("bias_gain", bias_gain), ("vel_noise", vel_noise),
+                    ("yaw_noise", yaw_noise), ("still_tau_s", still_tau_s), ("weight_min", weight_min)):  # fmt: skip
+        if not v >= 0.0:
+            raise ValueError(f"gsf_config: {name} must be >= 0, got {v}")
     c = np.zeros(N_CFG)
     c[C_TILT_GAIN] = tilt_gain
     c[C_BIAS_GAIN] = bias_gain
@@ -182,6 +198,7 @@ def gsf_config(
     c[C_STILL_RATE] = math.radians(still_rate_dps)
     c[C_STILL_TAU] = still_tau_s
     c[C_GAP] = gap_s
+    c[C_MOVED_SPEED] = moved_speed
     return c
 
 
@@ -367,9 +384,11 @@ def gsf_predict(s: np.ndarray, cfg: np.ndarray, dt: float, gyro: np.ndarray, acc
         s[H_GACC] = 0.0
         s[H_GACC + 1] = 0.0
         s[H_STILL] = 0.0
-    if s[H_STILL] != 0.0 and cfg[C_STILL_TAU] > 0.0:
+    if s[H_STILL] != 0.0 and s[H_MOVED] == 0.0 and cfg[C_STILL_TAU] > 0.0:
         # at rest the gyro measures its bias (earth rate, < 0.005 deg/s, neglected):
-        # running mean over the still samples, then a low-pass of time constant C_STILL_TAU
+        # running mean over the still samples, then a low-pass of time constant
+        # C_STILL_TAU. Only before the vehicle first moves: a hover with a slow yaw
+        # would look the same and teach the turn rate as bias.
         if math.sqrt(gyro[0] * gyro[0] + gyro[1] * gyro[1] + gyro[2] * gyro[2]) < cfg[C_STILL_RATE]:
             s[H_NSTILL] += 1.0
             c = max(dt / cfg[C_STILL_TAU], 1.0 / s[H_NSTILL])
@@ -491,7 +510,10 @@ def gsf_fuse_velocity(s: np.ndarray, cfg: np.ndarray, t_s: float, vn: float, ve:
     gap = s[H_TSINCE]
     s[H_TSINCE] = 0.0
     _gps_acceleration(s, cfg, t_s, vn, ve)
-    s[H_STILL] = 1.0 if math.sqrt(vn * vn + ve * ve) < cfg[C_STILL_SPEED] else 0.0
+    speed = math.sqrt(vn * vn + ve * ve)
+    s[H_STILL] = 1.0 if speed < cfg[C_STILL_SPEED] else 0.0
+    if speed > cfg[C_MOVED_SPEED]:
+        s[H_MOVED] = 1.0
     if s[H_TILT_OK] == 0.0:
         return False
     r = max(var, cfg[C_VEL_MIN_SD] * cfg[C_VEL_MIN_SD]) if math.isfinite(var) else cfg[C_VEL_MIN_SD] ** 2
