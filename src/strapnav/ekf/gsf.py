@@ -10,8 +10,8 @@ A Gaussian-sum filter over ``N`` (default 5) yaw hypotheses. Each model ``k`` is
   otherwise tilts the AHRS in every sustained turn or acceleration (multirotor
   thrust tilt, fixed-wing centripetal acceleration); low-passing in NED rather than
   body axes keeps the filter lag from turning with the body in a roll-in. While
-  the GPS speed says the vehicle stands still before it first moves, the gyro bias
-  is the running mean of the gyro. Tilt never comes from a magnetometer.
+  the GPS speed says the vehicle stands still (or hovers) and the gyro reads below
+  3 deg/s, the gyro bias is the running mean of the gyro. Tilt never comes from a magnetometer.
 * a 3-state EKF ``x = [v_N, v_E, yaw]``: prediction ``v += (R_k Δv_b)_NE`` (the
   accelerometer's velocity increment rotated by the model's attitude), yaw from
   ``R_k``; update with GPS north/east velocity (``H = [I_2 0]``). The yaw correction
@@ -140,7 +140,7 @@ C_STILL_SPEED = 16  # GPS horizontal speed below which the vehicle may be at res
 C_STILL_RATE = 17  # ... and |gyro| below this [rad/s]: the gyro reading is its bias
 C_STILL_TAU = 18  # at rest the gyro bias is a running mean, then a low-pass of this [s]
 C_GAP = 19  # after a GPS gap longer than this [s] the velocity states restart from the fix
-C_MOVED_SPEED = 20  # the gyro-bias rest calibration ends at the first GPS speed above this [m/s]
+C_MOVED_SPEED = 20  # the rest calibration ends at the first GPS speed above this [m/s] (inf: never)
 N_CFG = 24
 
 
@@ -166,7 +166,7 @@ def gsf_config(
     still_rate_dps: float = 3.0,
     still_tau_s: float = 20.0,
     gap_s: float = 3.0,
-    moved_speed: float = 1.0,
+    moved_speed: float = math.inf,
 ) -> np.ndarray:
     """Tuning array for the step functions (see the ``C_*`` indices)."""
     for name, v in (("acc_tau_s", acc_tau_s), ("gps_acc_tau_s", gps_acc_tau_s), ("vel_min_sd", vel_min_sd),
@@ -387,8 +387,9 @@ def gsf_predict(s: np.ndarray, cfg: np.ndarray, dt: float, gyro: np.ndarray, acc
     if s[H_STILL] != 0.0 and s[H_MOVED] == 0.0 and cfg[C_STILL_TAU] > 0.0:
         # at rest the gyro measures its bias (earth rate, < 0.005 deg/s, neglected):
         # running mean over the still samples, then a low-pass of time constant
-        # C_STILL_TAU. Only before the vehicle first moves: a hover with a slow yaw
-        # would look the same and teach the turn rate as bias.
+        # C_STILL_TAU. A hover counts as rest too (it helps on real copter logs), so a
+        # slow hover yaw below C_STILL_RATE is partly learnt as bias; a finite
+        # C_MOVED_SPEED limits the learning to before the first motion instead.
         if math.sqrt(gyro[0] * gyro[0] + gyro[1] * gyro[1] + gyro[2] * gyro[2]) < cfg[C_STILL_RATE]:
             s[H_NSTILL] += 1.0
             c = max(dt / cfg[C_STILL_TAU], 1.0 / s[H_NSTILL])
