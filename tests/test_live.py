@@ -610,16 +610,19 @@ def test_serial_pty_live_equals_replay(tmp_path: Path) -> None:
         assert parse_connection(name, 57600).kind == "serial"
         csv = tmp_path / "pty.csv"
         live = subprocess.Popen(_cli("live", name, "--baud", "57600", "-o", str(csv), "--idle-exit", "2",
-                                     "--heartbeat-timeout", "20"),
+                                     "--heartbeat-timeout", "20", "--link-timeout", "0.5"),
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 env=dict(os.environ, PYTHONUNBUFFERED="1"))
         try:
             v = VehicleStandIn(recs, _PtyVehicleLink(master), speed=10.0, wait_timeout_s=20)
             st = v.run()
-            time.sleep(0.5)  # let live read the last bytes before the device goes away
+            # live has taken every packet once it reports the silence after the flight;
+            # only then does the device go away (event-driven, no timed sleep)
+            seen = _wait_line(live, "link lost: no packets for", 60)
             os.close(master)
             master = -1
             out, err = live.communicate(timeout=30)
+            err = seen + err
         finally:
             if live.poll() is None:
                 live.kill()
@@ -692,15 +695,17 @@ def test_link_loss_and_reconnect(flight, tmp_path: Path, transport: str) -> None
         procs.append(live)
         s1.communicate(timeout=60)
         assert s1.returncode == 0
-        time.sleep(1.5)  # silence: longer than --link-timeout, nothing listening on TCP
+        # event-driven, not timed: the vehicle comes back once live has reported the loss
+        seen = _wait_line(live, "link lost: no packets for", 60)
         s2 = stream(part2)
         procs.append(s2)
         _, s2_err = s2.communicate(timeout=60)
         assert s2.returncode == 0, s2_err
         assert "requests answered: COMMAND_LONG 511" in s2_err  # live asked again after the gap
-        time.sleep(1.0)
+        seen += _wait_line(live, "link lost: no packets for", 60)  # silent again after the flight
         live.send_signal(signal.SIGINT)
         out, err = live.communicate(timeout=30)
+        err = seen + err
     finally:
         for p in procs:
             if p.poll() is None:
@@ -713,7 +718,7 @@ def test_link_loss_and_reconnect(flight, tmp_path: Path, transport: str) -> None
     # lost twice: the gap, and the silence after the flight until the SIGINT
     assert len(summary) == 1 and summary[0].startswith("link lost 2 time(s), longest silence ")
     assert "(still lost at the end)" in summary[0]
-    assert float(summary[0].split("longest silence ")[1].split(" s")[0]) >= 1.5
+    assert float(summary[0].split("longest silence ")[1].split(" s")[0]) >= 0.5  # --link-timeout
     if transport == "tcp":
         # each stream process closed its connection when done; live reconnected to the second
         assert "2 disconnect(s), 1 reconnect(s)" in summary[0]
