@@ -7,7 +7,7 @@ is IMU steps per second of the whole replay (alignment, schedule, filter), print
 ratio to the filterpy engine measured in the same run. The two fast paths report the
 best of ``--repeat`` runs (as ``timeit`` does); all kernel times are printed.
 
-    python scripts/bench_filter.py [--duration 3600] [--rate 200]
+    python scripts/bench_filter.py [--duration 3600] [--rate 200] [--baseline-src OLD/src]
 """
 
 from __future__ import annotations
@@ -20,6 +20,21 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+BASELINE = """
+import json, sys, time
+from strapnav.sim import simulate
+try:
+    from strapnav.pipeline import replay
+except ImportError:  # before the pipeline package
+    from strapnav.ekf.runner import replay
+r = simulate("multirotor", seed=0, duration_s=float(sys.argv[1]), imu_rate_hz=float(sys.argv[2]))
+replay(simulate("multirotor", seed=0, duration_s=20.0, imu_rate_hz=float(sys.argv[2])).log)
+runs = []
+for _ in range(int(sys.argv[4])):
+    t0 = time.perf_counter(); replay(r.log); runs.append(time.perf_counter() - t0)
+json.dump({"steps": len(r.log.imu), "runs": runs}, open(sys.argv[3], "w"))
+"""
 
 PLAIN = """
 import json, sys, time
@@ -38,6 +53,9 @@ def main() -> int:
     ap.add_argument("--engine-s", type=float, default=300.0, help="prefix replayed by the filterpy engine [s]")
     ap.add_argument("--plain-s", type=float, default=30.0, help="prefix replayed by plain numpy [s]")
     ap.add_argument("--repeat", type=int, default=3, help="runs of the fast paths; the best is reported")
+    ap.add_argument("--baseline-src", metavar="DIR",
+                    help="also time the compiled kernel of another checkout's src/ (e.g. a git worktree of an "
+                         "older commit) on the same flight, in this run")
     args = ap.parse_args()
 
     from strapnav.pipeline import replay
@@ -73,11 +91,24 @@ def main() -> int:
                        check=True, env=env)
         plain = json.loads(out.read_text())
     p_rate = plain["steps"] / plain["s"]
+    base = None
+    if args.baseline_src:
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "base.json"
+            env = dict(os.environ, PYTHONPATH=str(Path(args.baseline_src).resolve()))
+            subprocess.run([sys.executable, "-c", BASELINE, str(args.duration), str(args.rate), str(out),
+                            str(args.repeat)], check=True, env=env)
+            base = json.loads(out.read_text())
 
     print(f"\n{'path':34s} {'IMU steps':>10s} {'time [s]':>9s} {'steps/s':>11s} {'vs filterpy':>11s}")
     print(f"{'compiled kernel (replay default)':34s} {len(r.log.imu):10,d} {k_s:9.2f} {k_rate:11,.0f} {k_rate / e_rate:10.1f}x")
     print(f"{'filterpy engine (live path)':34s} {len(short.log.imu):10,d} {e_s:9.2f} {e_rate:11,.0f} {1.0:10.1f}x")
     print(f"{'plain numpy (STRAPNAV_NO_NUMBA=1)':34s} {plain['steps']:10,d} {plain['s']:9.2f} {p_rate:11,.0f} {p_rate / e_rate:10.2f}x")
+    if base is not None:
+        b_s = min(base["runs"])
+        b_rate = base["steps"] / b_s
+        print(f"{'baseline kernel (' + Path(args.baseline_src).name + ')':34s} {base['steps']:10,d} {b_s:9.2f} "
+              f"{b_rate:11,.0f} {b_rate / e_rate:10.1f}x   (this kernel: {k_rate / b_rate:.2f}x the baseline)")
     print(f"\nkernel solution: {len(sol):,} rows; {int(sol.innovations.used.sum()):,} updates; "
           f"kernel replay times over {args.repeat} runs: {', '.join(f'{v:.2f}' for v in k_runs)} s")
     return 0

@@ -100,10 +100,7 @@ LOGS = sorted(MANIFEST)
 #: (test, log) -> reason: failures seen on the filter as of this file's last change,
 #: kept as non-strict xfails so the suite stays green while they are worked on. Remove an
 #: entry when its test passes.
-KNOWN_FAILURES = {
-    ("tracks", "DKLA_log171.bin"): "the vehicle tumbles at 239.1 s (|gyro| > 10 rad/s, |accel| ~108 m/s^2, "
-    "beyond the decimated 49 Hz IMU); the filter leaves GPS until it re-initialises at ~248.6 s",
-}
+KNOWN_FAILURES: dict[tuple[str, str], str] = {}
 
 
 def logs_for(test: str) -> list:
@@ -271,14 +268,33 @@ def test_pyulog_absolute_timestamps() -> None:
 _SOL: dict[str, tuple] = {}
 
 
-def replayed(name: str) -> tuple:  # (log, Solution)
+def replayed(name: str, whole: bool = False) -> tuple:  # (log, Solution)
+    """The log and its solution; the rows of the log's main boot segment unless ``whole``
+    (a log with an autopilot reboot has one aligned run per boot segment)."""
     if name not in _SOL:
-        from strapnav.ekf.runner import replay
         from strapnav.io import open_log
+        from strapnav.pipeline import replay
 
         log = open_log(shared_log(name), quiet=True)
         _SOL[name] = (log, replay(log))
-    return _SOL[name]
+    log, sol = _SOL[name]
+    return (log, sol) if whole else (log, sol.main_segment())
+
+
+def test_reboot_segments_each_aligned_on_their_own_clock() -> None:
+    """PHX reboots mid-log: both boot segments are filtered (none dropped), each on its
+    own boot clock from its own alignment, in one NED frame."""
+    log, sol = replayed("PHX_2018-09-17_16-44-06.tlog", whole=True)
+    segs = sol.meta["segments"]
+    assert len(log.boot_segments) == 2 and [s["segment"] for s in segs] == [1, 2]
+    for sg, seg_log in zip(segs, log.boot_segments, strict=True):
+        a, b = sg["rows"]
+        t = sol.t_us[a:b]
+        assert b - a > 100 and np.all(np.diff(t) > 0) and np.isin(t, seg_log.imu.t_us).all()
+        assert sg["main"] == (seg_log is log)
+    # each later segment starts with a reset row; one origin for all rows
+    assert sol.flags[segs[1]["rows"][0]] & 4
+    assert np.abs(sol.ned[:, :2]).max() < 200.0
 
 
 @pytest.mark.parametrize("name", LOGS)
@@ -414,3 +430,34 @@ def test_copter_gate(name: str, channel: str) -> None:
     value, n = gate_value(name, channel)
     assert n > 100
     assert value <= THRESHOLDS[channel], f"{name} {channel}: RMS {value:.3f} > {THRESHOLDS[channel]}"
+
+
+def test_after_a_crash_sigma_and_flags_tell_the_truth() -> None:
+    """DKLA tumbles at 239.1 s (|gyro| > 10 rad/s, |accel| ~108 m/s^2) and lies on the
+    ground after it. The solution must not run away from GPS while claiming metres:
+    every row after the crash is within 5 sigma (plus the fix's own accuracy) of GPS, or
+    it says why (a reset, violent-motion, coasting or widened-sigma flag), and the summary
+    names what happened."""
+    from strapnav.earth import geodetic_to_ned
+    from strapnav.ekf.state import FLAG_GPS_COAST, FLAG_GPS_INFLATED, FLAG_RESET, FLAG_VIOLENT
+    from strapnav.output import summary_lines
+
+    log, sol = replayed("DKLA_log171.bin")
+    g = log.gps.select(log.gps.good())
+    tg = g.t_us * 1e-6
+    ned_g = geodetic_to_ned(g.llh, sol.origin_llh)
+    t = sol.t_us * 1e-6
+    after = t > 239.1
+    assert after.sum() > 500
+    gn = np.interp(t[after], tg, ned_g[:, 0])
+    ge = np.interp(t[after], tg, ned_g[:, 1])
+    dist = np.hypot(sol.ned[after, 0] - gn, sol.ned[after, 1] - ge)
+    sd_h = np.hypot(sol.sd_pos_ned[after, 0], sol.sd_pos_ned[after, 1])
+    hacc = np.interp(t[after], tg, np.where(np.isfinite(g.hacc), g.hacc, 2.0))
+    told = (sol.flags[after] & (FLAG_RESET | FLAG_VIOLENT | FLAG_GPS_INFLATED | FLAG_GPS_COAST)) != 0
+    ok = (dist <= 5.0 * sd_h + 3.0 * hacc) | told
+    # the rest is the first second of each spell of rejections (gps.inflate_after_s),
+    # before sigma is widened: 0.7 s in two spells, up to 33 m
+    assert ok.mean() >= 0.93, f"{100 * (1 - ok.mean()):.1f} % of rows after the crash off GPS, unflagged"
+    assert dist.max() < 60.0  # (it ran 300 m away before sigma followed the innovations)
+    assert any("violent motion beyond the IMU model" in ln for ln in summary_lines(sol, log))

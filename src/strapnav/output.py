@@ -18,6 +18,8 @@ from .ekf.state import (
     E_POS,
     E_VEL,
     FLAG_GPS_COAST,
+    FLAG_GPS_INFLATED,
+    FLAG_VIOLENT,
     I_H,
     I_LAT,
     I_LON,
@@ -151,6 +153,11 @@ def summary_lines(sol, log=None) -> list[str]:  # noqa: ANN001 - Solution / Sens
             f"mean NIS {s['mean_nis']:.2f} (dof {s['dof']:.0f})"
         )
     lines.append(final_sigma_line(sol.sd_pos_ned[-1], sol.sd_vel[-1], sol.sd_euler[-1]))
+    n_violent = int(np.count_nonzero(sol.flags & FLAG_VIOLENT))
+    n_infl = int(np.count_nonzero(sol.flags & FLAG_GPS_INFLATED))
+    if n_violent or n_infl:
+        lines.append(f"  violent motion beyond the IMU model at {n_violent} rows, GPS rejected long enough to "
+                     f"widen sigma at {n_infl} rows (flags 16 / 32)")
     coast = float(np.mean((sol.flags & FLAG_GPS_COAST) != 0))
     if coast > 0:
         lines.append(f"  coasting without GPS position for {100 * coast:.1f} % of rows")

@@ -41,6 +41,11 @@ class ImuParams:
     #: an IMU gap longer than this is not predicted across: the filter re-initialises
     #: after it (replay and live alike; not in sparse mode, where gaps are the norm) [s]
     max_gap_s: float = 2.5
+    #: violent motion (an impact, a tumble, a clipping sensor): an IMU step whose
+    #: |body rate| [rad/s] or |specific force| [m/s^2] exceeds these gets its whole size
+    #: as extra velocity/attitude uncertainty and sets FLAG_VIOLENT
+    violent_gyro: float = 10.0
+    violent_accel: float = 49.0
 
 
 @dataclass
@@ -79,6 +84,9 @@ class GpsParams:
     gate_vel: float = 0.99999
     #: after this long with every fix rejected, reset position/velocity to GPS [s]
     reset_after_s: float = 5.0
+    #: after this long with every fix rejected, widen the position/velocity covariance
+    #: to the fixes' innovations (sigma honest while the filter is off) [s]
+    inflate_after_s: float = 1.0
     #: fuse GPS velocity
     use_vel: bool = True
 

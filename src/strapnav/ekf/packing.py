@@ -25,7 +25,10 @@ P_GB_SIGMA_H, P_GB_SIGMA_V, P_GB_TAU, P_BARO_WALK = 28, 29, 30, 31
 P_SPARSE = 32
 #: an IMU gap longer than this re-initialises the filter (not in sparse mode) [s]
 P_MAX_GAP = 33
-N_P = 34
+#: violent motion: |gyro| [rad/s], |accel| [m/s^2] beyond which the model's noise does not cover a step
+P_VIOLENT_GYRO, P_VIOLENT_ACCEL = 34, 35
+P_GPS_INFLATE = 36
+N_P = 37
 
 def pack(params: FilterParams) -> np.ndarray:
     """The parameter vector the model, aiding and kernel functions take as ``p``."""
@@ -58,8 +61,11 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_BARO_WALK] = bp.bias_walk
     p[P_SPARSE] = 1.0 if ip.sparse else 0.0
     p[P_MAX_GAP] = ip.max_gap_s
+    p[P_VIOLENT_GYRO] = ip.violent_gyro
+    p[P_VIOLENT_ACCEL] = ip.violent_accel
     p[P_BARO_PERIOD] = 1.0 / bp.max_rate_hz
     p[P_GPS_RESET] = gp.reset_after_s
+    p[P_GPS_INFLATE] = gp.inflate_after_s
     p[P_USE_MAG] = 1.0 if mp.use else 0.0
     p[P_USE_BARO] = 1.0 if bp.use else 0.0
     p[P_USE_GPS_VEL] = 1.0 if gp.use_vel else 0.0

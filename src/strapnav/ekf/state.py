@@ -87,7 +87,8 @@ BLOCKS = {"pos": POS, "vel": VEL, "att": ATT, "ba": BA, "bg": BG, "gps_bias": GP
 # ------------------------------------------------------ aux (non-Kalman memory)
 A_MAG_OFFSET, A_BARO_OFFSET, A_LAST_MAG, A_LAST_BARO, A_LAST_POS_OK, A_BARO_VALID = range(6)
 A_POS_REJECT_SINCE, A_LAST_VEL_OK, A_RESETS = 6, 7, 8
-N_AUX = 9
+A_INFLATED = 9  #: GPS covariance widened since the last update (cleared by the step)
+N_AUX = 10
 
 # -------------------------------------------- work (scalars of the step routine)
 W_COV_ACC = 0  #: covariance interval accumulated since the last flush [s]
@@ -110,5 +111,7 @@ FLAG_GPS_COAST = 1  #: no GPS position accepted in the last 2 s
 FLAG_GIMBAL = 2  #: |pitch| within 1 deg of 90 deg: Euler rates near singular (eq. 2.38)
 FLAG_RESET = 4  #: position/velocity reset to GPS, or re-initialised, since the previous row
 FLAG_MAG_USED = 8  #: a magnetometer heading was fused since the previous row
+FLAG_VIOLENT = 16  #: violent motion beyond the IMU model since the previous row (sigma inflated)
+FLAG_GPS_INFLATED = 32  #: fixes rejected for gps.inflate_after_s: sigma widened to them
 FLAG_NAMES = {FLAG_GPS_COAST: "gps_coast", FLAG_GIMBAL: "gimbal", FLAG_RESET: "reset",
-              FLAG_MAG_USED: "mag_used"}
+              FLAG_MAG_USED: "mag_used", FLAG_VIOLENT: "violent", FLAG_GPS_INFLATED: "gps_inflated"}

@@ -27,17 +27,22 @@ import numpy as np
 from . import aiding
 from ._jit import jit
 from .model import accumulate_transition, propagate, propagate_covariance
-from .packing import P_COV_PERIOD, P_GPS_DELAY, P_MAX_GAP, P_SPARSE
+from .packing import P_COV_PERIOD, P_GPS_DELAY, P_MAX_GAP, P_SPARSE, P_VIOLENT_ACCEL, P_VIOLENT_GYRO
 from .state import (
+    A_INFLATED,
     A_LAST_POS_OK,
     A_RESETS,
+    E_ATT0,
     E_N,
     E_VE,
+    E_VEL0,
     E_VN,
     FLAG_GIMBAL,
     FLAG_GPS_COAST,
+    FLAG_GPS_INFLATED,
     FLAG_MAG_USED,
     FLAG_RESET,
+    FLAG_VIOLENT,
     I_PITCH,
     I_VD,
     I_VE,
@@ -168,9 +173,28 @@ def imu_step(x: np.ndarray, P: np.ndarray, w: np.ndarray, hist_t: np.ndarray, hi
         for i in range(3):
             w[W_GYRO + i] = gyro[i]
             w[W_ACCEL + i] = accel[i]
-        if w[W_COV_ACC] >= p[P_COV_PERIOD] - 1e-9:
+        if violent(gyro, accel, p):
+            # beyond what the model covers (an impact, a tumble, a clipping sensor): the
+            # interval's specific force and rate may be wrong by their whole size, and
+            # the covariance says so at once
+            flush(x, P, w, p, smooth, phi_acc)
+            a2 = (accel[0] ** 2 + accel[1] ** 2 + accel[2] ** 2) * dt * dt
+            g2 = (gyro[0] ** 2 + gyro[1] ** 2 + gyro[2] ** 2) * dt * dt
+            for i in range(3):
+                P[E_VEL0 + i, E_VEL0 + i] += a2
+                P[E_ATT0 + i, E_ATT0 + i] += g2
+            w[W_FLAGS] = int(w[W_FLAGS]) | FLAG_VIOLENT
+        elif w[W_COV_ACC] >= p[P_COV_PERIOD] - 1e-9:
             flush(x, P, w, p, smooth, phi_acc)
     push_history(x, w, hist_t, hist_x, t_us)
+
+
+@jit
+def violent(gyro: np.ndarray, accel: np.ndarray, p: np.ndarray) -> bool:
+    """|body rate| or |specific force| beyond ``imu.violent_gyro`` / ``imu.violent_accel``."""
+    g2 = gyro[0] ** 2 + gyro[1] ** 2 + gyro[2] ** 2
+    a2 = accel[0] ** 2 + accel[1] ** 2 + accel[2] ** 2
+    return g2 > p[P_VIOLENT_GYRO] ** 2 or a2 > p[P_VIOLENT_ACCEL] ** 2
 
 
 @jit
@@ -203,6 +227,9 @@ def fuse(
         f |= FLAG_RESET
     if acc and kind == K_MAG:
         f |= FLAG_MAG_USED
+    if aux[A_INFLATED] != 0.0:
+        f |= FLAG_GPS_INFLATED
+        aux[A_INFLATED] = 0.0
     w[W_FLAGS] = f
     if acc or reset:
         back = lookback_us(p) + int(HISTORY_SHIFT_STEPS * 1e6 * w[W_DT_IMU])

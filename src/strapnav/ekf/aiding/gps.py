@@ -16,6 +16,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ...earth import geodetic_to_ned
@@ -30,11 +32,13 @@ from ..packing import (
     P_GATE_VEL3,
     P_GB_SIGMA_H,
     P_GB_SIGMA_V,
+    P_GPS_INFLATE,
     P_GPS_RESET,
     P_RESET_VEL_SIGMA,
     P_USE_GPS_VEL,
 )
 from ..state import (
+    A_INFLATED,
     A_LAST_POS_OK,
     A_LAST_VEL_OK,
     A_POS_REJECT_SINCE,
@@ -194,6 +198,9 @@ def pos_after(
         return False
     if aux[A_POS_REJECT_SINCE] < 0.0:
         aux[A_POS_REJECT_SINCE] = t_s
+    if t_s - aux[A_POS_REJECT_SINCE] >= p[P_GPS_INFLATE] and t_s - aux[A_LAST_POS_OK] >= p[P_GPS_INFLATE]:
+        if inflate_to_innovation(x, P, z_in, r_in, p, ref_e, c_ref):
+            aux[A_INFLATED] = 1.0
     if t_s - aux[A_POS_REJECT_SINCE] >= p[P_GPS_RESET] and t_s - aux[A_LAST_POS_OK] >= p[P_GPS_RESET]:
         zp, _ = position_model(x, ref_e, c_ref)
         dx = np.zeros(N_ERROR)
@@ -222,6 +229,39 @@ def pos_after(
         aux[A_RESETS] += 1.0
         return True
     return False
+
+
+@jit
+def inflate_to_innovation(x: np.ndarray, P: np.ndarray, z_in: np.ndarray, r_in: np.ndarray, p: np.ndarray,
+                          ref_e: np.ndarray, c_ref: np.ndarray) -> bool:
+    """Every fix rejected for ``gps.inflate_after_s``: the filter is further from GPS than
+    its covariance allows. Scale the position and velocity rows and columns of P (a
+    congruence, so P stays positive definite) until this fix's NIS is at the gate: the
+    sigma then says how far off the solution may be, and the next consistent fix is
+    fused rather than rejected."""
+    zp, H = position_model(x, ref_e, c_ref)
+    S = np.zeros((3, 3))
+    for a in range(3):
+        for b in range(3):
+            v = 0.0
+            for i in range(N_ERROR):
+                hi = H[a, i]
+                if hi != 0.0:
+                    for j in range(N_ERROR):
+                        v += hi * P[i, j] * H[b, j]
+            S[a, b] = v
+        S[a, a] += r_in[a]
+    y = z_in[:3] - zp
+    nis = y @ np.linalg.solve(S, y)
+    gate = p[P_GATE_POS3]
+    if not (nis > gate):
+        return False
+    k = math.sqrt(nis / gate)
+    for i in range(E_POS0, E_VEL0 + 3):
+        for j in range(N_ERROR):
+            P[i, j] *= k
+            P[j, i] *= k
+    return True
 
 
 @jit
