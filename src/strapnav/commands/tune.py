@@ -5,6 +5,11 @@ Maximises the innovation log-likelihood of the aiding updates over all logs
 1-sigma, the GPS delay profile and the NIS per aiding source before and after, and
 writes a params file that ``replay --params`` reads. Starting values: ``--params`` (or
 the defaults) with the usual ``--no-mag``/``--no-baro``/``--gps-delay`` overrides.
+
+Exit codes: 0 with the params file written; 2 for bad input, and 2 when the fitted set
+is less likely than the start (the report is still printed, nothing is written, one
+line on stderr says why): a script that runs ``tune && replay --params`` then stops
+instead of replaying with the old file or a worse one.
 """
 
 from __future__ import annotations
@@ -16,16 +21,22 @@ from ..errors import InputError
 from .replay import add_filter_arguments, load_params
 
 HELP = "fit the filter's noise parameters and GPS delay to flight logs (writes a params file)"
+EPILOG = ("Parameters the logs do not determine (1-sigma worse than a factor 3) are kept at "
+          "their start value and marked so. If the fitted set is less likely than the start "
+          "(higher innovation NLL), nothing is written: the report is printed, one line on "
+          "stderr says so, and the exit code is 2.")
 
 
 #: the defaults of strapnav.tuning.fit, repeated here so that building the command line
 #: does not import scipy.optimize (tests/test_tune.py checks they agree)
 DEFAULT_TUNABLES = ("imu.accel_noise", "imu.gyro_noise", "imu.accel_bias_walk", "imu.gyro_bias_walk",
-                    "gps.pos_scale", "gps.vel_scale", "mag.heading_sigma", "baro.sigma")
+                    "gps.pos_scale", "gps.vel_scale", "gps.bias_sigma_h", "gps.bias_sigma_v",
+                    "gps.bias_tau_s", "mag.heading_sigma", "baro.sigma")
 DEFAULT_SOURCES = ("gps_pos", "gps_vel", "mag", "baro")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.epilog = EPILOG
     p.add_argument("logs", nargs="+", metavar="LOG", help="DataFlash .bin, MAVLink .tlog or PX4 .ulg")
     p.add_argument("-o", "--output", metavar="OUT.toml",
                    help="params file to write (default: strapnav_out/<first log>_tuned.toml)")
@@ -94,6 +105,9 @@ def run(args: argparse.Namespace) -> int:
                progress=lambda m: note(m, args.quiet))
     for line in res.lines():
         print(line)
+    if res.refused:
+        raise InputError(f"the fitted parameters are less likely than the start (innovation NLL "
+                         f"{res.nll_start:.1f} -> {res.nll_end:.1f}); nothing written to {out}")
     out.parent.mkdir(parents=True, exist_ok=True)
     res.params.save(out, header=res.header())
     print(f"wrote {out}")

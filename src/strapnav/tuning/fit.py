@@ -102,15 +102,22 @@ class Tunable:
     source: str | None = None
 
 
+#: Bounds are sanity limits, far outside anything a working sensor gives, so that a fit
+#: on real logs never stops on one (a parameter the logs cannot pin is kept at its start
+#: value instead, see :func:`tune`); the magnetometer sigma is capped near pi (a heading
+#: error cannot exceed it) and the GPS correlation time near 12 days.
 TUNABLES: dict[str, Tunable] = {t.name: t for t in (
-    Tunable("imu.accel_noise", 1e-4, 10.0, "m/s^2/sqrt(Hz)"),
-    Tunable("imu.gyro_noise", 1e-6, 1.0, "rad/s/sqrt(Hz)"),
-    Tunable("imu.accel_bias_walk", 1e-7, 1.0, "m/s^3/sqrt(Hz)"),
-    Tunable("imu.gyro_bias_walk", 1e-9, 0.1, "rad/s^2/sqrt(Hz)"),
-    Tunable("gps.pos_scale", 0.01, 20.0, "", "gps_pos"),
-    Tunable("gps.vel_scale", 0.02, 50.0, "", "gps_vel"),
-    Tunable("mag.heading_sigma", 1e-3, 3.0, "rad", "mag"),
-    Tunable("baro.sigma", 0.01, 30.0, "m", "baro"),
+    Tunable("imu.accel_noise", 1e-5, 100.0, "m/s^2/sqrt(Hz)"),
+    Tunable("imu.gyro_noise", 1e-7, 10.0, "rad/s/sqrt(Hz)"),
+    Tunable("imu.accel_bias_walk", 1e-9, 10.0, "m/s^3/sqrt(Hz)"),
+    Tunable("imu.gyro_bias_walk", 1e-11, 1.0, "rad/s^2/sqrt(Hz)"),
+    Tunable("gps.pos_scale", 1e-3, 100.0, "", "gps_pos"),
+    Tunable("gps.vel_scale", 1e-3, 100.0, "", "gps_vel"),
+    Tunable("gps.bias_sigma_h", 1e-3, 1e3, "m", "gps_pos"),
+    Tunable("gps.bias_sigma_v", 1e-3, 1e3, "m", "gps_pos"),
+    Tunable("gps.bias_tau_s", 0.2, 1e6, "s", "gps_pos"),
+    Tunable("mag.heading_sigma", 1e-4, 3.0, "rad", "mag"),
+    Tunable("baro.sigma", 1e-3, 100.0, "m", "baro"),
 )}
 DEFAULT_TUNABLES: tuple[str, ...] = tuple(TUNABLES)
 
@@ -398,7 +405,10 @@ class Evaluator:
 # ------------------------------------------------------------------- the fit
 @dataclass
 class TuneResult:
-    """Everything :func:`tune` found; ``params`` is ready for ``replay --params``."""
+    """Everything :func:`tune` found; ``params`` is ready for ``replay --params``.
+
+    ``refused``: the fitted set was less likely than the start (``nll_end`` >
+    ``nll_start``); ``params`` is then the start and ``rejected`` the fitted set."""
 
     params: FilterParams
     start: FilterParams
@@ -406,33 +416,60 @@ class TuneResult:
     sources: tuple[str, ...]
     before: SourceStats  # start params as given (their own gates), fit window
     after: SourceStats  # tuned params (the start's gates), fit window
-    nll_start: float  # objective (open gates) at the start
-    nll_end: float
-    log_sigma: dict[str, float]  # conditional 1-sigma of ln(value)
+    nll_start: float  # objective (open gates) at the start as given
+    nll_end: float  # objective (open gates) at the fitted set as written
+    log_sigma: dict[str, float]  # 1-sigma of ln(value) (marginal within the GPS error model)
     delay: DelayProfile | None
     n_evals: int
     elapsed_s: float
     logs: list[str]
     motion: str
     history: list[str] = field(default_factory=list)
+    #: parameters the logs do not determine, kept at their start value (name -> why)
+    held: dict[str, str] = field(default_factory=dict)
+    #: fitted parameters that ended within a factor 1.05 of a bound of :data:`TUNABLES`
+    at_bound: tuple[str, ...] = ()
+    refused: bool = False
+    rejected: FilterParams | None = None
+    #: parameters whose likelihood was highest at a bound (name -> that bound): set to the
+    #: value nearest their start within ``LR_95`` of the best (the logs bound them on one side)
+    one_sided: dict[str, float] = field(default_factory=dict)
 
     def determined(self, name: str) -> bool:
         """True when the logs pin the parameter to better than a factor ~3 (1-sigma)."""
+        if name in self.held:
+            return False
         s = self.log_sigma.get(name, math.inf)
         return math.isfinite(s) and s < math.log(3.0)
 
     def lines(self) -> list[str]:
+        fitted = self.rejected if self.refused and self.rejected is not None else self.params
         out = [f"tuned on {len(self.logs)} log(s): {', '.join(Path(x).name for x in self.logs)}",
-               f"objective (innovation NLL, open gates): {self.nll_start:.1f} -> {self.nll_end:.1f} "
-               f"({self.n_evals} evaluations, {self.elapsed_s:.1f} s)", "parameters:"]
+               f"objective (innovation NLL, open gates): start {self.nll_start:.1f} -> fitted {self.nll_end:.1f} "
+               f"({self.n_evals} evaluations, {self.elapsed_s:.1f} s)"]
+        if self.refused:
+            out.append("REFUSED: the fitted parameters are less likely than the start; "
+                       "the start parameters stand (nothing is written)")
+        out.append("parameters:")
         for name in self.tunables:
-            a, b = get_param(self.start, name), get_param(self.params, name)
+            a, b = get_param(self.start, name), get_param(fitted, name)
             s = self.log_sigma.get(name, math.inf)
-            unc = f"1-sigma factor {math.exp(s):.2f}" if self.determined(name) else "not determined by these logs"
-            unit = TUNABLES[name].unit
-            out.append(f"  {name:22s} {a:11.4g} -> {b:11.4g} {unit:16s} ({unc})")
+            t = TUNABLES[name]
+            if name in self.held:
+                unc = f"not determined by these logs: {self.held[name]}"
+            elif name in self.at_bound:
+                unc = f"ON ITS BOUND {t.lo:g}..{t.hi:g}"
+            elif name in self.one_sided:
+                side = "at most" if self.one_sided[name] == t.lo else "at least"
+                unc = (f"the logs say only {side} this: likelihood highest at the bound "
+                       f"{self.one_sided[name]:g}, value nearest the start within delta NLL {LR_95}")
+            elif self.determined(name):
+                unc = f"1-sigma factor {math.exp(s):.2f}"
+            else:
+                unc = "weakly determined"
+            out.append(f"  {name:22s} {a:11.4g} -> {b:11.4g} {t.unit:16s} ({unc})")
         if self.delay is not None:
-            out.append(f"  {'gps.delay_s':22s} {self.start.gps.delay_s:11.4g} -> {self.params.gps.delay_s:11.4g} s")
+            out.append(f"  {'gps.delay_s':22s} {self.start.gps.delay_s:11.4g} -> {fitted.gps.delay_s:11.4g} s")
         if self.motion == "zero":
             out.append("  imu.accel_motion, imu.gyro_motion set to 0: the noise densities above are the "
                        "effective ones at these logs' IMU rates")
@@ -467,6 +504,17 @@ _SCALES = ("gps.pos_scale", "gps.vel_scale", "mag.heading_sigma", "baro.sigma")
 _WHITE_IMU = ("imu.accel_noise", "imu.gyro_noise")
 #: slowly varying process noise (1-D fits at the end; often not determined)
 _WALKS = ("imu.accel_bias_walk", "imu.gyro_bias_walk")
+#: the GPS position error model: white part (scale on the reported accuracy) and the
+#: first-order Gauss-Markov part (sigma, correlation time); fitted together, with a
+#: joint curvature (sigma and tau are confounded in flights much shorter than tau: only
+#: sigma^2 / tau is seen). Order: which to hold first when the logs do not determine all.
+_GPS_MODEL = ("gps.bias_tau_s", "gps.bias_sigma_v", "gps.bias_sigma_h", "gps.pos_scale")
+#: 1-sigma of ln(value) above which a parameter counts as not determined (a factor 3)
+_UNDETERMINED = math.log(3.0)
+#: a fitted value within this of a bound (in ln) counts as on the bound
+_AT_BOUND = math.log(1.05)
+#: likelihood-ratio half-width of a 95 % interval for one parameter (chi2(1) 0.95 / 2)
+LR_95 = 1.92
 
 
 class _Fit:
@@ -578,6 +626,29 @@ class _Fit:
             return p, False
         return (self.with_theta(p, [n], [res.x]), True) if gain > 0 else (p, True)
 
+    def hessian(self, p: FilterParams, names: Sequence[str], src: Sequence[int],
+                h: float) -> np.ndarray:
+        """Central finite-difference Hessian of the NLL in log-parameters at ``p`` (step
+        ``h``; 1 + d (d + 3) / 2 evaluations in one batch). Bounds do not apply here."""
+        d = len(names)
+
+        def scaled(q: FilterParams, n: str, f: float) -> FilterParams:
+            return set_param(q, n, get_param(q, n) * math.exp(f))
+
+        pts = [p]
+        for n in names:
+            pts += [scaled(p, n, h), scaled(p, n, -h)]
+        pairs = [(i, j) for i in range(d) for j in range(i + 1, d)]
+        pts += [scaled(scaled(p, names[i], h), names[j], h) for i, j in pairs]
+        v = self.nll_many(pts, src)
+        f0 = v[0]
+        H = np.zeros((d, d))
+        for i in range(d):
+            H[i, i] = (v[1 + 2 * i] + v[2 + 2 * i] - 2.0 * f0) / (h * h)
+        for k, (i, j) in enumerate(pairs):
+            H[i, j] = H[j, i] = (v[1 + 2 * d + k] - v[1 + 2 * i] - v[1 + 2 * j] + f0) / (h * h)
+        return H
+
     def delay(self, p: FilterParams, grid: np.ndarray, label: str,
               src: Sequence[int] | None = None) -> tuple[FilterParams, DelayProfile]:
         prof = profile_delay(
@@ -675,10 +746,21 @@ def tune(
         # the magnetometer's likelihood informs only its own sigma unless ``joint``
         separate_mag = has_mag and not joint and any(k != k_mag for k in src_idx)
         proc_src = [k for k in src_idx if k != k_mag] if separate_mag else src_idx
-        nll_start = fit.nll(cur)
-        say(f"start: NLL {nll_start:.1f}")
+        # the objective at the start as given (its own motion terms, gates opened): what
+        # the written result must beat
+        nll_start = fit.nll(fit_view(start, "hold"))
+        start_view = cur
+        say(f"start: NLL {nll_start:.1f} (fit view, motion terms {motion}: {fit.nll(cur):.1f})")
         grid = delay_grid(delay_max_s, delay_step_s)
         white = [n for n in _WHITE_IMU + _SCALES if n in names]
+        gps_model = [n for n in _GPS_MODEL if n in names]
+        held: dict[str, str] = {}
+
+        def hold(n: str, why: str) -> None:
+            nonlocal cur
+            held[n] = why
+            cur = set_param(cur, n, get_param(start_view, n))
+            fit.names = tuple(m for m in fit.names if m != n)
 
         # (1)-(3) into the right decade
         cur = fit.scales(cur)
@@ -703,6 +785,13 @@ def tune(
             # (5) process noise and the other sources' scales, magnetometer off
             return with_mag(fit.simplex(no_mag(p), white_proc, proc_src, step, label), p)
 
+        def gps_fit(p: FilterParams, step: float, label: str, scan: bool) -> FilterParams:
+            # (5b) the GPS position error model: white scale, Gauss-Markov sigma and tau
+            q = no_mag(p)
+            if scan:
+                q = fit.scan(q, [n for n in ("gps.bias_tau_s", "gps.bias_sigma_h") if n in gps_model], proc_src)
+            return with_mag(fit.simplex(q, gps_model, proc_src, step, label), p)
+
         def mag_fit(p: FilterParams) -> FilterParams:
             # (6) magnetometer sigma from its own innovations
             if not separate_mag:
@@ -711,12 +800,18 @@ def tune(
             say(f"mag.heading_sigma: {p.mag.heading_sigma:.3g} rad")
             return p
 
-        cur = process_fit(cur, math.log(2.0), "noise fit" + (" without magnetometer" if separate_mag else ""))
+        label_pf = "noise fit" + (" without magnetometer" if separate_mag else "")
+        cur = process_fit(cur, math.log(2.0), label_pf)
+        if gps_model:
+            cur = gps_fit(cur, math.log(2.0), "GPS error model", scan=True)
+            cur = process_fit(cur, math.log(1.3), label_pf + " at the GPS error model")
         cur = mag_fit(cur)
         # (8) bias walks (magnetometer off, as the process noise)
         for n in walks:
             q, moved = fit.line(no_mag(cur), n, proc_src, math.log(30.0), keep_if_flat=1.0)
             cur = with_mag(q, cur)
+            if not moved:
+                hold(n, "likelihood flat, kept at its start value")
             say(f"{n}: {get_param(cur, n):.3g}" + ("" if moved else " (likelihood flat: kept)"))
         # (9) delay again at the fitted noise, (10) noise again when it moved
         if fit_delay and profile is not None:
@@ -724,28 +819,90 @@ def tune(
             cur, profile = fit.delay(cur, grid, "delay profile 2", proc_src)
             if abs(profile.best_s - d0) > 0.005:
                 cur = process_fit(cur, math.log(1.3), "noise fit at the new delay")
+                if gps_model:
+                    cur = gps_fit(cur, math.log(1.3), "GPS error model at the new delay", scan=False)
                 cur = mag_fit(cur)
         if separate_mag:
             # (7) the other sources' scales with the magnetometer fused
-            cur = fit.simplex(cur, [n for n in white_proc if n in _SCALES], proc_src,
+            cur = fit.simplex(cur, [n for n in white_proc if n in _SCALES and n in fit.names], proc_src,
                               math.log(1.2), "measurement scales with the magnetometer")
-        nll_end = fit.nll(cur)
-        # conditional curvature per tunable, of the objective that fitted it
+        # (11) what the logs determine. The GPS error model by its joint curvature: a
+        # parameter whose marginal 1-sigma exceeds a factor 3 is held at its start value
+        # (tau first: sigma and tau are confounded in short flights) and the rest refitted.
         h = math.log(2.0)
-        obj = {n: ([k_mag] if separate_mag and n == "mag.heading_sigma" else proc_src) for n in names}
-        f_at = {tuple(o): e.nll(o) for o in map(tuple, obj.values())
-                for e in [ev.evaluate(cur)]}
         log_sigma: dict[str, float] = {}
-        plist, which = [], []
-        for n in names:
+        free = list(gps_model)
+        while free:
+            H = fit.hessian(cur, free, proc_src, h)
+            marg = marginal_log_sigma(H)
+            log_sigma.update(zip(free, marg.tolist(), strict=True))
+            bad = [n for n, m in zip(free, marg, strict=True) if not m < _UNDETERMINED]
+            if not bad:
+                break
+            n = next(m for m in _GPS_MODEL if m in bad)
+            hold(n, "kept at its start value (flat likelihood, or confounded with the other GPS terms)")
+            free.remove(n)
+            say(f"{n}: not determined by these logs, held at {get_param(cur, n):.4g}")
+            if free:
+                cur = with_mag(fit.simplex(no_mag(cur), free, proc_src, math.log(1.5),
+                                           "GPS error model, the rest"), cur)
+        # the others by their conditional curvature, of the objective that fitted them
+        obj = {n: ([k_mag] if separate_mag and n == "mag.heading_sigma" else proc_src) for n in names}
+        rest = [n for n in names if n not in gps_model and n not in held]
+        plist: list[FilterParams] = [cur]
+        for n in rest:
             v = get_param(cur, n)
             plist += [set_param(cur, n, v * math.exp(h)), set_param(cur, n, v * math.exp(-h))]
-            which.append(n)
-        evs = ev.evaluate_many(plist) if plist else []
-        for j, n in enumerate(which):
-            o = tuple(obj[n])
-            c = (evs[2 * j].nll(o) + evs[2 * j + 1].nll(o) - 2 * f_at[o]) / (h * h)
+        evs = ev.evaluate_many(plist)
+        reset = []
+        for j, n in enumerate(rest):
+            o = obj[n]
+            c = (evs[1 + 2 * j].nll(o) + evs[2 + 2 * j].nll(o) - 2 * evs[0].nll(o)) / (h * h)
             log_sigma[n] = 1.0 / math.sqrt(c) if math.isfinite(c) and c > 1e-12 else math.inf
+            if not log_sigma[n] < _UNDETERMINED:
+                reset.append(n)
+        for n in reset:
+            say(f"{n}: not determined by these logs (1-sigma factor > 3), back to {get_param(start_view, n):.4g}")
+            hold(n, "kept at its start value")
+        refit = [n for n in white_proc if n in fit.names]
+        if reset and refit:
+            cur = with_mag(fit.simplex(no_mag(cur), refit, proc_src, math.log(1.3),
+                                       "noise fit with the undetermined ones held"), cur)
+        # (12) a parameter whose likelihood is highest at a bound is bounded by the logs on
+        # one side only (e.g. no white GPS noise is seen: its ML value is 0): it goes to the
+        # value nearest its start that the logs still accept (NLL within LR_95 of the best)
+        one_sided: dict[str, float] = {}
+        for n in [m for m in names if m not in held]:
+            t, v = TUNABLES[n], get_param(cur, n)
+            edge = t.lo if math.log(v / t.lo) < _AT_BOUND else t.hi if math.log(t.hi / v) < _AT_BOUND else None
+            if edge is None:
+                continue
+            q = cur
+            ta, ts = math.log(get_param(cur, n)), math.log(get_param(start_view, n))
+            if abs(ts - ta) < _AT_BOUND:
+                continue
+            f_best = fit.nll(q, obj[n])
+            grid_t = np.linspace(ta, ts, 13)[1:]
+            vals = fit.nll_many([set_param(q, n, math.exp(x)) for x in grid_t], obj[n])
+            ok_t, bad_t = ta, float(grid_t[0])
+            for x, fv in zip(grid_t, vals, strict=True):
+                if fv - f_best <= LR_95:
+                    ok_t = float(x)
+                else:
+                    bad_t = float(x)
+                    break
+            else:
+                bad_t = ok_t
+            for _ in range(4):  # bisection between the last accepted and the first refused
+                mid = 0.5 * (ok_t + bad_t)
+                if fit.nll(set_param(q, n, math.exp(mid)), obj[n]) - f_best <= LR_95:
+                    ok_t = mid
+                else:
+                    bad_t = mid
+            cur = set_param(cur, n, math.exp(ok_t))
+            one_sided[n] = edge
+            say(f"{n}: likelihood highest at its bound {edge:g}; set to {math.exp(ok_t):.4g}, "
+                f"the value nearest its start within delta NLL {LR_95}")
         # the result: tuned values, the start's gates and everything else
         out = start
         for n in names:
@@ -756,13 +913,45 @@ def tune(
         if motion == "zero":
             out = replace(out, imu=replace(out.imu, accel_motion=0.0, gyro_motion=0.0))
         out = out.validate()
+        nll_end = fit.nll(fit_view(out, "hold"))
+        at_bound = tuple(n for n in names if n not in held and (
+            math.log(get_param(out, n) / TUNABLES[n].lo) < _AT_BOUND
+            or math.log(TUNABLES[n].hi / get_param(out, n)) < _AT_BOUND))
+        refused = not (nll_end <= nll_start) and math.isfinite(nll_start)
+        if refused:
+            say(f"refused: the fitted set is less likely than the start (NLL {nll_start:.1f} -> {nll_end:.1f})")
+        rejected = out if refused else None
+        if refused:
+            out = start
         after = ev.evaluate(out).stats
         n_evals = ev.n_evals
         metas = ev.meta
     names_logs = [str(m.get("path", f"log {i}")) for i, m in enumerate(metas)]
     return TuneResult(out, start, names, tuple(SOURCES[k] for k in src_idx), before, after,
                       nll_start, nll_end, log_sigma, profile, n_evals,
-                      time.monotonic() - t_start, names_logs, motion, history)
+                      time.monotonic() - t_start, names_logs, motion, history,
+                      held=held, at_bound=at_bound, refused=refused, rejected=rejected,
+                      one_sided=one_sided)
+
+
+def marginal_log_sigma(H: np.ndarray) -> np.ndarray:
+    """1-sigma of each log-parameter from a Hessian ``H`` of the NLL with the others
+    free (sqrt of the diagonal of H^-1). A direction of zero or negative curvature (a
+    flat or confounded combination) makes every parameter in it infinitely uncertain."""
+    H = 0.5 * (np.asarray(H, float) + np.asarray(H, float).T)
+    d = H.shape[0]
+    if not np.all(np.isfinite(H)):
+        return np.full(d, np.inf)
+    lam, V = np.linalg.eigh(H)
+    tiny = 1e-9 * max(float(np.max(np.abs(lam))), 1e-300)
+    var = np.zeros(d)
+    for k in range(d):
+        w = V[:, k] ** 2
+        if lam[k] > tiny:
+            var += w / lam[k]
+        else:
+            var = np.where(w > 1e-6, np.inf, var)
+    return np.sqrt(var)
 
 
 def default_jobs() -> int:
