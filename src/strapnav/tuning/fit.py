@@ -434,6 +434,9 @@ class TuneResult:
     #: parameters whose likelihood was highest at a bound (name -> that bound): set to the
     #: value nearest their start within ``LR_95`` of the best (the logs bound them on one side)
     one_sided: dict[str, float] = field(default_factory=dict)
+    #: parameters with a flat curvature that the likelihood ratio still determines (name ->
+    #: the NLL cost of holding them at their start value)
+    lr_cost: dict[str, float] = field(default_factory=dict)
 
     def determined(self, name: str) -> bool:
         """True when the logs pin the parameter to better than a factor ~3 (1-sigma)."""
@@ -465,6 +468,9 @@ class TuneResult:
                        f"{self.one_sided[name]:g}, value nearest the start within delta NLL {LR_95}")
             elif self.determined(name):
                 unc = f"1-sigma factor {math.exp(s):.2f}"
+            elif name in self.lr_cost:
+                unc = (f"curvature flat, but its start value is less likely by delta NLL "
+                       f"{self.lr_cost[name]:.1f}")
             else:
                 unc = "weakly determined"
             out.append(f"  {name:22s} {a:11.4g} -> {b:11.4g} {t.unit:16s} ({unc})")
@@ -802,7 +808,8 @@ def tune(
 
         label_pf = "noise fit" + (" without magnetometer" if separate_mag else "")
         cur = process_fit(cur, math.log(2.0), label_pf)
-        if gps_model:
+        gm_terms = [n for n in gps_model if n != "gps.pos_scale"]
+        if gm_terms:
             cur = gps_fit(cur, math.log(2.0), "GPS error model", scan=True)
             cur = process_fit(cur, math.log(1.3), label_pf + " at the GPS error model")
         cur = mag_fit(cur)
@@ -819,33 +826,50 @@ def tune(
             cur, profile = fit.delay(cur, grid, "delay profile 2", proc_src)
             if abs(profile.best_s - d0) > 0.005:
                 cur = process_fit(cur, math.log(1.3), "noise fit at the new delay")
-                if gps_model:
+                if gm_terms:
                     cur = gps_fit(cur, math.log(1.3), "GPS error model at the new delay", scan=False)
                 cur = mag_fit(cur)
         if separate_mag:
             # (7) the other sources' scales with the magnetometer fused
             cur = fit.simplex(cur, [n for n in white_proc if n in _SCALES and n in fit.names], proc_src,
                               math.log(1.2), "measurement scales with the magnetometer")
-        # (11) what the logs determine. The GPS error model by its joint curvature: a
-        # parameter whose marginal 1-sigma exceeds a factor 3 is held at its start value
-        # (tau first: sigma and tau are confounded in short flights) and the rest refitted.
+        # (11) what the logs determine. A parameter whose 1-sigma (from the curvature)
+        # exceeds a factor 3 is a candidate; it is held at its start value when the
+        # likelihood-ratio test agrees: held there, with the others refitted, the NLL is
+        # within LR_95 (chi2 95 %) of the fit. The GPS error model uses the marginal 1-sigma
+        # of its joint curvature (sigma and tau are confounded in flights much shorter than
+        # tau: only sigma^2/tau is seen), one candidate at a time, tau first.
         h = math.log(2.0)
         log_sigma: dict[str, float] = {}
+        lr_cost: dict[str, float] = {}
         free = list(gps_model)
+        tested: set[str] = set()
         while free:
             H = fit.hessian(cur, free, proc_src, h)
             marg = marginal_log_sigma(H)
             log_sigma.update(zip(free, marg.tolist(), strict=True))
-            bad = [n for n, m in zip(free, marg, strict=True) if not m < _UNDETERMINED]
+            bad = [n for n, m in zip(free, marg, strict=True) if not m < _UNDETERMINED and n not in tested]
             if not bad:
                 break
             n = next(m for m in _GPS_MODEL if m in bad)
-            hold(n, "kept at its start value (flat likelihood, or confounded with the other GPS terms)")
-            free.remove(n)
-            say(f"{n}: not determined by these logs, held at {get_param(cur, n):.4g}")
-            if free:
-                cur = with_mag(fit.simplex(no_mag(cur), free, proc_src, math.log(1.5),
-                                           "GPS error model, the rest"), cur)
+            tested.add(n)
+            f_fit = fit.nll(cur, proc_src)
+            trial = set_param(cur, n, get_param(start_view, n))
+            others = [m for m in free if m != n]
+            if others:
+                fit.names = tuple(m for m in fit.names if m != n)
+                trial = with_mag(fit.simplex(no_mag(trial), others, proc_src, math.log(1.5),
+                                             f"GPS error model with {n} held"), trial)
+                fit.names = fit.names + (n,)
+            cost = fit.nll(trial, proc_src) - f_fit
+            if cost <= LR_95:
+                cur = trial
+                hold(n, "kept at its start value (flat likelihood, or confounded with the other GPS terms)")
+                free.remove(n)
+                say(f"{n}: not determined by these logs (held at its start, delta NLL {cost:.2f}): held")
+            else:
+                lr_cost[n] = cost
+                say(f"{n}: curvature flat, but holding it at its start costs delta NLL {cost:.1f}: kept")
         # the others by their conditional curvature, of the objective that fitted them
         obj = {n: ([k_mag] if separate_mag and n == "mag.heading_sigma" else proc_src) for n in names}
         rest = [n for n in names if n not in gps_model and n not in held]
@@ -854,20 +878,36 @@ def tune(
             v = get_param(cur, n)
             plist += [set_param(cur, n, v * math.exp(h)), set_param(cur, n, v * math.exp(-h))]
         evs = ev.evaluate_many(plist)
-        reset = []
+        flat = []
         for j, n in enumerate(rest):
             o = obj[n]
             c = (evs[1 + 2 * j].nll(o) + evs[2 + 2 * j].nll(o) - 2 * evs[0].nll(o)) / (h * h)
             log_sigma[n] = 1.0 / math.sqrt(c) if math.isfinite(c) and c > 1e-12 else math.inf
             if not log_sigma[n] < _UNDETERMINED:
-                reset.append(n)
-        for n in reset:
-            say(f"{n}: not determined by these logs (1-sigma factor > 3), back to {get_param(start_view, n):.4g}")
-            hold(n, "kept at its start value")
-        refit = [n for n in white_proc if n in fit.names]
-        if reset and refit:
-            cur = with_mag(fit.simplex(no_mag(cur), refit, proc_src, math.log(1.3),
-                                       "noise fit with the undetermined ones held"), cur)
+                flat.append(n)
+        if flat:  # held together at their start, the rest of the white noise refitted
+            trial = cur
+            for n in flat:
+                trial = set_param(trial, n, get_param(start_view, n))
+            refit = [n for n in white_proc if n in fit.names and n not in flat]
+            saved = fit.names
+            fit.names = tuple(m for m in fit.names if m not in flat)
+            if refit:
+                trial = with_mag(fit.simplex(no_mag(trial), refit, proc_src, math.log(1.3),
+                                             "noise fit with the flat ones held"), trial)
+            fit.names = saved
+            cost = fit.nll(trial) - fit.nll(cur)
+            limit = float(chi2.ppf(0.95, len(flat))) / 2.0
+            if cost <= limit:
+                cur = trial
+                for n in flat:
+                    hold(n, "kept at its start value")
+                say(f"{', '.join(flat)}: not determined by these logs (held at the start: delta NLL "
+                    f"{cost:.2f} <= {limit:.2f}): held")
+            else:
+                for n in flat:
+                    lr_cost[n] = cost
+                say(f"{', '.join(flat)}: curvature flat, but holding them costs delta NLL {cost:.1f}: kept")
         # (12) a parameter whose likelihood is highest at a bound is bounded by the logs on
         # one side only (e.g. no white GPS noise is seen: its ML value is 0): it goes to the
         # value nearest its start that the logs still accept (NLL within LR_95 of the best)
@@ -931,7 +971,7 @@ def tune(
                       nll_start, nll_end, log_sigma, profile, n_evals,
                       time.monotonic() - t_start, names_logs, motion, history,
                       held=held, at_bound=at_bound, refused=refused, rejected=rejected,
-                      one_sided=one_sided)
+                      one_sided=one_sided, lr_cost=lr_cost)
 
 
 def marginal_log_sigma(H: np.ndarray) -> np.ndarray:
