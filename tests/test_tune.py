@@ -161,7 +161,9 @@ def test_tune_recovers_simulated_noise_and_delay() -> None:
     start = FilterParams()
     for i, (k, v) in enumerate(_true_values(e).items()):  # every tunable off by 10x
         start = set_param(start, k, v * (10.0 if i % 2 == 0 else 0.1))
-    res = tune([r.log for r in sims], start, jobs=2)
+    # the tunables this test was written for; the GPS error model (Gauss-Markov sigma and
+    # tau) has its own test in tests/test_tune_gps.py (fitting it here doubles the time)
+    res = tune([r.log for r in sims], start, jobs=2, tunables=tuple(_true_values(e)))
     info = "\n".join(res.lines())
     for name, true in (("imu.accel_noise", e.accel_noise), ("imu.gyro_noise", e.gyro_noise)):
         got = get_param(res.params, name)
