@@ -12,7 +12,10 @@ gates) and the number of rejected GPS-position updates:
 
 ``--sim`` adds the simulated flights of tests/test_filter_sim.py (multirotor seeds 1-3,
 fixed wing 1-2) with the defaults and with the recommended file: smallest 3-sigma
-fraction over the 9 channels, GPS NIS/dof, rejected GPS-position updates.
+fraction over the 9 channels, GPS NIS/dof, rejected GPS-position updates; and the same
+flights with a receiver-like GPS error (:data:`RECEIVER_LIKE`: 1 cm white, Gauss-Markov
+0.2 m / 0.4 m with tau 1000 s, i.e. what the recommended file assumes) replayed with
+the recommended file.
 
     python scripts/gps_nis_study.py [--logs DIR] [--jobs 2] [--no-tune] [--sim]
 
@@ -36,6 +39,9 @@ from strapnav.params import FilterParams  # noqa: E402
 LOGS = ("DKLA_log171.bin", "ERLE_pxf_copter_5-12-2014_218.BIN", "PFC_test_log_centre_position.BIN",
         "ASCEND_test.ulg", "ALD_log_0036_mechanical_failure.bin")
 RECOMMENDED = ROOT / "data" / "params" / "recommended_gps.toml"
+#: simulator GPS errors that behave like the real receivers above (smoothed fixes)
+RECEIVER_LIKE = {"gps_pos_white_h": 0.01, "gps_pos_white_v": 0.02, "gps_pos_gm_h": 0.2, "gps_pos_gm_v": 0.4,
+                 "gps_pos_gm_tau_s": 1000.0, "gps_vel_white": 0.05}
 GPS_TERMS = ("gps.pos_scale", "gps.vel_scale", "gps.bias_sigma_h", "gps.bias_sigma_v", "gps.bias_tau_s")
 
 
@@ -101,7 +107,7 @@ def main() -> int:
         print(f"    others: {others}")
         print(f"    on a bound: {', '.join(res.at_bound) or 'none'}; one-sided: {', '.join(res.one_sided) or 'none'}")
     if a.sim:
-        from strapnav.sim import simulate
+        from strapnav.sim import SimErrors, simulate
         from strapnav.sim.evaluate import score
 
         print("\nsimulated flights (tests/test_filter_sim.py): min 3-sigma fraction over 9 channels, "
@@ -109,13 +115,15 @@ def main() -> int:
         for scen, seed, skip in (("multirotor", 1, 44.0), ("multirotor", 2, 44.0), ("multirotor", 3, 44.0),
                                  ("fixedwing", 1, 70.0), ("fixedwing", 2, 70.0)):
             sim = simulate(scen, seed=seed)
+            rx = simulate(scen, seed=seed, errors=SimErrors(**RECEIVER_LIKE))
             row = []
-            for p in (FilterParams(), rec):
-                sol = replay(sim.log, p)
-                w = score(sol, sim.truth, skip_s=skip).within_3sigma()
+            for s, p in ((sim, FilterParams()), (sim, rec), (rx, rec)):
+                sol = replay(s.log, p)
+                w = score(sol, s.truth, skip_s=skip).within_3sigma()
                 x = nis(sol)
-                row.append(f"3sig min {100 * w.min():5.1f}%  {x[0]:5.2f} {x[1]:5.2f} {x[2]:4d}")
-            print(f"  {scen} seed {seed}: defaults {row[0]} | recommended {row[1]}", flush=True)
+                row.append(f"{100 * w.min():5.1f}% {x[0]:5.2f} {x[1]:5.2f} {x[2]:4d}")
+            print(f"  {scen:10s} seed {seed}: defaults {row[0]} | recommended {row[1]} | "
+                  f"receiver-like sim, recommended {row[2]}", flush=True)
     return 0
 
 

@@ -80,6 +80,34 @@ def test_tune_recovers_the_simulated_gps_error_model() -> None:
     assert abs(res.before.ratio()[k] - 1) > abs(res.after.ratio()[k] - 1)
 
 
+def test_tune_holds_what_the_logs_cannot_determine() -> None:
+    """A 40 s flight whose GPS error is white only (Gauss-Markov part 1 mm): with no
+    wander to see, sigma_h and tau cannot both be determined. One is held at its start
+    value and reported as not determined; the other has its likelihood highest at a
+    bound (no wander), so it goes to the value nearest its start that the logs accept;
+    nothing ends on a bound, and the wander the filter assumes (sigma_h^2 / tau) drops
+    by more than 10x from the start's."""
+    e = SimErrors(gps_pos_gm_h=1e-3, gps_pos_gm_v=1e-3)
+    r = simulate("multirotor", seed=2, duration_s=40.0, imu_rate_hz=50.0, errors=e)
+    start = set_param(_sim_truth_params(e), "gps.pos_scale", e.gps_pos_white_h / e.gps_hacc)
+    res = tune([r.log], start, tunables=("gps.bias_sigma_h", "gps.bias_tau_s"), fit_delay=False, jobs=1,
+               skip_s=2.0)
+    info = "\n".join(res.lines())
+    assert len(res.held) == 1, info
+    (held,) = res.held
+    (other,) = {"gps.bias_sigma_h", "gps.bias_tau_s"} - {held}
+    assert get_param(res.params, held) == get_param(start, held)
+    assert f"{held}" in info and "not determined by these logs" in info
+    assert other in res.one_sided and "the logs say only" in info, info
+    assert not res.at_bound, info
+    for name in (held, other):
+        t = TUNABLES[name]
+        assert t.lo * 1.05 < get_param(res.params, name) < t.hi / 1.05
+    wander = res.params.gps.bias_sigma_h ** 2 / res.params.gps.bias_tau_s
+    assert wander < 0.1 * start.gps.bias_sigma_h ** 2 / start.gps.bias_tau_s, info
+    assert res.nll_end < res.nll_start
+
+
 def test_cli_tune_refuses_a_fit_worse_than_its_start(tmp_path, capsys, monkeypatch) -> None:  # noqa: ANN001
     """Constructed: the simplex stage is replaced by one that makes gps.pos_scale 5x worse,
     so the fitted set is less likely than the start. tune must say so on stderr (one

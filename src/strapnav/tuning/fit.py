@@ -45,11 +45,25 @@ Choices that make the objective well posed:
   top of them (densities then go to their lower bound when the motion terms already
   explain the data).
 
-Uncertainty: after the fit, each tunable gets a conditional 1-sigma of its logarithm
-from the NLL curvature (two extra evaluations per tunable, at ``x exp(+-h)``); a
-parameter with a flat likelihood (bias random walks in flights of a few minutes) is
-reported as not determined by the logs; bias walks whose 1-D fit gains less than 1 in
-NLL keep their starting value.
+Uncertainty: after the fit, each tunable gets a 1-sigma of its logarithm from the NLL
+curvature (finite differences at ``x exp(+-h)``): conditional for the IMU terms and
+measurement scales; for the GPS error model (white scale, Gauss-Markov sigma h/v, tau)
+the marginal one from their joint Hessian, because sigma and tau are confounded in
+flights shorter than a few tau (only the wander sigma^2/tau is seen). A parameter whose
+1-sigma is worse than a factor 3 is held at its start value, with the others refitted,
+when the likelihood-ratio test agrees (the NLL held there is within ``LR_95`` = 1.92 of
+the fit; chi2(k)/2 for k held together); it is reported as not determined by the logs.
+Bias walks whose 1-D fit gains less than 1 in NLL keep their starting value. A
+parameter whose likelihood is highest at one of the (wide, sanity) bounds of
+:data:`TUNABLES` is bounded by the logs on one side only: it is set to the value
+nearest its start whose NLL is within ``LR_95`` of the best, so no result sits on a
+bound.
+
+Refusal: the result must be at least as likely as the start. ``nll_start`` is the
+objective (gates opened, the start's own IMU motion terms, its ``delay_s``) at the start
+as given; ``nll_end`` at the parameters as written. When ``nll_end > nll_start`` the
+result is refused (:attr:`TuneResult.refused`; ``strapnav tune`` then writes nothing and
+exits with code 2).
 
 Parallelism: one process per job (:class:`concurrent.futures.ProcessPoolExecutor`),
 each holding every log; an evaluation is one task per (log, parameter set), so a delay
@@ -519,6 +533,9 @@ _GPS_MODEL = ("gps.bias_tau_s", "gps.bias_sigma_v", "gps.bias_sigma_h", "gps.pos
 _UNDETERMINED = math.log(3.0)
 #: a fitted value within this of a bound (in ln) counts as on the bound
 _AT_BOUND = math.log(1.05)
+#: evaluations allowed for the refit of a likelihood-ratio test: a shorter refit can only
+#: overstate the cost of holding a parameter, so it errs towards keeping the fitted value
+_LR_REFIT_EVALS = 40
 #: likelihood-ratio half-width of a 95 % interval for one parameter (chi2(1) 0.95 / 2)
 LR_95 = 1.92
 
@@ -585,8 +602,9 @@ class _Fit:
         return p
 
     def simplex(self, p: FilterParams, names: Sequence[str], src: Sequence[int], step: float,
-                label: str) -> FilterParams:
-        """Nelder-Mead in log-parameters (scipy, bounded) from ``p``."""
+                label: str, cap: int | None = None) -> FilterParams:
+        """Nelder-Mead in log-parameters (scipy, bounded) from ``p``; at most ``cap``
+        evaluations (and never more than the budget left)."""
         names = [n for n in names if n in self.names]
         if not names or self.budget <= 0:
             return p
@@ -604,7 +622,8 @@ class _Fit:
         init = np.vstack([theta0] + [np.clip(theta0 + step * np.eye(d)[i], lo, hi) for i in range(d)])
         res = minimize(f, theta0, method="Nelder-Mead", bounds=list(zip(lo, hi, strict=True)),
                        options={"initial_simplex": init, "xatol": self.xtol, "fatol": 0.3,
-                                "adaptive": d > 3, "maxfev": self.budget})
+                                "adaptive": d > 3,
+                                "maxfev": self.budget if cap is None else min(cap, self.budget)})
         used = self.ev.n_evals - n0
         self.budget -= used
         self.say(f"{label}: NLL {f0:.1f} -> {res.fun:.1f} ({used} evaluations)")
@@ -698,7 +717,11 @@ def tune(
     own innovations with the magnetometer fused; (8) bias random walks, 1-D each, kept
     at the start value when the likelihood is flat; (9) delay profile again, and (5), (6)
     again when the delay moved by more than 5 ms; (7) a last simplex over the GPS/baro
-    scales with the magnetometer fused.
+    scales with the magnetometer fused. With a Gauss-Markov term among the tunables,
+    (5b) after (5): coarse scans of tau and sigma_h, then a simplex over the GPS error
+    model (white scale, sigma h/v, tau) and (5) again with a small step. Then (11) the
+    determination tests and (12) the one-sided ones (module docstring), and the refusal
+    check.
 
     Why the magnetometer is kept out of the process-noise fit (unless ``joint``): its
     error in real vehicles and in the simulator is mostly a hard-iron offset, a heading
@@ -859,7 +882,7 @@ def tune(
             if others:
                 fit.names = tuple(m for m in fit.names if m != n)
                 trial = with_mag(fit.simplex(no_mag(trial), others, proc_src, math.log(1.5),
-                                             f"GPS error model with {n} held"), trial)
+                                             f"GPS error model with {n} held", cap=_LR_REFIT_EVALS), trial)
                 fit.names = fit.names + (n,)
             cost = fit.nll(trial, proc_src) - f_fit
             if cost <= LR_95:
@@ -894,7 +917,7 @@ def tune(
             fit.names = tuple(m for m in fit.names if m not in flat)
             if refit:
                 trial = with_mag(fit.simplex(no_mag(trial), refit, proc_src, math.log(1.3),
-                                             "noise fit with the flat ones held"), trial)
+                                             "noise fit with the flat ones held", cap=_LR_REFIT_EVALS), trial)
             fit.names = saved
             cost = fit.nll(trial) - fit.nll(cur)
             limit = float(chi2.ppf(0.95, len(flat))) / 2.0
