@@ -54,14 +54,14 @@ def test_bounds_are_wide_sanity_limits() -> None:
 
 
 def test_tune_recovers_the_simulated_gps_error_model() -> None:
-    """One 90 s flight whose GPS error is 0.3 m white + Gauss-Markov 0.8 m (h) / 1.5 m
+    """One 60 s flight whose GPS error is 0.3 m white + Gauss-Markov 0.8 m (h) / 1.5 m
     (v) with tau 10 s; the four GPS terms start a factor 2 off. What innovations can
     see comes back: the white part within a factor 1.3 and the short-term wander
     sigma_h^2 / tau within a factor 2 (sigma and tau separately are nearly confounded:
     the filter's position absorbs slow GPS error), GPS position NIS/dof within 20 % of 1,
     a better likelihood and nothing on a bound."""
     e = SimErrors(gps_pos_gm_tau_s=10.0)
-    r = simulate("multirotor", seed=1, duration_s=90.0, imu_rate_hz=50.0, errors=e)
+    r = simulate("multirotor", seed=1, duration_s=60.0, imu_rate_hz=50.0, errors=e)
     truth = {"gps.pos_scale": e.gps_pos_white_h / e.gps_hacc, "gps.bias_sigma_h": e.gps_pos_gm_h,
              "gps.bias_sigma_v": e.gps_pos_gm_v, "gps.bias_tau_s": e.gps_pos_gm_tau_s}
     start = _sim_truth_params(e)
