@@ -106,6 +106,9 @@ def main() -> int:
         print(f"    GPS: {terms}")
         print(f"    others: {others}")
         print(f"    on a bound: {', '.join(res.at_bound) or 'none'}; one-sided: {', '.join(res.one_sided) or 'none'}")
+        lines = res.lines()
+        k = next(i for i, ln in enumerate(lines) if ln.startswith("NIS per aiding source"))
+        print("\n".join("    " + ln for ln in lines[k:]))
     if a.sim:
         from strapnav.sim import SimErrors, simulate
         from strapnav.sim.evaluate import score
