@@ -41,5 +41,19 @@ def test_lowrate_preset_has_larger_motion_and_noise_terms():
     assert low.accel_noise > multi.accel_noise and low.gyro_noise > multi.gyro_noise
 
 
+#: not a vehicle preset: the candidate GPS defaults of issue 9 (scripts/gps_nis_study.py)
+RECOMMENDED = "recommended_gps"
+
+
 def test_only_expected_presets_ship():
-    assert sorted(p.stem for p in PRESETS.glob("*.toml")) == sorted(NAMES)
+    assert sorted(p.stem for p in PRESETS.glob("*.toml")) == sorted((*NAMES, RECOMMENDED))
+
+
+def test_recommended_gps_file_changes_only_the_gps_model():
+    p = FilterParams.load(PRESETS / f"{RECOMMENDED}.toml")
+    d = FilterParams()
+    assert p.gps != d.gps
+    assert (p.imu, p.mag, p.baro, p.init) == (d.imu, d.mag, d.baro, d.init)
+    # the white part and the wander per 0.2 s fix both smaller than today's (issue 9)
+    assert p.gps.pos_scale < d.gps.pos_scale
+    assert p.gps.bias_sigma_h**2 / p.gps.bias_tau_s < d.gps.bias_sigma_h**2 / d.gps.bias_tau_s
