@@ -507,6 +507,13 @@ class TuneResult:
                        f"{ma[k]:7.3f} ({ra[k]:5.2f})"
                        f"  rejected {int(self.before.used[k] - self.before.accepted[k])} -> "
                        f"{int(self.after.used[k] - self.after.accepted[k])}{tag}")
+        for k, name in enumerate(SOURCES):
+            rej_b = int(self.before.used[k] - self.before.accepted[k])
+            rej_a = int(self.after.used[k] - self.after.accepted[k])
+            if self.after.used[k] and rej_a > rej_b and rej_a > 0.05 * self.after.used[k]:
+                out.append(f"warning: the gates reject {100 * rej_a / self.after.used[k]:.0f} % of the {name} "
+                           f"updates with these parameters ({rej_b} before): the innovations have heavier "
+                           "tails than a Gaussian of this width")
         return out
 
     def header(self) -> str:
