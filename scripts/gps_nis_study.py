@@ -19,7 +19,8 @@ the recommended file.
 
     python scripts/gps_nis_study.py [--logs DIR] [--jobs 2] [--no-tune] [--sim]
 
-Run time on the 2-core machine: ~5 s without tuning, ~2 min with it, +40 s with --sim.
+Run time on the shared 2-core machine (loaded): ~30 s without tuning, ~5 min with it,
++1 min with --sim.
 """
 
 from __future__ import annotations
