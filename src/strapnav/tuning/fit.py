@@ -451,6 +451,9 @@ class TuneResult:
     #: parameters with a flat curvature that the likelihood ratio still determines (name ->
     #: the NLL cost of holding them at their start value)
     lr_cost: dict[str, float] = field(default_factory=dict)
+    #: of those, the ones moved from the plateau to the value nearest their start within
+    #: ``LR_95`` of the best (name -> the plateau value the fit had reached)
+    nearest: dict[str, float] = field(default_factory=dict)
 
     def determined(self, name: str) -> bool:
         """True when the logs pin the parameter to better than a factor ~3 (1-sigma)."""
@@ -482,6 +485,9 @@ class TuneResult:
                        f"{self.one_sided[name]:g}, value nearest the start within delta NLL {LR_95}")
             elif self.determined(name):
                 unc = f"1-sigma factor {math.exp(s):.2f}"
+            elif name in self.nearest:
+                unc = (f"flat likelihood (the start is worse by delta NLL {self.lr_cost[name]:.1f}): "
+                       f"the value nearest the start within delta NLL {LR_95}")
             elif name in self.lr_cost:
                 unc = (f"curvature flat, but its start value is less likely by delta NLL "
                        f"{self.lr_cost[name]:.1f}")
@@ -939,13 +945,17 @@ def tune(
                     lr_cost[n] = cost
                 say(f"{', '.join(flat)}: curvature flat, but holding them costs delta NLL {cost:.1f}: kept")
         # (12) a parameter whose likelihood is highest at a bound is bounded by the logs on
-        # one side only (e.g. no white GPS noise is seen: its ML value is 0): it goes to the
-        # value nearest its start that the logs still accept (NLL within LR_95 of the best)
+        # one side only (e.g. no white GPS noise is seen: its ML value is 0); one on a flat
+        # plateau that the likelihood ratio still separates from its start (e.g. a gyro
+        # noise anywhere below 1e-4 fits, 0.003 does not) has no best value either. Both go
+        # to the value nearest their start that the logs still accept (NLL within LR_95 of
+        # the best, the others held)
         one_sided: dict[str, float] = {}
+        nearest: dict[str, float] = {}
         for n in [m for m in names if m not in held]:
             t, v = TUNABLES[n], get_param(cur, n)
             edge = t.lo if math.log(v / t.lo) < _AT_BOUND else t.hi if math.log(t.hi / v) < _AT_BOUND else None
-            if edge is None:
+            if edge is None and n not in lr_cost:
                 continue
             q = cur
             ta, ts = math.log(get_param(cur, n)), math.log(get_param(start_view, n))
@@ -970,9 +980,14 @@ def tune(
                 else:
                     bad_t = mid
             cur = set_param(cur, n, math.exp(ok_t))
-            one_sided[n] = edge
-            say(f"{n}: likelihood highest at its bound {edge:g}; set to {math.exp(ok_t):.4g}, "
-                f"the value nearest its start within delta NLL {LR_95}")
+            if edge is not None:
+                one_sided[n] = edge
+                where = f"likelihood highest at its bound {edge:g}"
+            else:
+                nearest[n] = v
+                where = f"likelihood flat around {v:.4g}"
+            say(f"{n}: {where}; set to {math.exp(ok_t):.4g}, the value nearest its start within "
+                f"delta NLL {LR_95}")
         # the result: tuned values, the start's gates and everything else
         out = start
         for n in names:
@@ -1001,7 +1016,7 @@ def tune(
                       nll_start, nll_end, log_sigma, profile, n_evals,
                       time.monotonic() - t_start, names_logs, motion, history,
                       held=held, at_bound=at_bound, refused=refused, rejected=rejected,
-                      one_sided=one_sided, lr_cost=lr_cost)
+                      one_sided=one_sided, lr_cost=lr_cost, nearest=nearest)
 
 
 def marginal_log_sigma(H: np.ndarray) -> np.ndarray:
