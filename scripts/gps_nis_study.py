@@ -63,6 +63,8 @@ def status(res, name: str) -> str:  # noqa: ANN001
         return "ON BOUND"
     if name in res.one_sided:
         return "one-sided"
+    if name in res.nearest:
+        return "plateau: nearest start"
     return "ok" if res.determined(name) else "weak"
 
 

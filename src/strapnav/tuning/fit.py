@@ -921,6 +921,19 @@ def tune(
             log_sigma[n] = 1.0 / math.sqrt(c) if math.isfinite(c) and c > 1e-12 else math.inf
             if not log_sigma[n] < _UNDETERMINED:
                 flat.append(n)
+        # a flat bias walk: its 1-D fit from the start value was the likelihood-ratio test
+        # (the other stages do not move it); its cost, conditional, is one evaluation
+        flat_walks = [n for n in flat if n in walks]
+        flat = [n for n in flat if n not in walks]
+        if flat_walks:
+            f_cur = fit.nll(cur)
+            costs = fit.nll_many([set_param(cur, n, get_param(start_view, n)) for n in flat_walks])
+            for n, c in zip(flat_walks, costs, strict=True):
+                if c - f_cur <= LR_95:
+                    hold(n, "kept at its start value")
+                    say(f"{n}: not determined by these logs (delta NLL {c - f_cur:.2f} at the start): held")
+                else:
+                    lr_cost[n] = c - f_cur
         if flat:  # held together at their start, the rest of the white noise refitted
             trial = cur
             for n in flat:
