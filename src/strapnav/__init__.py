@@ -22,7 +22,7 @@ def __getattr__(name: str) -> Any:
 
         return getattr(api, name)
     if name == "Solution":
-        from .ekf.runner import Solution
+        from .pipeline.solution import Solution
 
         return Solution
     if name == "FilterParams":
