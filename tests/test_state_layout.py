@@ -97,3 +97,19 @@ def test_layout_is_consistent() -> None:
     assert len({st.W_COV_ACC, st.W_DT_IMU, st.W_HIST_I, st.W_HIST_N, st.W_FLAGS}) == 5
     assert st.W_ACCEL + 3 == st.N_WORK and st.W_GYRO + 3 == st.W_ACCEL
     assert sorted(st.FLAG_NAMES) == [1, 2, 4, 8, 16, 32]
+
+
+def test_readers_and_links_do_not_import_the_filter() -> None:
+    """io/ maps formats and transports onto the sensor containers; the filter and the
+    pipeline sit above it (log or link -> samples -> pipeline -> solution)."""
+    bad = []
+    for f in sorted((ROOT / "src" / "strapnav" / "io").glob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                mod = ("." * node.level) + (node.module or "")
+                if any(part in mod.split(".") for part in ("ekf", "pipeline", "output", "compare")):
+                    bad.append(f"{f.name}:{node.lineno}: from {mod} import ...")
+            elif isinstance(node, ast.Import):
+                bad += [f"{f.name}:{node.lineno}: import {a.name}" for a in node.names
+                        if a.name.startswith(("strapnav.ekf", "strapnav.pipeline"))]
+    assert not bad, "\n".join(bad)
