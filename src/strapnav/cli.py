@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 from collections.abc import Sequence
 
@@ -43,8 +44,50 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: a value that argparse would take for an option because it starts with "-": a negative
+#: number, or a list of numbers whose first is negative (``--origin -35.36,149.17,590``)
+_NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)[\d.eE+\-,]*$")
+
+
+def join_negative_values(parser: argparse.ArgumentParser, argv: Sequence[str]) -> list[str]:
+    """``[... "--origin", "-35.3,149.1,590" ...]`` -> ``[... "--origin=-35.3,149.1,590" ...]``.
+
+    argparse treats a token that starts with ``-`` as an option unless it is a plain
+    negative number, so ``--origin -35.36,149.17,590`` was "expected one argument". Every
+    option of the chosen sub-command that takes exactly one value gets the next token
+    glued on with ``=`` when that token looks like (a list of) numbers starting with a
+    minus sign; ``--opt=-1`` keeps working and options taking no value are untouched."""
+    argv = list(argv)
+    sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+    if sub is None:
+        return argv
+    cmd = next((i for i, a in enumerate(argv) if a in sub.choices), None)
+    if cmd is None:
+        return argv
+    takes_one = {opt for act in sub.choices[argv[cmd]]._actions if act.option_strings and act.nargs is None
+                 and not isinstance(act, (argparse._StoreConstAction, argparse._StoreTrueAction,
+                                          argparse._StoreFalseAction, argparse._CountAction,
+                                          argparse._HelpAction, argparse._VersionAction))
+                 for opt in act.option_strings}
+    out: list[str] = argv[: cmd + 1]
+    i = cmd + 1
+    while i < len(argv):
+        a = argv[i]
+        if a == "--":
+            out.extend(argv[i:])
+            break
+        if a.startswith("--") and a in takes_one and i + 1 < len(argv) and _NEGATIVE_VALUE.match(argv[i + 1]):
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    argv = join_negative_values(parser, sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help(sys.stderr)

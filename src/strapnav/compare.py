@@ -23,6 +23,11 @@ PRIORITY = ("XKF1", "NKF1", "EKF1", "PX4", "POS", "AHR2", "ATT",
 #: simulator truth in SITL telemetry: not an onboard estimate, compared only if alone
 LAST = ("SIMSTATE",)
 
+#: the window keeps at least this much after the skip, else the skip is shortened
+MIN_WINDOW_S = 10.0
+#: the window ends this long before a violent event found in the IMU data
+EVENT_MARGIN_S = 1.0
+
 CHANNELS = ("north_m", "east_m", "down_m", "horiz_m", "vn_mps", "ve_mps", "vd_mps",
             "roll_deg", "pitch_deg", "yaw_deg")
 
@@ -158,13 +163,78 @@ def compare(sol, log: SensorLog, skip_s: float = 30.0, until_s: float | None = N
     return Comparison(t_ref, diffs, sources, (t0, t1))
 
 
-def format_stats(cmp: Comparison) -> list[str]:
+def violent_event(log: SensorLog, t0_s: float, t1_s: float) -> tuple[float, float, float] | None:
+    """(time of the first violent IMU sample, max |gyro|, max |accel| from then on) within
+    [t0_s, t1_s], or None; "violent" is :func:`strapnav.tuning.static.first_violent_sample`
+    (|gyro| > 10 rad/s or |accel| > 5 g)."""
+    from .tuning.static import first_violent_sample
+
+    imu = log.imu
+    if len(imu) == 0:
+        return None
+    t = imu.t_us * 1e-6
+    i = first_violent_sample(imu, int(t0_s * 1e6))
+    if i is None or t[i] > t1_s:
+        return None
+    g = np.linalg.norm(imu.gyro[i:], axis=1)
+    a = np.linalg.norm(imu.accel[i:], axis=1)
+    return float(t[i]), float(g.max()), float(a.max())
+
+
+@dataclass
+class Window:
+    """The span the statistics cover and why (the same rules as ``docs/compare.md``)."""
+
+    skip_s: float
+    until_s: float | None
+    notes: list[str]
+
+
+def comparison_window(sol, log: SensorLog, skip_s: float = 30.0) -> Window:  # noqa: ANN001
+    """Skip the first ``skip_s`` of the solution (shortened to a third of the span when
+    fewer than :data:`MIN_WINDOW_S` would remain) and end :data:`EVENT_MARGIN_S` before
+    the first violent event in the IMU data (:func:`violent_event`): the window of
+    ``scripts/compare_table.py`` and ``docs/compare.md``."""
+    from .tuning.static import EVENT_ACCEL, EVENT_GYRO
+
+    notes: list[str] = []
+    t_sol = sol.t_us * 1e-6
+    span = float(t_sol[-1] - t_sol[0]) if len(t_sol) else 0.0
+    skip = skip_s
+    if span - skip < MIN_WINDOW_S:
+        skip = round(span / 3.0, 1)
+        notes.append(f"the solution spans only {span:.1f} s, so the skip is shortened from {skip_s:g} s "
+                     f"to {skip:.1f} s")
+    until = None
+    if len(t_sol):
+        ev = violent_event(log, float(t_sol[0]) + skip, float(t_sol[-1]))
+        if ev is not None:
+            until = ev[0] - EVENT_MARGIN_S
+            notes.append(f"violent event from t = {ev[0]:.2f} s (|gyro| up to {ev[1]:.1f} rad/s, |accel| up to "
+                         f"{ev[2]:.0f} m/s^2; thresholds {EVENT_GYRO:g} rad/s, {EVENT_ACCEL:.0f} m/s^2): the "
+                         f"window ends {EVENT_MARGIN_S:g} s before it")
+    return Window(skip, until, notes)
+
+
+def reference_problem(log: SensorLog) -> str | None:
+    """Why ``--compare`` cannot work on ``log`` (None when it has an onboard estimate with
+    position, velocity or attitude); checked before the filter runs, so nothing is written."""
+    if not log.reference:
+        return "the log has no onboard estimate to compare with"
+    if not any(_pick(log.reference, f) for f in (lambda r: r.lat, lambda r: r.vel_ned[:, 0],
+                                                  lambda r: r.euler[:, 0])):
+        return "the log's onboard estimates hold no usable position, velocity or attitude"
+    return None
+
+
+def format_stats(cmp: Comparison, notes: list[str] | None = None) -> list[str]:
     st = cmp.stats()
     lines = [
         f"strapnav - onboard ({', '.join(f'{k}: {v}' for k, v in cmp.sources.items())}), "
         f"t = {cmp.window[0]:.1f} .. {cmp.window[1]:.1f} s",
-        f"  {'channel':10s} {'RMS':>9s} {'p95':>9s} {'max':>9s} {'n':>7s}",
     ]
+    lines += [f"  window: {n}" for n in (notes or [])]
+    lines.append(f"  {'channel':10s} {'RMS':>9s} {'p95':>9s} {'max':>9s} {'n':>7s}")
     for name in CHANNELS:
         if name in st:
             r, p, m, n = st[name]
@@ -172,21 +242,35 @@ def format_stats(cmp: Comparison) -> list[str]:
     return lines
 
 
+def compare_paths(out_csv: Path) -> list[Path]:
+    """The files ``run_compare`` writes next to the solution CSV."""
+    stem = Path(out_csv).with_suffix("")
+    return [Path(f"{stem}_compare.csv"), Path(f"{stem}_compare_stats.csv"), Path(f"{stem}_compare.png")]
+
+
 def run_compare(sol, log: SensorLog, out_csv: Path, quiet: bool = False,  # noqa: ANN001
                 skip_s: float = 30.0, until_s: float | None = None) -> list[Path]:
     """Print the comparison and write ``<out>_compare.csv``, ``_compare_stats.csv`` and
-    ``_compare.png`` next to the solution CSV. Returns the paths written."""
-    from .errors import NoUsableData
+    ``_compare.png`` next to the solution CSV. Returns the paths written (none, after a
+    note saying why, when the onboard estimate does not overlap the solution).
+
+    The statistics cover :func:`comparison_window` (the first ``skip_s`` skipped, the
+    window ending before a violent event), unless ``until_s`` is given; the window and
+    its reasons are printed, and the plot's legend gives the same RMS as the table."""
     from .plot import plot_compare
     from .progress import note
 
-    cmp = compare(sol, log, skip_s=skip_s, until_s=until_s)
+    if until_s is None:
+        win = comparison_window(sol, log, skip_s)
+    else:
+        win = Window(skip_s, until_s, [])
+    cmp = compare(sol, log, skip_s=win.skip_s, until_s=win.until_s)
     if cmp is None:
-        raise NoUsableData(f"{log.meta.get('path', 'log')}: the log has no onboard estimate to compare with")
-    for line in format_stats(cmp):
+        note("compare: nothing compared: the onboard estimate does not overlap the solution", quiet)
+        return []
+    for line in format_stats(cmp, win.notes):
         note(line, quiet)
-    stem = out_csv.with_suffix("")
-    paths = [Path(f"{stem}_compare.csv"), Path(f"{stem}_compare_stats.csv"), Path(f"{stem}_compare.png")]
+    paths = compare_paths(out_csv)
     names = [c for c in CHANNELS if c in cmp.diffs]
     table = np.column_stack([cmp.t_s] + [cmp.diffs[c] for c in names])
     np.savetxt(paths[0], table, delimiter=",", fmt="%.5f", header=",".join(["time_s"] + names), comments="")
@@ -198,5 +282,6 @@ def run_compare(sol, log: SensorLog, out_csv: Path, quiet: bool = False,  # noqa
             group = src[name[0]] if not name.startswith("v") else "velocity"
             fh.write(f"{name},{r:.5f},{p:.5f},{m:.5f},{n},{cmp.sources.get(group, '')},"
                      f"{cmp.window[0]:.3f},{cmp.window[1]:.3f}\n")
-    plot_compare(str(paths[2]), cmp.t_s, cmp.diffs, title=f"strapnav - onboard: {Path(log.meta.get('path', '')).name}")
+    plot_compare(str(paths[2]), cmp.t_s, cmp.diffs, title=f"strapnav - onboard: {Path(log.meta.get('path', '')).name}",
+                 window=cmp.window)
     return paths

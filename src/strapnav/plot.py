@@ -340,7 +340,8 @@ def plot_compare(
     t_s: ArrayLike,
     diffs: Mapping[str, ArrayLike],
     title: str = "",
-) -> None:
+    window: tuple[float, float] | None = None,
+) -> list[str]:
     """Plot differences strapnav - onboard estimate over time and save a PNG at ``path``.
 
     ``diffs`` maps a column name to an ``(n,)`` array on the times ``t_s`` (NaN where
@@ -348,7 +349,9 @@ def plot_compare(
     suffix: ``*_m`` (e.g. ``north_m``), ``*_mps`` (``vn_mps``) and ``*_deg``
     (``roll_deg``); any other name gets a panel of its own. ``*_deg`` differences are
     wrapped to (-180, 180] deg before drawing. Each legend entry shows the RMS and the
-    largest absolute difference.
+    largest absolute difference over ``window`` (``(t0, t1)`` s; default: all times), the
+    statistics ``--compare`` prints; outside it the plot is shaded. Returns the legend
+    labels.
     """
     t = np.asarray(t_s, dtype=np.float64).reshape(-1)
     n = t.shape[0]
@@ -371,22 +374,29 @@ def plot_compare(
     axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
     k_str = _stride(n)
     td = t[::k_str]
+    in_win = np.ones(n, dtype=bool) if window is None else (t >= window[0]) & (t <= window[1])
+    labels: list[str] = []
     for ax, (ptitle, unit, keys) in zip(axes, panels, strict=True):
         for j, key in enumerate(keys):
             y = series[key]
             if key.endswith("_deg"):
                 y = _wrap_deg(y)
-            good = np.isfinite(y)
+            good = np.isfinite(y) & in_win
             if good.any():
                 rms = float(np.sqrt(np.mean(y[good] ** 2)))
                 peak = float(np.max(np.abs(y[good])))
-                lab = f"{key}  (rms {rms:.3g}, max abs {peak:.3g})"
+                lab = f"{key}  (rms {rms:.3f}, max abs {peak:.3f})"
             else:
                 lab = f"{key}  (no data)"
             yd = y[::k_str]
             if key.endswith("_deg"):
                 yd = _break_wraps(yd)
             ax.plot(td, yd, "-", lw=1.0, color=f"C{j % 10}", label=lab)
+            labels.append(lab)
+        if window is not None and n:
+            for a, b in ((t[0], window[0]), (window[1], t[-1])):
+                if b > a:
+                    ax.axvspan(a, b, color="0.85", zorder=0)
         ax.axhline(0.0, color="black", lw=0.6)
         ax.set_title(ptitle)
         ax.set_ylabel(f"strapnav - onboard [{unit}]" if unit else "strapnav - onboard")
@@ -395,3 +405,4 @@ def plot_compare(
     axes[-1].set_xlabel("time [s]")
     fig.suptitle(title or "strapnav minus onboard estimate")
     _save(fig, path)
+    return labels

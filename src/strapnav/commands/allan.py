@@ -103,7 +103,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--from {args.t_from} must be before --to {args.t_to}")
     if args.min_static <= 0:
         raise InputError(f"--min-static must be > 0, got {args.min_static}")
-    base = FilterParams.load(args.params) if args.params else FilterParams()
+    from ..paths import refuse_overwrite
+    from .replay import params_path
+
+    prm = params_path(args.params) if args.params else None
+    refuse_overwrite([("LOG", path), ("--params", prm)], [("--plot", args.plot), ("--params-out", args.params_out)])
+    base = FilterParams.load(prm) if prm else FilterParams()
 
     log = open_log(path, imu=args.imu, quiet=args.quiet)
     imu = log.imu

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from ..errors import InputError
 
@@ -48,8 +49,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..io.live import LiveConfig, LiveSession, signing_key
-    from .replay import load_params, parse_origin
+    from ..paths import refuse_overwrite
+    from .replay import load_params, params_path, parse_origin
 
+    refuse_overwrite([("--params", args.params and params_path(args.params)),
+                      ("CONNECTION", args.connection if Path(args.connection).exists() else None)],
+                     [("-o", args.output)])
     params = load_params(args)
     for name in ("duration", "heartbeat_timeout", "link_timeout", "idle_exit", "max_imu_gap", "forward_rate"):
         v = getattr(args, name)

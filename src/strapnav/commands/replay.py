@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -15,16 +14,17 @@ HELP = "run the filter over a flight log (default: the demo flight) and write th
 
 
 def demo_log_path() -> Path:
-    """The demo flight shipped in the project's data/ folder."""
-    env = os.environ.get("STRAPNAV_DEMO")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[3] / "data" / "demo.tlog"
+    """The demo flight shipped with the package (see :mod:`strapnav.resources`)."""
+    from ..resources import demo_log_path as _demo
+
+    return _demo()
 
 
 def add_filter_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by the commands that run the filter (replay, live)."""
-    p.add_argument("--params", metavar="P.toml", help="filter parameters (TOML); see data/params/")
+    p.add_argument("--params", metavar="P.toml",
+                   help="filter parameters (TOML file), or the name of a shipped preset: "
+                        "multirotor, fixedwing, telemetry_lowrate (data/params/)")
     p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="output rate (default 50)")
     p.add_argument("--no-mag", action="store_true", help="do not use the magnetometer")
     p.add_argument("--no-baro", action="store_true", help="do not use the barometer")
@@ -35,10 +35,22 @@ def add_filter_arguments(p: argparse.ArgumentParser) -> None:
                    help="NED origin in degrees and metres (default: the first good GPS fix)")
 
 
+def params_path(text: str) -> Path:
+    """``--params`` value: a file, else a shipped preset's name (``multirotor``)."""
+    from ..resources import preset_path
+
+    p = Path(text)
+    if not p.exists():
+        preset = preset_path(text)
+        if preset is not None:
+            return preset
+    return p
+
+
 def load_params(args: argparse.Namespace):  # noqa: ANN201 - FilterParams
     from ..params import FilterParams
 
-    params = FilterParams.load(args.params) if args.params else FilterParams()
+    params = FilterParams.load(params_path(args.params)) if args.params else FilterParams()
     if args.no_mag:
         params.mag.use = False
     if args.no_baro:
@@ -100,7 +112,18 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.output) if args.output else Path("strapnav_out") / f"{log_path.stem}.csv"
     if args.plot and not args.plot.lower().endswith(".png"):
         raise InputError(f"--plot {args.plot}: only PNG output is supported")
+    from ..compare import compare_paths, reference_problem
+    from ..paths import refuse_overwrite
+
+    outputs = [("-o", out), ("--plot", args.plot)]
+    if args.compare:
+        outputs += [("--compare", p) for p in compare_paths(out)]
+    refuse_overwrite([("LOG", log_path), ("--params", args.params and params_path(args.params))], outputs)
     log = open_log(log_path, imu=args.imu, gps=args.gps, quiet=args.quiet)
+    if args.compare:
+        problem = reference_problem(log)
+        if problem is not None:  # checked before anything is written (issue 10, case 8)
+            raise InputError(f"{log_path}: --compare: {problem}; nothing written (run without --compare)")
     for w in log.warnings:
         note(f"warning: {w}", args.quiet)
     if log.mag is None and params.mag.use:

@@ -46,8 +46,11 @@ def run(args: argparse.Namespace) -> int:
     for p in (out, truth):
         if not p.parent.is_dir():
             raise InputError(f"{p}: directory {p.parent} does not exist")
+    from ..paths import refuse_overwrite
+
     if out.resolve() == truth.resolve():
         raise InputError(f"{out}: the tlog and the truth CSV must be different files")
+    refuse_overwrite([], [("-o", out), ("--truth", truth)])
     if args.truth_rate < 0:
         raise InputError(f"--truth-rate must be >= 0, got {args.truth_rate:g}")
     t0 = time.perf_counter()

@@ -87,6 +87,11 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.output) if args.output else Path("strapnav_out") / f"{paths[0].stem}_tuned.toml"
     if out.suffix.lower() != ".toml":
         raise InputError(f"-o {out}: the params file must end in .toml")
+    from ..paths import refuse_overwrite
+    from .replay import params_path
+
+    refuse_overwrite([("LOG", pth) for pth in paths] + [("--params", args.params and params_path(args.params))],
+                     [("-o", out)])
     res = tune(paths, start, tunables=_names(args.fit, "tunables"), sources=_names(args.sources, "sources"),
                fit_delay=not args.no_delay, delay_max_s=args.delay_max, delay_step_s=args.delay_step,
                motion=args.motion, jobs=jobs, skip_s=args.skip, max_evals=args.max_evals,

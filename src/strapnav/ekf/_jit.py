@@ -4,11 +4,19 @@
 and ``STRAPNAV_NO_NUMBA`` is not set; otherwise it returns the function unchanged, so
 the same source is the readable reference path and the compiled one. The pure-Python
 original is always reachable as ``f.py_func``.
+
+Where numba cannot write its cache next to the sources or in the user's cache folder
+(a read-only install run by another user, e.g. ``nobody``), numba refuses ``cache=True``
+("cannot cache function ...: no locator available"). Then the cache goes to a private
+folder under the system temp dir (``$TMPDIR/strapnav-numba-<uid>``); when even that is
+impossible the kernels are compiled for this run only. Either is said once on stderr.
 """
 
 from __future__ import annotations
 
 import os
+import sys
+import tempfile
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -24,9 +32,61 @@ except ImportError:  # pragma: no cover
     numba = None
     HAVE_NUMBA = False
 
+#: None while numba caches where it likes; else the temp folder the cache went to ("" = nowhere)
+_FALLBACK: str | None = None
+
+
+def _say(text: str) -> None:
+    print(f"strapnav: note: {text}", file=sys.stderr, flush=True)
+
+
+def _temp_cache_dir() -> str | None:
+    """A private, writable cache folder under the temp dir, or None."""
+    uid = os.getuid() if hasattr(os, "getuid") else 0
+    d = os.path.join(tempfile.gettempdir(), f"strapnav-numba-{uid}")
+    try:
+        os.makedirs(d, mode=0o700, exist_ok=True)
+        st = os.stat(d)
+        if hasattr(os, "getuid") and st.st_uid != uid:  # someone else's folder: not ours to trust
+            return None
+        probe = tempfile.NamedTemporaryFile(dir=d, delete=True)  # noqa: SIM115
+        probe.close()
+    except OSError:
+        return None
+    return d
+
+
+def njit_cached(func: F, **options: Any) -> F:
+    """``numba.njit(cache=True, **options)(func)``, falling back as the module says."""
+    global _FALLBACK
+    if _FALLBACK == "":  # no cache anywhere: do not try again for every function
+        return numba.njit(cache=False, **options)(func)  # type: ignore[return-value]
+    try:
+        return numba.njit(cache=True, **options)(func)  # type: ignore[return-value]
+    except RuntimeError as exc:
+        if "cannot cache" not in str(exc):
+            raise
+    if _FALLBACK is None:
+        d = _temp_cache_dir()
+        if d is not None:
+            numba.config.CACHE_DIR = d
+            try:
+                out = numba.njit(cache=True, **options)(func)
+            except RuntimeError:
+                pass
+            else:
+                _FALLBACK = d
+                _say(f"numba cannot write its cache next to strapnav or in your cache folder; "
+                     f"caching compiled kernels in {d}")
+                return out  # type: ignore[return-value]
+        _FALLBACK = ""
+        _say("numba cannot write a cache anywhere; kernels are compiled for this run only "
+             "(set NUMBA_CACHE_DIR to a writable folder to keep them)")
+    return numba.njit(cache=False, **options)(func)  # type: ignore[return-value]
+
 
 def jit(func: F) -> F:
     if HAVE_NUMBA:
-        return numba.njit(cache=True, fastmath=False, error_model="numpy")(func)  # type: ignore[return-value]
+        return njit_cached(func, fastmath=False, error_model="numpy")
     func.py_func = func  # type: ignore[attr-defined]
     return func

@@ -119,7 +119,11 @@ _DEG = np.pi / 180.0
 
 
 def _compiled(f):  # noqa: ANN001, ANN202
-    return njit(cache=True, nogil=True)(f) if njit is not None else f
+    if njit is None:
+        return f
+    from strapnav.ekf._jit import njit_cached  # cache fallbacks when numba cannot write one
+
+    return njit_cached(f, nogil=True)
 
 
 @_compiled

@@ -244,6 +244,10 @@ def _load(src: LogSource, imu: int | None, gps: int | None) -> SensorLog:
 
 
 _WORKER_LOGS: list[SensorLog] = []
+#: an input error met while a worker read the logs, raised again by its first task: an
+#: exception in the pool's initializer would only surface as BrokenProcessPool (a
+#: traceback) and lose the one-line message
+_WORKER_ERROR: InputError | None = None
 
 
 def _warm_up() -> None:
@@ -255,8 +259,11 @@ def _warm_up() -> None:
 
 
 def _init_worker(sources: list[LogSource], imu: int | None, gps: int | None) -> None:
-    global _WORKER_LOGS
-    _WORKER_LOGS = [_load(s, imu, gps) for s in sources]
+    global _WORKER_LOGS, _WORKER_ERROR
+    try:
+        _WORKER_LOGS = [_load(s, imu, gps) for s in sources]
+    except InputError as exc:
+        _WORKER_ERROR = exc
 
 
 @dataclass
@@ -304,6 +311,8 @@ def run_one(log: SensorLog, params: FilterParams, window: tuple[int, int] | None
 
 def _task(i: int, params: FilterParams, window: tuple[int, int] | None, skip_s: float,
           delay_max_s: float) -> RunResult:
+    if _WORKER_ERROR is not None:
+        raise InputError(str(_WORKER_ERROR))
     return run_one(_WORKER_LOGS[i], params, window, skip_s, delay_max_s)
 
 
