@@ -440,5 +440,6 @@ def test_uncompiled_scan_source_matches_compiled(synth) -> None:  # noqa: ANN001
     fast = df._scan_nb(buf, lengths())
     slow = df._scan_nb.py_func(buf, lengths())
     np.testing.assert_array_equal(fast[0], slow[0])
-    assert fast[1:] == slow[1:]
-    assert fast[2] > 0 and fast[5] >= 0  # the garbage and the cut tail were seen
+    np.testing.assert_array_equal(fast[1], slow[1])  # record lengths
+    assert fast[2:] == slow[2:]
+    assert fast[3] > 0 and fast[6] >= 0  # the garbage and the cut tail were seen

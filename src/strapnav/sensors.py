@@ -266,3 +266,105 @@ class SensorLog:
     @property
     def t1_us(self) -> int:
         return int(self.imu.t_us[-1]) if len(self.imu) else 0
+
+
+# ------------------------------------------------------------------ input hygiene
+#: Largest magnitudes taken as measurements; beyond them a sample is corrupt, not a
+#: reading (MEMS gyros saturate at 35-70 rad/s, accelerometers at 16-32 g, so these
+#: bounds keep every real saturation and violent event, e.g. DKLA's crash at 108 m/s^2).
+GYRO_MAX = 100.0  # rad/s
+ACCEL_MAX = 2000.0  # m/s^2
+MAG_MAX = 100.0  # gauss (the earth's field is < 0.7)
+ALT_MAX = 1.0e5  # m (GPS/baro altitude, either sign)
+SPEED_MAX = 3000.0  # m/s (GPS velocity components; faster is "unknown")
+ACC_MAX = 1.0e6  # m, m/s (reported GPS accuracies; larger is "unknown")
+
+
+def _rows_ok(*cols: np.ndarray, limit: float) -> NDArray[np.bool_]:
+    ok = np.ones(cols[0].shape[0], dtype=bool)
+    for c in cols:
+        c2 = c.reshape(c.shape[0], -1)
+        ok &= np.all(np.isfinite(c2) & (np.abs(c2) <= limit), axis=1)
+    return ok
+
+
+def _unknown(v: np.ndarray, limit: float) -> np.ndarray:
+    """``v`` with non-finite or larger-than-``limit`` entries set to NaN (unknown)."""
+    with np.errstate(invalid="ignore"):
+        bad = ~(np.abs(v) <= limit)
+    if not bad.any() or np.isnan(v[bad]).all():
+        return v
+    v = v.copy()
+    v[bad] = np.nan
+    return v
+
+
+def clean_samples(s: Any) -> tuple[Any, int]:
+    """``(s without its corrupt rows, rows dropped)`` for any sensor container: non-finite
+    or implausible (beyond :data:`GYRO_MAX` ...) measurements; for GPS, a position that
+    is not finite or out of range (other GPS columns become NaN = unknown instead)."""
+    n = len(s)
+    if n == 0:
+        return s, 0
+    if isinstance(s, ImuSamples):
+        ok = _rows_ok(s.gyro, limit=GYRO_MAX) & _rows_ok(s.accel, limit=ACCEL_MAX)
+        with np.errstate(invalid="ignore"):
+            ok &= np.isnan(s.dt_s) | ((s.dt_s > 0) & (s.dt_s <= 10.0))
+    elif isinstance(s, MagSamples):
+        ok = _rows_ok(s.field_b, limit=MAG_MAX)
+    elif isinstance(s, BaroSamples):
+        ok = _rows_ok(s.alt_m, limit=ALT_MAX)
+        s = replace(s, pressure_pa=_unknown(s.pressure_pa, 2.0e5), temperature_c=_unknown(s.temperature_c, 200.0))
+    elif isinstance(s, GpsSamples):
+        with np.errstate(invalid="ignore"):
+            ok = ((np.abs(s.lat) <= np.pi / 2) & (np.abs(s.lon) <= 2 * np.pi)
+                  & (np.abs(s.alt_m) <= ALT_MAX))
+        s = replace(s, vel_ned=_unknown(s.vel_ned, SPEED_MAX), speed=_unknown(s.speed, SPEED_MAX),
+                    course=_unknown(s.course, 100.0), hacc=_unknown(s.hacc, ACC_MAX),
+                    vacc=_unknown(s.vacc, ACC_MAX), sacc=_unknown(s.sacc, ACC_MAX))
+    elif isinstance(s, ReferenceSolution):  # comparison only: corrupt values become NaN
+        s = replace(s, lat=_unknown(s.lat, 2 * np.pi), lon=_unknown(s.lon, 2 * np.pi),
+                    alt_m=_unknown(s.alt_m, ALT_MAX), vel_ned=_unknown(s.vel_ned, SPEED_MAX),
+                    euler=_unknown(s.euler, 100.0))
+        return s, 0
+    else:  # pragma: no cover
+        return s, 0
+    dropped = int(n - ok.sum())
+    return (s.select(ok) if dropped else s), dropped
+
+
+def clean_log(log: SensorLog) -> SensorLog:
+    """Drop corrupt samples from every stream of ``log`` (:func:`clean_samples`), count
+    them in ``meta["dropped_samples"]`` and say so in one line of ``warnings``.
+
+    Every reader's output goes through this (:func:`strapnav.io.open_log`), so the
+    filter and the alignment see finite, plausible numbers only."""
+    counts: dict[str, int] = {}
+    new: dict[str, Any] = {}
+    for kind, prim_name, list_name in (("IMU", "imu", "imus"), ("GPS", "gps", "gpss"),
+                                       ("MAG", "mag", "mags"), ("BARO", "baro", "baros")):
+        prim = getattr(log, prim_name)
+        items = getattr(log, list_name)
+        cleaned = []
+        new_prim = None
+        for s in items:
+            c, k = clean_samples(s)
+            counts[kind] = counts.get(kind, 0) + k
+            cleaned.append(c)
+            if s is prim:
+                new_prim = c
+        if prim is not None and new_prim is None:
+            new_prim, k = clean_samples(prim)
+            if not items:
+                counts[kind] = counts.get(kind, 0) + k
+        new[prim_name] = new_prim
+        new[list_name] = cleaned
+    refs = {k: clean_samples(r)[0] for k, r in log.reference.items()}
+    out = replace(log, reference=refs, **new)
+    total = sum(counts.values())
+    if total:
+        out.meta = dict(log.meta)
+        out.meta["dropped_samples"] = {k: v for k, v in counts.items() if v}
+        what = ", ".join(f"{k} {v}" for k, v in counts.items() if v)
+        out.warnings = list(log.warnings) + [f"dropped {total} non-finite or implausible sample(s) ({what})"]
+    return out

@@ -15,7 +15,9 @@ _ULOG_MAGIC = b"ULog\x01\x12\x35"
 
 
 def detect_format(path: str | Path) -> str:
-    """``"dataflash"``, ``"tlog"`` or ``"ulog"`` from the first bytes of the file.
+    """``"dataflash"``, ``"px4log"`` (legacy PX4 sdlog2, framed like DataFlash), ``"tlog"``
+    or ``"ulog"`` from the first bytes of the file (and, for the two DataFlash-framed
+    formats, the ``.px4log`` extension or sdlog2's ``TIME.StartTime`` in the header).
 
     Raises :class:`InputError` for a missing, empty or unrecognised file.
     """
@@ -37,11 +39,13 @@ def detect_format(path: str | Path) -> str:
     from .tlog import sniff_tlog
 
     if sniff_dataflash(head):
+        if p.suffix.lower() == ".px4log" or b"StartTime" in head:
+            return "px4log"
         return "dataflash"
     if sniff_tlog(head):
         return "tlog"
     ext = p.suffix.lower()
-    hint = {".bin": "DataFlash", ".tlog": "tlog", ".ulg": "ULog"}.get(ext)
+    hint = {".bin": "DataFlash", ".tlog": "tlog", ".ulg": "ULog", ".px4log": "PX4 sdlog2"}.get(ext)
     what = f"does not look like a {hint} file" if hint else "is not a DataFlash .bin, MAVLink .tlog or PX4 .ulg file"
     raise InputError(f"{p}: {what} (unrecognised content at byte 0)")
 
@@ -56,12 +60,20 @@ def open_log(
 
     ``imu``/``gps`` choose sensor instances (default: the primary ones).
     """
+    import numpy as np
+
     from ..progress import Progress
+    from ..sensors import clean_log
 
     fmt = detect_format(path)
     size = Path(path).stat().st_size
-    with Progress(f"reading {Path(path).name}", size, quiet=quiet) as prog:
-        if fmt == "dataflash":
+    # corrupt numbers (NaN, inf, huge) become NaN while reading and are dropped after it
+    with Progress(f"reading {Path(path).name}", size, quiet=quiet) as prog, np.errstate(all="ignore"):
+        if fmt == "px4log":
+            from .px4log import read_px4log
+
+            log = read_px4log(path, imu=imu, gps=gps, progress=prog.update)
+        elif fmt == "dataflash":
             from .dataflash import read_dataflash
 
             log = read_dataflash(path, imu=imu, gps=gps, progress=prog.update)
@@ -75,4 +87,8 @@ def open_log(
             log = read_ulog(path, imu=imu, gps=gps, progress=prog.update)
     log.meta.setdefault("format", fmt)
     log.meta.setdefault("path", str(path))
+    log = clean_log(log)
+    if len(log.imu) == 0:
+        raise InputError(f"{path}: no usable IMU samples (all {log.meta['dropped_samples'].get('IMU', 0)} "
+                         "were non-finite or implausible)")
     return log

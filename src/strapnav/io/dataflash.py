@@ -133,6 +133,7 @@ def _scan_nb(buf, lengths):  # noqa: ANN001, ANN202
     n = buf.shape[0]
     cap = max(1024, n // 32)
     offs = np.empty(cap, dtype=np.int64)
+    lens = np.empty(cap, dtype=np.int32)
     cnt = 0
     ofs = 0
     in_sync = True
@@ -166,7 +167,11 @@ def _scan_nb(buf, lengths):  # noqa: ANN001, ANN202
                         new = np.empty(cap, dtype=np.int64)
                         new[:cnt] = offs[:cnt]
                         offs = new
+                        newl = np.empty(cap, dtype=np.int32)
+                        newl[:cnt] = lens[:cnt]
+                        lens = newl
                     offs[cnt] = ofs
+                    lens[cnt] = ln
                     cnt += 1
                     ofs = end
                     in_sync = True
@@ -184,13 +189,18 @@ def _scan_nb(buf, lengths):  # noqa: ANN001, ANN202
         skipped += min(ofs, n) - gap_open
     if tail < 0 and ofs < n and gap_open < 0:
         tail = ofs
-    return offs[:cnt].copy(), n_gaps, skipped, first_gap, first_gap_type, tail
+    return offs[:cnt].copy(), lens[:cnt].copy(), n_gaps, skipped, first_gap, first_gap_type, tail
 
 @_compiled
 def _gather_nb(buf, sel, width):  # noqa: ANN001, ANN202
-    out = np.empty((sel.shape[0], width), dtype=np.uint8)
+    """Bodies of the records at ``sel``; a record that would run past the end of ``buf``
+    (whatever the FMT records claim) is zero-filled, never read out of bounds."""
+    n = buf.shape[0]
+    out = np.zeros((sel.shape[0], width), dtype=np.uint8)
     for i in range(sel.shape[0]):
         o = sel[i] + 3
+        if o < 0 or o + width > n:
+            continue
         for j in range(width):
             out[i, j] = buf[o + j]
     return out
@@ -199,7 +209,8 @@ def _gather_nb(buf, sel, width):  # noqa: ANN001, ANN202
 def _scan(buf: NDArray[np.uint8]) -> tuple:
     """Byte offsets of all records plus skip statistics.
 
-    Returns ``(offsets, n_gaps, skipped_bytes, first_gap_offset, first_gap_type, tail)``
+    Returns ``(offsets, lengths, n_gaps, skipped_bytes, first_gap_offset, first_gap_type,
+    tail)`` (``lengths``: each record's length, header included, as the FMT in force said)
     where ``first_gap_type`` is the type byte of the first record skipped for lack of
     an FMT (-1 if the first gap was plain garbage) and ``tail`` is the offset of an
     incomplete record at the end of the file (-1 if none). After a gap, a candidate
@@ -214,7 +225,8 @@ def _scan(buf: NDArray[np.uint8]) -> tuple:
 
 def _gather(buf: NDArray[np.uint8], sel: NDArray[np.int64], width: int) -> NDArray[np.uint8]:
     """``(len(sel), width)`` array of record bodies (bytes after the 3-byte header)."""
-    return _gather_nb(buf, sel, width)
+    sel = sel[(sel >= 0) & (sel + 3 + width <= buf.shape[0])]  # the compiled loop checks too
+    return _gather_nb(buf, np.ascontiguousarray(sel), width)
 
 
 # --------------------------------------------------------------------------- formats
@@ -285,7 +297,7 @@ class _Log:
             raise InputError(f"{self.path}: cannot read ({exc.strerror or exc})") from None
         self.buf = np.frombuffer(self._mm, dtype=np.uint8)
         self.size = int(self.buf.shape[0])
-        offs, n_gaps, skipped, first_gap, first_gap_type, tail = _scan(self.buf)
+        offs, lens, n_gaps, skipped, first_gap, first_gap_type, tail = _scan(self.buf)
         self.offsets: NDArray[np.int64] = offs
         types = self.buf[offs + 2] if offs.size else np.empty(0, dtype=np.uint8)
         order = np.argsort(types, kind="stable")
@@ -293,6 +305,9 @@ class _Log:
         starts = np.concatenate([[0], np.cumsum(counts)])
         self._by_type = {
             t: offs[order[starts[t] : starts[t + 1]]] for t in np.nonzero(counts)[0].tolist()
+        }
+        self._len_by_type = {
+            t: lens[order[starts[t] : starts[t + 1]]] for t in np.nonzero(counts)[0].tolist()
         }
         self.formats: dict[int, DFFormat] = {}
         self.by_name: dict[str, DFFormat] = {}
@@ -309,8 +324,19 @@ class _Log:
                 continue  # keep the first definition; records after a change are suspect
             self.formats.setdefault(f.type, f)
             self.by_name.setdefault(f.name, f)
+        # records scanned under another (later) FMT of the same type id have another
+        # length: they are not records of the kept definition and are left out
+        mismatched = 0
+        for t, f in self.formats.items():
+            sel, ln = self._by_type.get(t), self._len_by_type.get(t)
+            if sel is not None and ln is not None:
+                keep = ln == f.length
+                if not keep.all():
+                    mismatched += int((~keep).sum())
+                    self._by_type[t] = sel[keep]
         if redefined:
-            notes.append(f"FMT redefined for {', '.join(sorted(redefined))} (first kept)")
+            notes.append(f"FMT redefined for {', '.join(sorted(redefined))} (first kept"
+                         + (f"; {mismatched} records of the other length left out)" if mismatched else ")"))
         if n_gaps:
             what = (
                 f"first at byte {first_gap}, record type {first_gap_type} without FMT"
@@ -338,6 +364,11 @@ class _Log:
 
     def raw(self, name: str) -> NDArray[Any] | None:
         """Unscaled records of message ``name`` as a structured array (None if absent)."""
+        got = self.records(name)
+        return None if got is None else got[0]
+
+    def records(self, name: str) -> tuple[NDArray[Any], NDArray[np.int64]] | None:
+        """``(raw records, their byte offsets)`` of message ``name`` (None if absent)."""
         f = self.by_name.get(name)
         if f is None:
             return None
@@ -349,8 +380,10 @@ class _Log:
         except ValueError as exc:
             self._note(f"{name}: unusable FMT ({exc})")
             return None
-        body = _gather(self.buf, sel, f.length - 3)
-        return body.view(dt).reshape(sel.shape[0])
+        width = f.length - 3
+        sel = sel[(sel >= 0) & (sel + 3 + width <= self.size)]
+        body = _gather(self.buf, sel, width)
+        return body.view(dt).reshape(sel.shape[0]), sel
 
     def _note(self, msg: str) -> None:
         if self.warnings:
@@ -435,7 +468,13 @@ class _Msg:
         return v * CHAR_SCALE[ch] if ch in CHAR_SCALE else v
 
     def icol(self, name: str) -> NDArray[np.int64]:
-        return self.rec[name].astype(np.int64)
+        v = self.rec[name]
+        if v.dtype.kind == "f":  # a corrupt FMT can make an integer column a float one
+            v = np.nan_to_num(v.astype(np.float64), nan=-1.0, posinf=-1.0, neginf=-1.0)
+            v = np.clip(v, -(2.0**62), 2.0**62)
+        elif v.dtype.kind not in "iub":
+            return np.full(len(self), -1, dtype=np.int64)
+        return v.astype(np.int64)
 
     def time_field(self) -> str | None:
         if "TimeUS" in self.fields:
@@ -751,7 +790,15 @@ def _params(log: _Log) -> dict[str, float]:
     rec = log.raw("PARM")
     if rec is None or not {"Name", "Value"} <= set(rec.dtype.names or ()):
         return {}
-    return {_cstr(bytes(n)): float(v) for n, v in zip(rec["Name"], rec["Value"], strict=True)}
+    names, values = rec["Name"], rec["Value"]
+    if names.dtype.kind != "S" or values.dtype.kind not in "fiu" or values.ndim != 1:
+        log._note(f"PARM: unusable FMT (Name {names.dtype}, Value {values.dtype}); parameters ignored")
+        return {}
+    out: dict[str, float] = {}
+    for n, v in zip(names, values.astype(np.float64), strict=True):
+        if np.isfinite(v):
+            out[_cstr(bytes(n))] = float(v)
+    return out
 
 
 def read_dataflash(
@@ -779,6 +826,13 @@ def read_dataflash(
         if log.n_records == 0 or not log.by_name:
             raise InputError(f"{p}: not a DataFlash log (no FMT records found)")
         report_progress(progress, 0.3, size)
+        from strapnav.io.px4log import is_px4log
+
+        if is_px4log(log):  # sdlog2 layout under another name: the PX4 reader reads it
+            log.close()
+            from strapnav.io.px4log import read_px4log
+
+            return read_px4log(p, imu=imu, gps=gps, progress=progress)
         imus = _imus(log)
         if not imus:
             raise InputError(f"{p}: DataFlash log has no IMU records")

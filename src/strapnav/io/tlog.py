@@ -59,6 +59,7 @@ class TlogStats:
     truncated_bytes: int = 0
     pos: int = 0
     unknown_ids: Counter = field(default_factory=Counter)
+    first_record: int | None = None  # byte offset of the first valid record
 
     def note_bad(self, offset: int) -> None:
         if self.first_bad_offset is None:
@@ -87,20 +88,35 @@ def _frame_len(data: bytes | memoryview, p: int, n: int) -> int:
 
 
 def sniff_tlog(head: bytes) -> bool:
-    """True when ``head`` (the first bytes of a file) looks like a tlog: a plausible UNIX
-    microsecond timestamp followed by a MAVLink v1/v2 start byte, and, when ``head`` is
-    long enough to hold it, a second record of the same shape right after the first."""
-    if len(head) < 9:
+    """True when ``head`` (the first kilobytes of a file) holds a tlog record: a plausible
+    UNIX microsecond timestamp followed by a MAVLink v1/v2 start byte and, right after that
+    frame, a second record of the same shape. The first record may start anywhere in
+    ``head`` (a SITL's console text or other stray bytes before the first frame are
+    skipped by the reader and reported); a file too short for a second record is accepted
+    when its first record starts at byte 0."""
+    n = len(head)
+    if n < 9:
         return False
-    ts = _TS.unpack_from(head, 0)[0]
-    if not _plausible_ts(ts, None) or head[8] not in (_MARKER_V1, _MARKER_V2):
-        return False
-    ln = _frame_len(head, 8, len(head))
-    q = 8 + ln
-    if ln and q + 9 <= len(head):
-        ts2 = _TS.unpack_from(head, q)[0]
-        return _plausible_ts(ts2, ts) and head[q + 8] in (_MARKER_V1, _MARKER_V2)
-    return True
+    j = 8
+    while j < n:
+        k1, k2 = head.find(b"\xfe", j), head.find(b"\xfd", j)
+        cands = [k for k in (k1, k2) if k >= 0]
+        if not cands:
+            return False
+        p = min(cands)
+        j = p + 1
+        ts = _TS.unpack_from(head, p - 8)[0]
+        if not _plausible_ts(ts, None):
+            continue
+        ln = _frame_len(head, p, n)
+        q = p + ln
+        if ln and q + 9 <= n:
+            ts2 = _TS.unpack_from(head, q)[0]
+            if _plausible_ts(ts2, ts) and head[q + 8] in (_MARKER_V1, _MARKER_V2):
+                return True
+        elif p == 8:
+            return True
+    return False
 
 
 def _next_candidate(data: bytes, start: int, n: int, last_ts: int | None) -> int:
@@ -183,6 +199,8 @@ def iter_tlog(
                         pos = skip_from(pos)
                         continue
                 st.records += 1
+                if st.first_record is None:
+                    st.first_record = pos
                 last_ts = ts
                 in_garbage = False
                 pos = st.pos = end
@@ -211,6 +229,8 @@ def iter_tlog(
             in_garbage = False
             continue
         st.records += 1
+        if st.first_record is None:
+            st.first_record = pos
         last_ts = ts
         in_garbage = False
         pos = end
@@ -243,7 +263,8 @@ def read_tlog(
     if not data:
         raise InputError(f"{p}: empty file")
     if not sniff_tlog(data[:4096]):
-        raise InputError(f"{p}: not a MAVLink telemetry log (no timestamped MAVLink record at byte 0)")
+        raise InputError(f"{p}: not a MAVLink telemetry log (no timestamped MAVLink records in its "
+                         "first 4096 bytes)")
     stats = TlogStats()
     mapper = MavlinkSensorMapper()
     n = len(data)
@@ -263,10 +284,12 @@ def read_tlog(
         raise InputError(f"{p}: no valid MAVLink record found ({n} bytes)")
     warnings: list[str] = []
     if stats.garbage_bytes:
+        lead = stats.first_record or 0
         warnings.append(
             f"{p.name}: skipped {stats.garbage_bytes} bytes in {stats.garbage_runs} unreadable "
             f"run(s) ({stats.bad_crc} bad CRC/undecodable packets), first at byte "
             f"{stats.first_bad_offset}"
+            + (f"; {lead} of them before the first MAVLink record" if lead else "")
         )
     if stats.truncated_bytes:
         warnings.append(f"{p.name}: last {stats.truncated_bytes} bytes are a truncated record")

@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import math
 import os
 from collections.abc import Callable
 from typing import Any
@@ -391,6 +392,22 @@ def _references(topics: dict[str, list[_Topic]]) -> dict[str, ReferenceSolution]
 
 
 
+def _params(raw: dict[str, Any]) -> dict[str, float]:
+    """Numeric, finite parameter values; a corrupt one (pyulog hands back the raw bytes
+    of a value it could not decode, e.g. ``b'\\x00\\x00\\x80?'``) is left out."""
+    out: dict[str, float] = {}
+    for k, v in raw.items():
+        if isinstance(v, (bytes, bytearray, str)):
+            continue
+        try:
+            f = float(v)
+        except (TypeError, ValueError, OverflowError):
+            continue
+        if math.isfinite(f):
+            out[str(k)] = f
+    return out
+
+
 def read_ulog(
     path: str | os.PathLike[str],
     imu: int | None = None,
@@ -461,7 +478,7 @@ def read_ulog(
                 for n, tps in topics.items()
                 for tp in tps
             },
-            "params": {k: float(v) for k, v in ulog.initial_parameters.items()},
+            "params": _params(ulog.initial_parameters),
         }
     )
     warnings: list[str] = []
