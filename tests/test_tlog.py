@@ -420,7 +420,11 @@ def test_sniff_tlog() -> None:
     assert sniff_tlog(head)
     assert not sniff_tlog(b"ULog\x01\x12\x35" + bytes(100))
     assert not sniff_tlog(struct.pack(">Q", 12345) + b"\xfe" + bytes(20))  # time not UNIX us
-    assert not sniff_tlog(head[:8] + b"\x00" + head[9:])
+    # a broken first record no longer hides the tlog (issue 10, case 11): the next
+    # timestamped frames are found and the reader skips the junk before them
+    assert sniff_tlog(head[:8] + b"\x00" + head[9:])
+    rng = np.random.default_rng(0)
+    assert not any(sniff_tlog(rng.integers(0, 256, 4096, dtype=np.uint8).tobytes()) for _ in range(50))
 
 
 # ------------------------------------------------------------------------------------

@@ -1224,6 +1224,7 @@ class LiveSession:
         self.spec = parse_connection(cfg.connection, cfg.baud)
         self.fwd_spec = parse_connection(cfg.forward) if cfg.forward else None
         self.csv = None
+        self._csv_factory: Callable[[], Any] | None = None
         self._pending: list[OutputRow] = []
         self.fusion = LiveFusion(cfg.params, cfg.rate_hz, cfg.origin_llh, cfg.sysid, cfg.imu, cfg.gps,
                                  cfg.max_imu_gap_s, on_final=self._on_final,
@@ -1238,6 +1239,7 @@ class LiveSession:
         self.stop_reason: str | None = None
         self.link_down = False
         self.status_lines = 0
+        self.rx_messages = 0  # every MAVLink message parsed from the link, any sender
         self._status_on = (not cfg.quiet) and (cfg.status if cfg.status is not None else is_tty())
 
     def _on_final(self, row: OutputRow) -> None:
@@ -1256,8 +1258,16 @@ class LiveSession:
 
         cfg = self.cfg
         if cfg.output:
-            Path(cfg.output).parent.mkdir(parents=True, exist_ok=True)
-            self.csv = StreamingCsv(cfg.output, cfg.origin_llh)
+            # checked now, created with the first final row: a session that computes
+            # nothing leaves no CSV that looks like a result
+            out = Path(cfg.output)
+            try:
+                out.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise InputError(f"-o {out}: cannot create folder {out.parent} ({exc.strerror})") from None
+            if out.is_dir() or not os.access(out.parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
+                raise InputError(f"{out}: cannot write output CSV")
+            self._csv_factory = lambda: StreamingCsv(cfg.output, cfg.origin_llh)
         with _stop_signals(self._request_stop):
             return self._run()
 
@@ -1304,12 +1314,22 @@ class LiveSession:
                 self.fwd.link.close()
         if self._status_on:
             sys.stderr.write("\n")
+        if self.rx_messages == 0:
+            got = f" ({self.link.bytes_in} bytes that held no valid packet)" if self.link.bytes_in else ""
+            raise InputError(f"{self.spec}: no MAVLink messages received in {wall:.1f} s{got}"
+                             + ("; nothing written" if self.cfg.output else ""))
         for line in self.fusion.summary_lines(wall):
             self.note(line)
+        if self.fusion.stats.undecodable:
+            self.note(f"dropped {self.fusion.stats.undecodable} vehicle message(s) with undecodable, "
+                      "non-finite or implausible fields")
         self.note(f"streams requested: {self._request_text()}")
         self.note(self._link_text())
         if self.cfg.output:
-            print(f"wrote {self.cfg.output} ({self.fusion.stats.rows} rows)")
+            if self.csv is not None:
+                print(f"wrote {self.cfg.output} ({self.fusion.stats.rows} rows)")
+            else:
+                self.note(f"no output rows: {self.cfg.output} not written")
         return 0
 
     def _link_text(self) -> str:
@@ -1338,6 +1358,8 @@ class LiveSession:
         rows = self._pending
         if not rows:
             return
+        if self.csv is None and self._csv_factory is not None:
+            self.csv = self._csv_factory()
         if self.csv is not None:
             if self.csv.origin_llh is None:
                 self.csv.origin_llh = self.fusion.origin
@@ -1362,17 +1384,21 @@ class LiveSession:
         lost = False
         seen_conn = (0, 0)
         status_prev: tuple[float, Counter] | None = None
+        last_any = t_start  # the last packet from anyone (or the start): for --idle-exit
+        # a ground station that connects out (udpout:, tcp:) speaks first, so that a
+        # vehicle which waits to hear one (``stream ... udpin:``) starts sending
+        speak_first = self.spec.kind in ("udpout", "tcp")
         while self.stop_reason is None:
             now = time.monotonic()
             if cfg.duration_s is not None and now - t_start >= cfg.duration_s:
+                break
+            if cfg.idle_exit_s is not None and now - last_any >= cfg.idle_exit_s:
                 break
             if fus.vehicle_sysid is None and now - t_start > cfg.heartbeat_timeout_s:
                 raise InputError(f"{self.spec}: no heartbeat from a vehicle within {cfg.heartbeat_timeout_s:g} s"
                                  + (f" (sysid {cfg.sysid})" if cfg.sysid is not None else ""))
             if last_rx is not None:
                 idle = now - last_rx
-                if cfg.idle_exit_s is not None and idle >= cfg.idle_exit_s:
-                    break
                 if not lost and idle >= cfg.link_timeout_s:
                     lost = True
                     self.link_losses += 1
@@ -1380,10 +1406,13 @@ class LiveSession:
                 if lost:
                     self.longest_silence_s = max(self.longest_silence_s, idle)
             self.link_down = lost
-            if fus.vehicle_sysid is not None and now - last_hb >= 1.0:
+            if (fus.vehicle_sysid is not None or speak_first) and now - last_hb >= 1.0:
                 last_hb = now
                 link.send(d.MAVLink_heartbeat_message(d.MAV_TYPE_GCS, d.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3), 255, 190)
             batch = link.recv(0.05)
+            if batch:
+                self.rx_messages += len(batch)
+                last_any = time.monotonic()
             if (link.disconnects, link.reconnects) != seen_conn:
                 if link.disconnects > seen_conn[0]:
                     self.note(f"{self.spec}: disconnected; "

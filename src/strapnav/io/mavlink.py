@@ -78,6 +78,10 @@ from strapnav.earth import geodetic_to_ned, ned_to_geodetic
 from strapnav.errors import InputError
 from strapnav.frames import wrap_pi
 from strapnav.sensors import (
+    ACCEL_MAX,
+    ALT_MAX,
+    GYRO_MAX,
+    MAG_MAX,
     BaroSamples,
     GpsSamples,
     ImuSamples,
@@ -262,14 +266,43 @@ _CONVERTERS = {
 CONVERTED_TYPES = frozenset(_CONVERTERS)
 
 
+def _finite_within(vals: tuple[float, ...], limit: float) -> bool:
+    return all(math.isfinite(v) and abs(v) <= limit for v in vals)
+
+
+def _row_ok(key: str, row: tuple[float, ...]) -> bool:
+    """A row's measurement is finite and plausible (limits: :mod:`strapnav.sensors`)."""
+    kind = key.split(":", 1)[0]
+    if kind == "IMU":
+        return (_finite_within(row[0:3], ACCEL_MAX) and _finite_within(row[3:6], GYRO_MAX)
+                and not math.isinf(row[6]))
+    if kind == "MAG":
+        return _finite_within(row[0:3], MAG_MAX)
+    if kind == "BARO":
+        return math.isfinite(row[0]) and 0.0 < row[0] <= 2.0e5 and not math.isinf(row[1])
+    if kind == "GPS":
+        return _finite_within(row[0:3], ALT_MAX) and not any(math.isinf(v) for v in row)
+    # SYSTEM_TIME and the onboard estimates: unknown (NaN) is allowed, inf and absurd are not
+    return all(math.isnan(v) or abs(v) <= 1e18 for v in row)
+
+
 def message_rows(msg: Any, mtype: str | None = None) -> list[Row]:
     """The one MAVLink message -> sensor-row conversion (units: module docstring).
 
     Returns ``[]`` for a type that carries no sensor data. Raises ``AttributeError``,
-    ``TypeError`` or ``ValueError`` for a message whose fields cannot be converted."""
+    ``TypeError`` or ``ValueError`` for a message whose fields cannot be converted,
+    and ``ValueError`` for one with a non-finite or implausible measurement (NaN/inf in
+    a float field of HIGHRES_IMU, ATTITUDE, ...): the whole message is dropped, the
+    callers count it."""
     t = msg.get_type() if mtype is None else mtype
     conv = _CONVERTERS.get(t)
-    return conv(t, msg) if conv is not None else []
+    if conv is None:
+        return []
+    rows = conv(t, msg)
+    for key, _traw, row in rows:
+        if not _row_ok(key, row):
+            raise ValueError(f"{t}: non-finite or implausible field")
+    return rows
 
 
 def stream_source(key: str) -> str:
@@ -505,7 +538,14 @@ class MavlinkSensorMapper:
         sid = self._pick_sysid()
         if sid is None:
             raise InputError("no MAVLink messages from a vehicle")
-        return _Builder(self._systems[sid], sid, self).build(imu_instance, gps_instance)
+        log = _Builder(self._systems[sid], sid, self).build(imu_instance, gps_instance)
+        bad = {k[len("_undecodable_"):]: v for k, v in self._systems[sid].counts.items()
+               if k.startswith("_undecodable_") and v}
+        if bad:
+            what = ", ".join(f"{k} {v}" for k, v in sorted(bad.items()))
+            log.warnings.append(f"dropped {sum(bad.values())} message(s) with undecodable, non-finite or "
+                                f"implausible fields ({what})")
+        return log
 
 
 # ---------------------------------------------------------------------------------------
