@@ -299,10 +299,23 @@ def _unknown(v: np.ndarray, limit: float) -> np.ndarray:
     return v
 
 
+#: a time stamp further than this from the stream's median time is corrupt (~12.7 days;
+#: it also keeps every difference of time stamps far inside int64)
+TIME_SPAN_MAX_US = 2**40
+
+
+def _times_ok(t: np.ndarray) -> NDArray[np.bool_]:
+    if t.size == 0:
+        return np.ones(0, dtype=bool)
+    med = int(np.median(t))
+    return (t >= med - TIME_SPAN_MAX_US) & (t <= med + TIME_SPAN_MAX_US)
+
+
 def clean_samples(s: Any) -> tuple[Any, int]:
     """``(s without its corrupt rows, rows dropped)`` for any sensor container: non-finite
-    or implausible (beyond :data:`GYRO_MAX` ...) measurements; for GPS, a position that
-    is not finite or out of range (other GPS columns become NaN = unknown instead)."""
+    or implausible (beyond :data:`GYRO_MAX` ...) measurements, time stamps further than
+    :data:`TIME_SPAN_MAX_US` from the median; for GPS, a position that is not finite or
+    out of range (other GPS columns become NaN = unknown instead)."""
     n = len(s)
     if n == 0:
         return s, 0
@@ -326,9 +339,10 @@ def clean_samples(s: Any) -> tuple[Any, int]:
         s = replace(s, lat=_unknown(s.lat, 2 * np.pi), lon=_unknown(s.lon, 2 * np.pi),
                     alt_m=_unknown(s.alt_m, ALT_MAX), vel_ned=_unknown(s.vel_ned, SPEED_MAX),
                     euler=_unknown(s.euler, 100.0))
-        return s, 0
+        return s.select(_times_ok(s.t_us)), 0
     else:  # pragma: no cover
         return s, 0
+    ok &= _times_ok(s.t_us)
     dropped = int(n - ok.sum())
     return (s.select(ok) if dropped else s), dropped
 

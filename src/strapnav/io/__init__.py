@@ -88,7 +88,8 @@ def open_log(
     log.meta.setdefault("format", fmt)
     log.meta.setdefault("path", str(path))
     log = clean_log(log)
-    if len(log.imu) == 0:
-        raise InputError(f"{path}: no usable IMU samples (all {log.meta['dropped_samples'].get('IMU', 0)} "
-                         "were non-finite or implausible)")
+    if len(log.imu) < 2 or not log.imu.rate_hz > 0:
+        dropped = log.meta.get("dropped_samples", {}).get("IMU", 0)
+        raise InputError(f"{path}: too few usable IMU samples ({len(log.imu)}"
+                         + (f"; {dropped} non-finite or implausible ones dropped" if dropped else "") + ")")
     return log

@@ -781,7 +781,7 @@ def _messages_text(log: _Log) -> list[str]:
     if rec is None:
         return []
     col = "Message" if "Message" in (rec.dtype.names or ()) else None
-    if col is None:
+    if col is None or rec[col].dtype.kind != "S":  # a corrupt FMT can make it a number
         return []
     return [_cstr(bytes(b)) for b in rec[col][:50]]
 
