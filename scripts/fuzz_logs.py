@@ -117,8 +117,23 @@ def _slice_ulog(data: bytes, nbytes: int) -> bytes:
     return data[:cut]
 
 
-def make_bases(out: Path, logs: Path | None, sim_seconds: float = 25.0) -> dict[str, list[Path]]:
-    """Small base logs per format: slices of the shared logs (when there) + simulated."""
+#: shared logs sliced into bases: name -> (format, bytes kept), ~20-40 s of each flight
+CUTS = {
+    "DKLA_log171.bin": ("bin", 700_000),
+    "ALD_log_0036_mechanical_failure.bin": ("bin", 500_000),
+    "PX4T_01_07_59.px4log": ("bin", 900_000),
+    "UAVLV_vtol.tlog": ("tlog", 250_000),
+    "PHX_2018-09-17_16-44-06.tlog": ("tlog", 300_000),
+    "PYULOG_sample_px4_events.ulg": ("ulg", 600_000),
+    "ASCEND_test.ulg": ("ulg", 700_000),
+    "PXRS_esc_status_log.ulg": ("ulg", 400_000),
+}
+
+
+def make_bases(out: Path, logs: Path | None, sim_seconds: float = 25.0,
+               cuts: dict[str, tuple[str, int]] | None = None) -> dict[str, list[Path]]:
+    """Small base logs per format: slices of the shared logs (when there; ``cuts``,
+    default :data:`CUTS`) + a simulated flight as tlog and DataFlash."""
     from strapnav.io.dataflash_writer import write_dataflash
     from strapnav.sim import simulate
 
@@ -132,16 +147,7 @@ def make_bases(out: Path, logs: Path | None, sim_seconds: float = 25.0) -> dict[
     write_dataflash(p, res.log.imu, res.log.gps, res.log.mag, res.log.baro)
     bases["bin"].append(p)
     if logs is not None and logs.is_dir():
-        cuts = {  # name: (format, bytes kept): ~20-40 s of each flight
-            "DKLA_log171.bin": ("bin", 700_000),
-            "ALD_log_0036_mechanical_failure.bin": ("bin", 500_000),
-            "PX4T_01_07_59.px4log": ("bin", 900_000),
-            "UAVLV_vtol.tlog": ("tlog", 250_000),
-            "PHX_2018-09-17_16-44-06.tlog": ("tlog", 300_000),
-            "PYULOG_sample_px4_events.ulg": ("ulg", 600_000),
-            "ASCEND_test.ulg": ("ulg", 700_000),
-            "PXRS_esc_status_log.ulg": ("ulg", 400_000),
-        }
+        cuts = CUTS if cuts is None else cuts
         for name, (fmt, nbytes) in cuts.items():
             src = logs / name
             if not src.is_file():
@@ -329,9 +335,11 @@ def kinds_for(fmt: str) -> tuple[str, ...]:
     return GENERIC + {"bin": DATAFLASH, "tlog": TLOG, "ulg": ULOG}[fmt]
 
 
-def make_variant(base: bytes, fmt: str, rng: np.random.Generator, other: bytes | None) -> tuple[bytes, list[str]]:
+def make_variant(base: bytes, fmt: str, rng: np.random.Generator, other: bytes | None,
+                 kinds: list[str] | None = None) -> tuple[bytes, list[str]]:
+    """One variant: ``kinds`` applied in turn (default: 1-3 random kinds of the format)."""
     ks = kinds_for(fmt)
-    chosen = [str(rng.choice(ks)) for _ in range(1 if rng.random() < 0.7 else int(rng.integers(2, 4)))]
+    chosen = kinds or [str(rng.choice(ks)) for _ in range(1 if rng.random() < 0.7 else int(rng.integers(2, 4)))]
     data = base
     for k in chosen:
         data = corrupt(data, k, fmt, rng, other)
@@ -437,7 +445,7 @@ def log_task(task: dict[str, Any]) -> list[RunResult]:
     rng = np.random.default_rng(task["seed"])
     base = Path(task["base"]).read_bytes()
     other = Path(task["other"]).read_bytes() if task.get("other") else None
-    data, chosen = make_variant(base, task["fmt"], rng, other)
+    data, chosen = make_variant(base, task["fmt"], rng, other, task.get("kinds"))
     p = d / f"v{task['i']}.{task['ext']}"
     p.write_bytes(data)
     csv = d / f"v{task['i']}.csv"
@@ -534,7 +542,7 @@ def live_task(task: dict[str, Any]) -> list[RunResult]:
     from pymavlink.dialects.v20 import ardupilotmega as mav2
 
     rng = np.random.default_rng(task["seed"])
-    kinds = sorted({str(rng.choice(LIVE_KINDS)) for _ in range(int(rng.integers(1, 4)))})
+    kinds = task.get("kinds") or sorted({str(rng.choice(LIVE_KINDS)) for _ in range(int(rng.integers(1, 4)))})
     pkts = live_packets(rng, kinds, task["seconds"])
     d = Path(task["dir"])
     csv = d / f"live{task['i']}.csv"

@@ -1316,7 +1316,7 @@ class LiveSession:
             sys.stderr.write("\n")
         if self.rx_messages == 0:
             got = f" ({self.link.bytes_in} bytes that held no valid packet)" if self.link.bytes_in else ""
-            raise InputError(f"{self.spec}: no MAVLink messages received in {wall:.1f} s{got}"
+            raise InputError(f"no MAVLink messages received on {self.spec} in {wall:.1f} s{got}"
                              + ("; nothing written" if self.cfg.output else ""))
         for line in self.fusion.summary_lines(wall):
             self.note(line)
