@@ -184,9 +184,14 @@ def test_case1_ulog_bit_flipped_parameter_type(tmp_path: Path, capsys) -> None: 
     """A bit flip in a parameter's type name ("float" -> "fmoat") made pyulog return its
     raw bytes and ``float(b'...')`` raise ValueError; now that parameter is left out."""
     data = bytearray(shared_log("PYULOG_sample_px4_events.ulg").read_bytes())
-    i = data.find(b"float ", 16)
-    assert i > 0
-    data[i + 1] ^= 0x01  # 'l' -> 'm'
+    pos, hits = 16, 0
+    while pos + 3 <= len(data) and hits < 3:  # ULog messages: uint16 size, uint8 type, payload
+        size, typ = struct.unpack_from("<HB", data, pos)
+        if typ == ord("P") and data[pos + 4:pos + 10] == b"float ":
+            data[pos + 5] ^= 0x01  # "float NAME" -> "fmoat NAME": pyulog keeps the raw value bytes
+            hits += 1
+        pos += 3 + size
+    assert hits == 3
     p = tmp_path / "flip.ulg"
     p.write_bytes(bytes(data))
     res = _main(capsys, "info", str(p))
