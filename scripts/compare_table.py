@@ -29,10 +29,8 @@ SUFFIXES = (".bin", ".tlog", ".ulg")
 #: the issue's gates (RMS of strapnav - onboard) on real copter logs with IMU >= 40 Hz
 GATES = {"roll_deg": 2.0, "pitch_deg": 2.0, "yaw_deg": 5.0, "horiz_m": 3.0, "vel_mps": 0.5}
 GATE_LOGS = ("DKLA_log171.bin", "ERLE_pxf_copter_5-12-2014_218.BIN")
-from strapnav.tuning.static import EVENT_GYRO, first_violent_sample  # noqa: E402
+from strapnav.tuning.static import EVENT_GYRO  # noqa: E402
 
-#: the window must keep at least this much after the skip, else the skip is shortened
-MIN_WINDOW_S = 10.0
 #: strapnav further than this from the GPS it fuses (horizontal RMS) counts as diverged
 DIVERGED_M = 10.0
 
@@ -97,19 +95,8 @@ def _wrap_deg(a: np.ndarray) -> np.ndarray:
     return (a + 180.0) % 360.0 - 180.0
 
 
-def _event(log, t0: float, t1: float) -> tuple[float, float, float] | None:  # noqa: ANN001
-    """(time of the first violent IMU sample, max |gyro|, max |accel|) within [t0, t1]."""
-    t = log.imu.t_us * 1e-6
-    i = first_violent_sample(log.imu, int(t0 * 1e6))
-    if i is None or t[i] > t1:
-        return None
-    g = np.linalg.norm(log.imu.gyro, axis=1)
-    a = np.linalg.norm(log.imu.accel, axis=1)
-    return float(t[i]), float(g[t >= t[i]].max()), float(a[t >= t[i]].max())
-
-
 def analyse(path: Path, skip_s: float) -> Row:
-    from strapnav.compare import compare
+    from strapnav.compare import compare, comparison_window
     from strapnav.earth import geodetic_to_ned
     from strapnav.ekf.runner import replay
     from strapnav.errors import InputError
@@ -134,21 +121,12 @@ def analyse(path: Path, skip_s: float) -> Row:
         row.notes.append(f"replay: {row.error} (exit code 2)")
         return row
     t_sol = sol.t_us * 1e-6
-    span = float(t_sol[-1] - t_sol[0])
     notes = row.notes
-    # -- the window --------------------------------------------------------------------
-    skip = skip_s
-    if span - skip < MIN_WINDOW_S:
-        skip = round(span / 3.0, 1)
-        notes.append(f"the solution spans only {span:.1f} s, so the skip is shortened from {skip_s:.0f} s "
-                     f"to {skip:.1f} s")
-    ev = _event(log, t_sol[0] + skip, t_sol[-1])
-    until = None
-    if ev is not None:
-        until = ev[0] - 1.0
-        notes.append(f"violent event from t = {ev[0]:.2f} s (|gyro| up to {ev[1]:.1f} rad/s, |accel| up to "
-                     f"{ev[2]:.0f} m/s^2 in the IMU data; thresholds {EVENT_GYRO:.0f} rad/s, 5 g): the window "
-                     f"ends 1 s before it")
+    # -- the window: the same rules as `replay --compare` (strapnav.compare) ------------
+    win = comparison_window(sol, log, skip_s)
+    skip, until = win.skip_s, win.until_s
+    ev = until is not None
+    notes.extend(win.notes)
     cmp = compare(sol, log, skip_s=skip, until_s=until)
     if cmp is None:
         row.error = "no onboard estimate to compare with"
@@ -164,7 +142,7 @@ def analyse(path: Path, skip_s: float) -> Row:
             st["vel_mps"] = (float(np.sqrt(np.mean(vnorm**2))), float(np.percentile(vnorm, 95)),
                              float(vnorm.max()), int(vnorm.size))
     row.stats = st
-    if ev is not None:
+    if ev:
         full = compare(sol, log, skip_s=skip, until_s=None).stats()
         if "roll_deg" in full and "horiz_m" in full:
             notes.append(f"including the event: roll RMS {full['roll_deg'][0]:.1f} deg (max {full['roll_deg'][2]:.0f}), "
