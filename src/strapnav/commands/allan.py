@@ -43,7 +43,7 @@ _MIN_SAMPLES = 16  # fewer samples give fewer than ~3 cluster sizes with 4+ clus
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog or PX4 .ulg")
+    p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog, PX4 .ulg or legacy PX4 .px4log")
     p.add_argument("--from", dest="t_from", type=float, metavar="S",
                    help="start of the rest period [s on the log clock] (instead of detection)")
     p.add_argument("--to", dest="t_to", type=float, metavar="S",

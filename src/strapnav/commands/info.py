@@ -12,7 +12,7 @@ HELP = "describe a log: format, vehicle, sensors and their rates, GPS fix qualit
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog or PX4 .ulg")
+    p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog, PX4 .ulg or legacy PX4 .px4log")
 
 
 def _span(t_us: np.ndarray) -> str:

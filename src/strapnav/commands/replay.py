@@ -81,9 +81,9 @@ def parse_origin(text: str | None) -> np.ndarray | None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", nargs="?", metavar="LOG",
-                   help="DataFlash .bin, MAVLink .tlog or PX4 .ulg (default: data/demo.tlog)")
+                   help="DataFlash .bin, MAVLink .tlog, PX4 .ulg or legacy PX4 .px4log (default: data/demo.tlog)")
     p.add_argument("-o", "--output", metavar="OUT.csv",
-                   help="solution CSV (default: strapnav_out/<log name>.csv)")
+                   help="solution CSV (default: strapnav_out/<log name>.csv); never one of the inputs")
     p.add_argument("--plot", metavar="OUT.png", help="also save a plot of the solution")
     p.add_argument("--imu", type=int, metavar="N", help="IMU instance (default: primary)")
     p.add_argument("--gps", type=int, metavar="N", help="GPS instance (default: primary)")
@@ -92,7 +92,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--smooth", action="store_true",
                    help="write the Rauch-Tung-Striebel smoothed solution (uses later data too)")
     p.add_argument("--compare", action="store_true",
-                   help="compare with the autopilot's own estimate in the log (CSV + plot)")
+                   help="compare with the autopilot's own estimate in the log (CSV + plot); the "
+                        "statistics skip the first 30 s and end 1 s before a violent IMU event; refused "
+                        "(exit 2, nothing written) when the log has no onboard estimate")
     add_filter_arguments(p)
 
 

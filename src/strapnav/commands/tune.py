@@ -26,7 +26,7 @@ DEFAULT_SOURCES = ("gps_pos", "gps_vel", "mag", "baro")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("logs", nargs="+", metavar="LOG", help="DataFlash .bin, MAVLink .tlog or PX4 .ulg")
+    p.add_argument("logs", nargs="+", metavar="LOG", help="DataFlash .bin, MAVLink .tlog, PX4 .ulg or legacy PX4 .px4log")
     p.add_argument("-o", "--output", metavar="OUT.toml",
                    help="params file to write (default: strapnav_out/<first log>_tuned.toml)")
     p.add_argument("--jobs", "-j", type=int, metavar="N",
