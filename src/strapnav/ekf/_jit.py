@@ -59,19 +59,21 @@ def _temp_cache_dir() -> str | None:
 def njit_cached(func: F, **options: Any) -> F:
     """``numba.njit(cache=True, **options)(func)``, falling back as the module says."""
     global _FALLBACK
+    import numba as nb  # also when STRAPNAV_NO_NUMBA is set: a caller that asks wants it compiled
+
     if _FALLBACK == "":  # no cache anywhere: do not try again for every function
-        return numba.njit(cache=False, **options)(func)  # type: ignore[return-value]
+        return nb.njit(cache=False, **options)(func)  # type: ignore[return-value]
     try:
-        return numba.njit(cache=True, **options)(func)  # type: ignore[return-value]
+        return nb.njit(cache=True, **options)(func)  # type: ignore[return-value]
     except RuntimeError as exc:
         if "cannot cache" not in str(exc):
             raise
     if _FALLBACK is None:
         d = _temp_cache_dir()
         if d is not None:
-            numba.config.CACHE_DIR = d
+            nb.config.CACHE_DIR = d
             try:
-                out = numba.njit(cache=True, **options)(func)
+                out = nb.njit(cache=True, **options)(func)
             except RuntimeError:
                 pass
             else:
@@ -82,7 +84,7 @@ def njit_cached(func: F, **options: Any) -> F:
         _FALLBACK = ""
         _say("numba cannot write a cache anywhere; kernels are compiled for this run only "
              "(set NUMBA_CACHE_DIR to a writable folder to keep them)")
-    return numba.njit(cache=False, **options)(func)  # type: ignore[return-value]
+    return nb.njit(cache=False, **options)(func)  # type: ignore[return-value]
 
 
 def jit(func: F) -> F:
