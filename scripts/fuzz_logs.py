@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_LOGS = ROOT.parent / "shared" / "data" / "logs"
+DEFAULT_LOGS = Path(os.environ.get("STRAPNAV_SHARED_LOGS", ROOT.parent / "shared" / "data" / "logs"))
 
 #: corruption kinds: generic (any format) and format-aware
 GENERIC = ("truncate", "bitflip", "overwrite", "insert", "delete", "duplicate", "zero", "byteswap", "concat")
@@ -119,13 +119,13 @@ def _slice_ulog(data: bytes, nbytes: int) -> bytes:
 
 #: shared logs sliced into bases: name -> (format, bytes kept), ~20-40 s of each flight
 CUTS = {
-    "DKLA_log171.bin": ("bin", 700_000),
+    "DKLA_log171.bin": ("bin", 500_000),
     "ALD_log_0036_mechanical_failure.bin": ("bin", 500_000),
-    "PX4T_01_07_59.px4log": ("bin", 900_000),
+    "PX4T_01_07_59.px4log": ("bin", 600_000),
     "UAVLV_vtol.tlog": ("tlog", 250_000),
     "PHX_2018-09-17_16-44-06.tlog": ("tlog", 300_000),
     "PYULOG_sample_px4_events.ulg": ("ulg", 600_000),
-    "ASCEND_test.ulg": ("ulg", 700_000),
+    "ASCEND_test.ulg": ("ulg", 500_000),
     "PXRS_esc_status_log.ulg": ("ulg", 400_000),
 }
 
@@ -752,6 +752,12 @@ def campaign(mode: str, variants: int, streams: int, seed: int, jobs: int, timeo
         tasks: list[dict[str, Any]] = []
         if mode in ("logs", "all"):
             bases = make_bases(work / "bases", logs)
+            if not quiet:
+                print("bases: " + "; ".join(f"{fmt}: {', '.join(p.name for p in ps)}" for fmt, ps in bases.items()),
+                      file=sys.stderr, flush=True)
+            missing = [fmt for fmt, ps in bases.items() if not ps]
+            if missing:
+                raise SystemExit(f"fuzz_logs: no base log for {', '.join(missing)} (shared logs in {logs}?)")
             tasks += log_tasks(bases, variants, seed, work, spawn_every, timeout)
             out["logs"] = Tally()
         if mode in ("live", "all"):

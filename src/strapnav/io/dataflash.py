@@ -451,7 +451,9 @@ class _Msg:
         self.name = name
         self.rec = rec
         self.fmt = fmt
-        self.fields = set(rec.dtype.names or ())
+        # numeric columns only: a corrupt FMT can turn TimeUS, I or Lat into a string
+        # column, which then counts as absent (string columns are read from ``rec``)
+        self.fields = {n for n in rec.dtype.names or () if rec.dtype.fields[n][0].base.kind in "biuf"}
 
     def __len__(self) -> int:
         return int(self.rec.shape[0])
