@@ -490,3 +490,23 @@ def test_case13_package_data_lookup_and_wheel_manifest(capsys) -> None:  # noqa:
     # --params takes a preset's name (what a non-editable install can reach)
     res = _main(capsys, "replay", "/nonexistent.tlog", "--params", "fixedwing")
     _one_line_error(res, "no such file")
+
+
+def test_case1_fuzz_found_pyulog_resync_loop_is_bounded(tmp_path: Path) -> None:
+    """Found by scripts/fuzz_logs.py (campaign seed 10, variant 4199): one corrupted
+    ULog message size sends pyulog's resync back and forth over the same bytes forever;
+    now the parse is stopped and the file refused in one line."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fuzz_logs", ROOT / "scripts" / "fuzz_logs.py")
+    fz = importlib.util.module_from_spec(spec)
+    sys.modules["fuzz_logs"] = fz
+    spec.loader.exec_module(fz)  # type: ignore[union-attr]
+    base = fz._slice_ulog(shared_log("PXRS_esc_status_log.ulg").read_bytes(), 400_000)
+    data, kinds = fz.make_variant(base, "ulg", np.random.default_rng(2373954648145606639), None)
+    assert kinds == ["ulog_size"]
+    p = tmp_path / "loop.ulg"
+    p.write_bytes(data)
+    t0 = time.monotonic()
+    _one_line_error(_cli("info", str(p), timeout=60), "unreadable ULog")
+    assert time.monotonic() - t0 < 30

@@ -392,6 +392,51 @@ def _references(topics: dict[str, list[_Topic]]) -> dict[str, ReferenceSolution]
 
 
 
+class _NoProgress(BaseException):
+    """Raised through pyulog (which catches ``Exception`` subclasses while it resyncs)."""
+
+
+class _GuardedFile:
+    """The file as pyulog reads it, with a guard against a parser that stops advancing.
+
+    pyulog (1.x) resynchronises over a corrupt message by seeking back and reading again
+    one byte further on; when such a message is cut short by the end of the file, its
+    seek goes back further than it read and the same bytes are read forever (a hang
+    found by ``scripts/fuzz_logs.py``). Legitimate resyncs move the furthest byte read
+    forward at least every ~65 k reads (the largest message); 400 000 reads without
+    getting further is taken as that loop and stops the parse. pyulog gets a file
+    object, so this reader closes the file itself (pyulog leaves it open when it raises).
+    """
+
+    _LIMIT = 400_000
+
+    def __init__(self, fh: Any) -> None:
+        self._fh = fh
+        self._furthest = 0
+        self._stalled = 0
+
+    def read(self, n: int = -1) -> bytes:
+        data = self._fh.read(n)
+        end = self._fh.tell()
+        if end > self._furthest:
+            self._furthest = end
+            self._stalled = 0
+        else:
+            self._stalled += 1
+            if self._stalled > self._LIMIT:
+                raise _NoProgress
+        return data
+
+    def seek(self, *args: Any) -> int:
+        return self._fh.seek(*args)
+
+    def tell(self) -> int:
+        return self._fh.tell()
+
+    def close(self) -> None:  # the ``with`` in read_ulog closes the file
+        pass
+
+
 def _params(raw: dict[str, Any]) -> dict[str, float]:
     """Numeric, finite parameter values; a corrupt one (pyulog hands back the raw bytes
     of a value it could not decode, e.g. ``b'\\x00\\x00\\x80?'``) is left out."""
@@ -437,8 +482,11 @@ def read_ulog(
     report_progress(progress, 0.0, size)
     noise = io.StringIO()
     try:
-        with contextlib.redirect_stdout(noise), contextlib.redirect_stderr(noise):
-            ulog = ULog(p, TOPICS, disable_str_exceptions=True)
+        with open(p, "rb") as raw, contextlib.redirect_stdout(noise), contextlib.redirect_stderr(noise):
+            ulog = ULog(_GuardedFile(raw), TOPICS, disable_str_exceptions=True)
+    except _NoProgress:
+        raise InputError(f"{p}: unreadable ULog (the parser stopped advancing: corrupt message "
+                         "sizes)") from None
     except Exception as exc:  # pyulog raises assorted exceptions on corrupt files
         raise InputError(f"{p}: unreadable ULog ({type(exc).__name__}: {exc})") from None
     report_progress(progress, 0.8, size)
