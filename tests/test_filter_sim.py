@@ -16,8 +16,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from strapnav.ekf.runner import replay
 from strapnav.params import FilterParams
+from strapnav.pipeline import replay
 from strapnav.sim import simulate
 from strapnav.sim.evaluate import CHANNELS, score
 

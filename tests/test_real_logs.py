@@ -363,9 +363,9 @@ def test_replay_tracks_gps(name: str) -> None:
 
 def test_no_usable_fix_raises() -> None:
     """A log whose GPS has no 3D fix: NoUsableData (exit 2 at the CLI), naming the cause."""
-    from strapnav.ekf.runner import replay
     from strapnav.errors import InputError, NoUsableData
     from strapnav.io import open_log
+    from strapnav.pipeline import replay
 
     log = open_log(shared_log("PXUT_14_19_29.ulg"), quiet=True)
     bad = dataclasses.replace(log, gps=log.gps.select(~log.gps.good()))  # fix 0 and 2D only

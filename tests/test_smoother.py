@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from strapnav.ekf.runner import replay
 from strapnav.ekf.state import E_BB
+from strapnav.pipeline import replay
 from strapnav.sim import simulate
 from strapnav.sim.evaluate import CHANNELS, score
 

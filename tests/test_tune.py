@@ -15,8 +15,8 @@ from scipy.stats import multivariate_normal
 
 from strapnav.cli import main
 from strapnav.ekf.innovation import InnovationLog
-from strapnav.ekf.runner import replay
 from strapnav.params import FilterParams
+from strapnav.pipeline import replay
 from strapnav.sim import SimErrors, simulate
 from strapnav.sim.evaluate import score
 from strapnav.tuning.delay import delay_grid, profile_delay

@@ -43,7 +43,7 @@ _MIN_SAMPLES = 16  # fewer samples give fewer than ~3 cluster sizes with 4+ clus
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog or PX4 .ulg")
+    p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog, PX4 .ulg or legacy PX4 .px4log")
     p.add_argument("--from", dest="t_from", type=float, metavar="S",
                    help="start of the rest period [s on the log clock] (instead of detection)")
     p.add_argument("--to", dest="t_to", type=float, metavar="S",
@@ -103,7 +103,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--from {args.t_from} must be before --to {args.t_to}")
     if args.min_static <= 0:
         raise InputError(f"--min-static must be > 0, got {args.min_static}")
-    base = FilterParams.load(args.params) if args.params else FilterParams()
+    from ..paths import refuse_overwrite
+    from .replay import params_path
+
+    prm = params_path(args.params) if args.params else None
+    refuse_overwrite([("LOG", path), ("--params", prm)], [("--plot", args.plot), ("--params-out", args.params_out)])
+    base = FilterParams.load(prm) if prm else FilterParams()
 
     log = open_log(path, imu=args.imu, quiet=args.quiet)
     imu = log.imu

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from ..errors import InputError
 
@@ -14,9 +15,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("connection", metavar="CONNECTION",
                    help="udpin:HOST:PORT (udpin:PORT listens on 127.0.0.1), udpout:HOST:PORT, "
-                        "tcp:HOST:PORT, tcpin:HOST:PORT, or a serial device (with --baud)")
+                        "tcp:HOST:PORT, tcpin:HOST:PORT, or a serial device (with --baud); on udpout: "
+                        "and tcp: live sends its heartbeat first, as a ground station does")
     p.add_argument("--baud", type=int, metavar="BPS", help="serial baud rate (default 57600)")
-    p.add_argument("-o", "--output", metavar="OUT.csv", help="solution CSV, written as rows become final")
+    p.add_argument("-o", "--output", metavar="OUT.csv", help="solution CSV, written as rows become final (created with the first row: "
+                        "a session without rows leaves none)")
     p.add_argument("--duration", type=float, metavar="S",
                    help="stop after S seconds (Ctrl-C or SIGTERM also ends cleanly: rows flushed, summary, exit 0)")
     p.add_argument("--sysid", type=int, metavar="N", help="vehicle system id (default: first autopilot seen)")
@@ -35,7 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="report the link lost after S seconds of silence (3); a closed tcp: connection "
                         "or a vanished serial device is reopened")
     p.add_argument("--idle-exit", type=float, metavar="S",
-                   help="end the session after S seconds of silence (default: keep waiting)")
+                   help="end the session after S seconds of silence, counted from the start while nothing "
+                        "has arrived (default: keep waiting). A session that received no MAVLink message "
+                        "exits 2")
     p.add_argument("--no-request", action="store_true", help="do not ask the vehicle for message rates")
     p.add_argument("--signing-key", metavar="KEY",
                    help="MAVLink 2 signing key (64 hex digits or a passphrase): sign, and verify incoming")
@@ -46,9 +51,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..io.live import signing_key
+    from ..paths import refuse_overwrite
     from ..pipeline.live import LiveConfig, LiveSession
-    from .replay import load_params, parse_origin
+    from .replay import load_params, params_path, parse_origin
 
+    refuse_overwrite([("--params", args.params and params_path(args.params)),
+                      ("CONNECTION", args.connection if Path(args.connection).exists() else None)],
+                     [("-o", args.output)])
     params = load_params(args)
     for name in ("duration", "heartbeat_timeout", "link_timeout", "idle_exit", "forward_rate"):
         v = getattr(args, name)
