@@ -106,13 +106,14 @@ def test_filterpy_engine_matches_kernel_on_sparse_real_logs(name: str) -> None:
 
 
 def test_reinitialisation_same_on_both_paths() -> None:
-    """A diverging filter (GPS jumps 2 km for 20 s, twice: two resets) re-initialises
+    """A 4 s hole in the IMU data (longer than imu.max_gap_s): the filter re-initialises
     from a fresh alignment at the same row on the kernel and the streaming path."""
+    from dataclasses import replace
+
     r = simulate("multirotor", seed=3, duration_s=90.0, imu_rate_hz=50.0)
     log = r.log
-    g = log.gps
-    jump = (g.t_us > 40e6) & (g.t_us < 75e6)
-    g.lat[jump] += np.radians(2000.0 / 6.37e6)
+    keep = (log.imu.t_us < 40_000_000) | (log.imu.t_us >= 44_000_000)
+    log = replace(log, imu=log.imu.select(keep))
     k = replay(log, engine="kernel")
     f = replay(log, engine="filterpy")
     assert k.meta["reinit_s"], "the scenario must make the filter re-initialise"
