@@ -443,7 +443,7 @@ def test_udp_stream_into_live_equals_replay(flight, udp_noloss) -> None:  # noqa
                                                ("UAVLV_vtol.tlog", "tcp")])
 def test_low_rate_real_tlog_streamed_live_equals_replay(name: str, transport: str, tmp_path: Path) -> None:
     """The two low-rate telemetry logs (0.9 and 3.8 Hz IMU; PHX with an autopilot reboot,
-    a divergence and fixes without usable stamps), streamed at 100x with no loss: the
+    a divergence and fixes without usable stamps), streamed at 200x with no loss: the
     live CSV is replay's row for row, and the summary counts are replay's."""
     from strapnav.io import open_log
 
@@ -454,7 +454,7 @@ def test_low_rate_real_tlog_streamed_live_equals_replay(name: str, transport: st
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     here, there = (f"udpin:127.0.0.1:{port}", f"udpout:127.0.0.1:{port}") if transport == "udp" else \
         (f"tcp:127.0.0.1:{port}", f"tcpin:127.0.0.1:{port}")
-    stream = subprocess.Popen(_cli("stream", str(path), there, "--speed", "100", "--wait-timeout", "40"),
+    stream = subprocess.Popen(_cli("stream", str(path), there, "--speed", "200", "--wait-timeout", "40"),
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         if transport == "tcp":

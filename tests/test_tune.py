@@ -32,8 +32,8 @@ from strapnav.tuning.fit import (
 )
 
 TRUE_DELAY = 0.12
-DURATION = 120.0
-IMU_RATE = 100.0
+DURATION = 90.0
+IMU_RATE = 50.0
 SEEDS = (1, 2, 3)
 
 
@@ -146,7 +146,7 @@ def _true_params(e: SimErrors) -> FilterParams:
 
 @pytest.mark.slow
 def test_tune_recovers_simulated_noise_and_delay() -> None:
-    """The issue's acceptance criteria on three simulated flights (seeds 1-3, 120 s each,
+    """The issue's acceptance criteria on three simulated flights (seeds 1-3, 90 s each at 50 Hz,
     tuned together as ``strapnav tune LOG LOG LOG --jobs 2`` does): every tunable starts
     10x off and the delay at 0; white-noise densities within a factor 1.5 of the truth,
     delay within 20 ms, mean NIS / dof within 20 % for every aiding source, position RMS
