@@ -27,7 +27,7 @@ from strapnav.sim import simulate
 try:
     from strapnav.pipeline import replay
 except ImportError:  # before the pipeline package
-    from strapnav.pipeline import replay
+    from strapnav.ekf.runner import replay
 r = simulate("multirotor", seed=0, duration_s=float(sys.argv[1]), imu_rate_hz=float(sys.argv[2]))
 replay(simulate("multirotor", seed=0, duration_s=20.0, imu_rate_hz=float(sys.argv[2])).log)
 runs = []

@@ -92,3 +92,4 @@ def jit(func: F) -> F:
         return njit_cached(func, fastmath=False, error_model="numpy")
     func.py_func = func  # type: ignore[attr-defined]
     return func
+

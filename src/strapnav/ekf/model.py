@@ -478,41 +478,53 @@ def add_process_noise(P: np.ndarray, x: np.ndarray, dt_cov: float, dt_imu: float
 
 
 @jit
-def propagate_covariance(
+def propagate_covariance_inplace(
     P: np.ndarray, x: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt_cov: float,
     dt_imu: float, p: np.ndarray
-) -> np.ndarray:
-    """P <- Phi P Phi^T + Q with the first-order transition Phi = I + A dt over ``dt_cov``.
+) -> None:
+    """P <- Phi P Phi^T + Q in place, with the first-order transition Phi = I + A dt over
+    ``dt_cov``.
 
     A is sparse (about 60 of 361 entries), so Phi P Phi^T = P + AP dt + (AP dt)^T +
-    A P A^T dt^2 is formed over its non-zeros only: about a tenth of the dense cost.
+    A P A^T dt^2 is formed over its non-zeros only: about a tenth of the dense cost. AP is
+    taken from P before P is overwritten, so the update can be in place.
     """
     a = error_jacobian_full(x, gyro, accel, p)
     rows, cols = A_ROWS, A_COLS
     nnz = rows.shape[0]
+    n = P.shape[0]
     vals = np.empty(nnz)
     for e in range(nnz):
         vals[e] = a[rows[e], cols[e]] * dt_cov
-    ap = np.zeros((NX, NX))
+    ap = np.zeros((n, n))
     for e in range(nnz):
         i, k, v = rows[e], cols[e], vals[e]
-        for j in range(NX):
+        for j in range(n):
             ap[i, j] += v * P[k, j]
-    out = P.copy()
-    for i in range(NX):
-        for j in range(NX):
-            out[i, j] += ap[i, j] + ap[j, i]
+    for i in range(n):
+        for j in range(n):
+            P[i, j] += ap[i, j] + ap[j, i]
     # A P A^T = (AP) A^T
     for e in range(nnz):
         jj, k, v = rows[e], cols[e], vals[e]
-        for i in range(NX):
-            out[i, jj] += ap[i, k] * v
-    for i in range(NX):
-        for j in range(i + 1, NX):
-            w = 0.5 * (out[i, j] + out[j, i])
-            out[i, j] = w
-            out[j, i] = w
-    add_process_noise(out, x, dt_cov, dt_imu, p)
+        for i in range(n):
+            P[i, jj] += ap[i, k] * v
+    for i in range(n):
+        for j in range(i + 1, n):
+            w = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = w
+            P[j, i] = w
+    add_process_noise(P, x, dt_cov, dt_imu, p)
+
+
+@jit
+def propagate_covariance(
+    P: np.ndarray, x: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt_cov: float,
+    dt_imu: float, p: np.ndarray
+) -> np.ndarray:
+    """:func:`propagate_covariance_inplace` on a copy of ``P`` (returned)."""
+    out = P.copy()
+    propagate_covariance_inplace(out, x, gyro, accel, dt_cov, dt_imu, p)
     return out
 
 

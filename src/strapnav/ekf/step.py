@@ -26,7 +26,7 @@ import numpy as np
 
 from . import aiding
 from ._jit import jit
-from .model import accumulate_transition, propagate, propagate_covariance
+from .model import accumulate_transition, propagate, propagate_covariance_inplace
 from .packing import P_COV_PERIOD, P_GPS_DELAY, P_MAX_GAP, P_SPARSE, P_VIOLENT_ACCEL, P_VIOLENT_GYRO
 from .state import (
     A_INFLATED,
@@ -152,11 +152,11 @@ def flush(x: np.ndarray, P: np.ndarray, w: np.ndarray, p: np.ndarray, smooth: bo
     cov = w[W_COV_ACC]
     if cov <= 0.0:
         return
-    g = w[W_GYRO:W_GYRO + 3].copy()
-    a = w[W_ACCEL:W_ACCEL + 3].copy()
+    g = w[W_GYRO:W_GYRO + 3]
+    a = w[W_ACCEL:W_ACCEL + 3]
     if smooth:
         accumulate_transition(phi_acc, x, g, a, cov, p)
-    P[:, :] = propagate_covariance(P, x, g, a, cov, w[W_DT_IMU], p)
+    propagate_covariance_inplace(P, x, g, a, cov, w[W_DT_IMU], p)
     w[W_COV_ACC] = 0.0
 
 
