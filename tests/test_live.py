@@ -216,6 +216,21 @@ def test_long_imu_gap_handled_as_replay_handles_it(flight) -> None:  # noqa: ANN
     assert np.abs(err[t > 26.0, :2]).max() < 5.0
 
 
+def test_origin_kept_while_realigning(flight) -> None:  # noqa: ANN001
+    """While the navigator re-aligns (after a 3 s IMU hole) the session still knows the
+    NED origin its rows are written in (found by the fuzzer: the live CSV writer asserted)."""
+    msgs = _without(flight["msgs"], "HIGHRES_IMU", 20.0, 23.0)
+    f = LiveFusion()
+    seen_unaligned = False
+    for ts, m in msgs:
+        f.add(m, ts)
+        if ts > UNIX0 + 23_000_000 and not f.nav.aligned and f.nav.first_init is not None:
+            seen_unaligned = True
+            assert f.origin is not None
+            np.testing.assert_allclose(f.origin, flight["replay"].origin_llh)
+    assert seen_unaligned, "the hole must make the navigator re-align"
+
+
 def test_gps_loss_coasts_and_sigma_grows(flight) -> None:  # noqa: ANN001
     f, out = _fuse(_without(flight["msgs"], "GPS_RAW_INT", 20.0, 32.0))
     t = out["t"] * 1e-6

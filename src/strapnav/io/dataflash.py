@@ -350,7 +350,7 @@ class _Log:
         self.n_records = int(offs.size)
 
     def close(self) -> None:
-        del self.buf
+        self.__dict__.pop("buf", None)  # (absent when the scan stopped early)
         try:
             self._mm.close()
         except BufferError:  # pragma: no cover - a view is still alive

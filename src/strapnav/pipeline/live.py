@@ -183,8 +183,8 @@ class LiveFusion:
 
     def _new_nav(self) -> None:
         origin = self.origin_llh
-        if origin is None and getattr(self, "nav", None) is not None and self.nav.init is not None:
-            origin = self.nav.init.origin.llh  # keep the NED frame across re-initialisations
+        if origin is None and getattr(self, "nav", None) is not None and self.nav.first_init is not None:
+            origin = self.nav.first_init.origin.llh  # keep the NED frame across re-initialisations
             self.origin_llh = origin
         self.nav = Navigator(self.params, self.rate_hz, origin, use_mag=True, year=self._year)
         self._hold: list[tuple[int, int, int, str, Any]] = []  # before alignment
@@ -201,8 +201,9 @@ class LiveFusion:
 
     @property
     def origin(self) -> np.ndarray | None:
-        if self.nav.init is not None:
-            return self.nav.init.origin.llh
+        """The NED origin of the rows (kept while the navigator re-aligns)."""
+        if self.nav.first_init is not None:
+            return self.nav.first_init.origin.llh
         return self.origin_llh
 
     # ------------------------------------------------------------------ input
