@@ -109,8 +109,7 @@ def compare(sol, log: SensorLog, skip_s: float = 30.0, until_s: float | None = N
     DCM ``ATT``, else its EKF). Onboard rows with an all-zero attitude (an EKF not yet
     initialised) are left out.
     """
-    if hasattr(sol, "main_segment"):
-        sol = sol.main_segment()  # the onboard estimate is on the main boot segment's clock
+    sol = sol.main_segment()  # the onboard estimate is on the main boot segment's clock
     if not log.reference or len(sol) < 2:
         return None
     params = log.meta.get("params") or {}

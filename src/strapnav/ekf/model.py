@@ -181,6 +181,17 @@ def wrap(a: float) -> float:
 
 
 @jit
+def angle_first_residual(z: np.ndarray, zp: np.ndarray, m: int) -> np.ndarray:
+    """z - z_pred of the first ``m`` components, the first one an angle wrapped to
+    (-pi, pi] (a heading, or roll of the level prior)."""
+    y = np.empty(m)
+    for i in range(m):
+        y[i] = z[i] - zp[i]
+    y[0] = wrap(y[0])
+    return y
+
+
+@jit
 def normalize_euler(x: np.ndarray) -> None:
     """Bring Euler angles back into SPEC §1 bounds after a step crossed pitch = +-90 deg."""
     p = wrap(x[I_PITCH])

@@ -18,11 +18,6 @@ STREAM_ORDER = {"GPS": 0, "MAG": 1, "BARO": 2, "IMU": 3}
 GPS, MAG, BARO, IMU = (STREAM_ORDER[k] for k in ("GPS", "MAG", "BARO", "IMU"))
 
 
-def sample_key(t_us: int, stream: str, seq: int) -> tuple[int, int, int]:
-    """Sort key of one sample: stamp, stream tie order, arrival sequence."""
-    return (int(t_us), STREAM_ORDER[stream], int(seq))
-
-
 def merged_order(log: SensorLog) -> tuple[np.ndarray, np.ndarray]:
     """(stream id, index) of every sample of a log in time order (ids: :data:`GPS`,
     :data:`MAG`, :data:`BARO`, :data:`IMU`)."""

@@ -174,15 +174,6 @@ class Solution(_StateAccess):
 
         return comparison_frame(self, log)
 
-    @property
-    def segment(self) -> np.ndarray:
-        """Boot segment (1, 2 ...) of every row; all 1 for a log without a reboot."""
-        out = np.ones(len(self), dtype=np.int64)
-        for sg in self.meta.get("segments", []):
-            a, b = sg["rows"]
-            out[a:b] = sg["segment"]
-        return out
-
     def main_segment(self) -> Solution:
         """The rows of the log's main boot segment (the one its onboard estimate and
         ``info`` refer to); the whole solution when the log has one boot."""

@@ -183,17 +183,16 @@ class Navigator:
         t_us = int(t_us)
         gyro = np.asarray(gyro, dtype=np.float64)
         accel = np.asarray(accel, dtype=np.float64)
+        last = self._profile_imu[-1][0] if self._held is not None and self._profile_imu else \
+            (self._prev[0] if self._prev is not None else None)
+        if last is not None and t_us <= last:
+            return None  # duplicate or out of order: IMU must be monotonic
         if self._held is not None:
-            last = self._profile_imu[-1][0] if self._profile_imu else None
-            if last is not None and t_us <= last:
-                return None  # duplicate or out of order: IMU must be monotonic
             self._hold("push_imu", (t_us, gyro, accel, averaged))
             self._profile_imu.append((t_us, gyro, accel))
             if len(self._profile_imu) >= PROFILE_SAMPLES:
                 return self.finish_profile()
             return None
-        if self._prev is not None and t_us <= self._prev[0]:
-            return None  # duplicate or out of order: IMU must be monotonic
         dt, gm, am = imu_increment_one(self._prev, t_us, gyro, accel, averaged)
         self._prev = (t_us, gyro, accel)
         self.n_imu += 1
@@ -209,7 +208,8 @@ class Navigator:
         ekf.predict((dt, gm, am), t_us)
         n_innov = len(self.innovations)
         if self._pending:
-            due = sorted((e for e in self._pending if e[0] <= t_us), key=lambda e: (e[0], e[1], e[2], e[3]))
+            # EVENT_ORDER (availability, validity, source), then arrival sequence
+            due = sorted((e for e in self._pending if e[0] <= t_us), key=lambda e: e[:4])
             if due:
                 self._pending = [e for e in self._pending if e[0] > t_us]
                 for _, t_valid, kind, _, z, r, dim in due:

@@ -13,7 +13,7 @@ import numpy as np
 from ...params import FilterParams
 from .._jit import jit
 from ..events import Events
-from ..model import wrap
+from ..model import angle_first_residual
 from ..state import (
     E_PITCH,
     E_ROLL,
@@ -65,10 +65,5 @@ def measure(
     return True, z, zp, H, R, 1e12, 2
 
 
-@jit
-def residual(z: np.ndarray, zp: np.ndarray, m: int) -> np.ndarray:
-    y = np.empty(m)
-    for i in range(m):
-        y[i] = z[i] - zp[i]
-    y[0] = wrap(y[0])
-    return y
+#: the innovation: its first component is an angle
+residual = angle_first_residual

@@ -21,7 +21,7 @@ import numpy as np
 from ...sensors import MagSamples
 from .._jit import jit
 from ..events import Events
-from ..model import C_nv_b, wrap
+from ..model import C_nv_b, angle_first_residual, wrap
 from ..packing import (
     P_GATE_MAG,
     P_MAG_DECL,
@@ -106,13 +106,8 @@ def measure(
     return True, z, zp, H, R, p[P_GATE_MAG], 1
 
 
-@jit
-def residual(z: np.ndarray, zp: np.ndarray, m: int) -> np.ndarray:
-    y = np.empty(m)
-    for i in range(m):
-        y[i] = z[i] - zp[i]
-    y[0] = wrap(y[0])
-    return y
+#: the innovation: its first component is an angle
+residual = angle_first_residual
 
 
 @jit
