@@ -194,3 +194,23 @@ def test_sparsity_pattern_covers_every_nonzero() -> None:
         x = random_state(rng, fast=True)
         a = error_jacobian_full(x, rng.normal(0, 1, 3), rng.normal(0, 5, 3), PARAMS)
         assert not np.any(a[~mask])
+
+
+def test_sparse_covariance_step_equals_dense_phi_p_phi_t() -> None:
+    """The in-place covariance step (A's non-zero rows only) is (I + A dt) P (I + A dt)^T + Q
+    formed densely, for full, random covariances."""
+    from strapnav.ekf.model import process_noise, propagate_covariance_inplace
+
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        x = random_state(rng, fast=True)
+        g, f = rng.normal(0, 1, 3), rng.normal(0, 5, 3)
+        L = rng.normal(0, 1, (NX, NX))
+        P0 = L @ L.T + NX * np.eye(NX)
+        dt = 0.02
+        phi = np.eye(NX) + error_jacobian_full(x, g, f, PARAMS) * dt
+        want = phi @ P0 @ phi.T + process_noise(x, dt, 0.005, PARAMS)
+        P = P0.copy()
+        propagate_covariance_inplace(P, x, g, f, dt, 0.005, PARAMS)
+        np.testing.assert_allclose(P, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+        assert np.array_equal(P, P.T)

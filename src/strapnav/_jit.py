@@ -93,3 +93,11 @@ def jit(func: F) -> F:
     func.py_func = func  # type: ignore[attr-defined]
     return func
 
+
+
+def jit_inline(func: F) -> F:
+    """:func:`jit`, inlined into its compiled callers (numba ``inline='always'``)."""
+    if HAVE_NUMBA:
+        return njit_cached(func, fastmath=False, error_model="numpy", inline="always")
+    func.py_func = func  # type: ignore[attr-defined]
+    return func

@@ -3,6 +3,6 @@ filter's modules import them from here."""
 
 from __future__ import annotations
 
-from .._jit import HAVE_NUMBA, jit, njit_cached
+from .._jit import HAVE_NUMBA, jit, jit_inline, njit_cached
 
-__all__ = ["HAVE_NUMBA", "jit", "njit_cached"]
+__all__ = ["HAVE_NUMBA", "jit", "jit_inline", "njit_cached"]

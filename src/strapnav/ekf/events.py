@@ -69,14 +69,17 @@ def imu_increments(imu: ImuSamples) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     dt = np.zeros(n)
     if n > 1:
         dt[1:] = np.diff(t) * 1e-6
-    gyro = imu.gyro.copy()
-    accel = imu.accel.copy()
     inst = ~averaged_mask(imu)
     inst[0] = False
-    idx = np.nonzero(inst)[0]
-    gyro[idx] = 0.5 * (imu.gyro[idx] + imu.gyro[idx - 1])
-    accel[idx] = 0.5 * (imu.accel[idx] + imu.accel[idx - 1])
-    return dt, gyro, accel
+    out = []
+    for v in (imu.gyro, imu.accel):
+        v = np.asarray(v, dtype=np.float64)
+        m = v.copy()
+        if n > 1:
+            mean = 0.5 * (v[1:] + v[:-1])
+            np.copyto(m[1:], mean, where=inst[1:, None])
+        out.append(m)
+    return dt, out[0], out[1]
 
 
 def imu_increment_one(
@@ -131,6 +134,8 @@ class Events:
         return self.select(order)
 
     def select(self, mask: np.ndarray) -> Events:
+        if mask.dtype == np.bool_ and mask.all():
+            return self
         return Events(*(getattr(self, f)[mask] for f in _EVENT_FIELDS))
 
     def __len__(self) -> int:

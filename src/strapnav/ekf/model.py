@@ -448,6 +448,11 @@ def _a_pattern() -> tuple[np.ndarray, np.ndarray]:
 
 
 A_ROWS, A_COLS = _a_pattern()
+#: the rows of A with non-zeros, and each non-zero's slot among them
+A_ACTIVE = np.unique(A_ROWS)
+A_SLOT = np.searchsorted(A_ACTIVE, A_ROWS).astype(np.int64)
+A_SLOT_OF_ROW = np.full(N_ERROR, -1, dtype=np.int64)
+A_SLOT_OF_ROW[A_ACTIVE] = np.arange(A_ACTIVE.shape[0])
 
 
 @jit
@@ -496,32 +501,43 @@ def propagate_covariance_inplace(
     """P <- Phi P Phi^T + Q in place, with the first-order transition Phi = I + A dt over
     ``dt_cov``.
 
-    A is sparse (about 60 of 361 entries), so Phi P Phi^T = P + AP dt + (AP dt)^T +
-    A P A^T dt^2 is formed over its non-zeros only: about a tenth of the dense cost. AP is
-    taken from P before P is overwritten, so the update can be in place.
+    A is sparse (72 of 361 entries, in 12 of its 19 rows: the bias and baro states are
+    random walks), so Phi P Phi^T = P + AP dt + (AP dt)^T + A P A^T dt^2 is formed over
+    its non-zeros and its non-zero rows only (AP is formed first, so P can then be
+    updated in place).
     """
     a = error_jacobian_full(x, gyro, accel, p)
-    rows, cols = A_ROWS, A_COLS
+    rows, cols, slot = A_ROWS, A_COLS, A_SLOT
     nnz = rows.shape[0]
-    n = P.shape[0]
+    nr = A_ACTIVE.shape[0]
     vals = np.empty(nnz)
     for e in range(nnz):
         vals[e] = a[rows[e], cols[e]] * dt_cov
-    ap = np.zeros((n, n))
+    # AP dt, compact: row r of ap is row A_ACTIVE[r] of A P dt (the other rows are zero)
+    ap = np.zeros((nr, N_ERROR))
     for e in range(nnz):
-        i, k, v = rows[e], cols[e], vals[e]
-        for j in range(n):
-            ap[i, j] += v * P[k, j]
-    for i in range(n):
-        for j in range(n):
-            P[i, j] += ap[i, j] + ap[j, i]
-    # A P A^T = (AP) A^T
+        r, k, v = slot[e], cols[e], vals[e]
+        for j in range(N_ERROR):
+            ap[r, j] += v * P[k, j]
+    # P += AP + (AP)^T (each entry's two terms summed first, as the dense form does)
+    for i in range(N_ERROR):
+        ri = A_SLOT_OF_ROW[i]
+        if ri >= 0:
+            for j in range(N_ERROR):
+                rj = A_SLOT_OF_ROW[j]
+                P[i, j] += ap[ri, j] + ap[rj, i] if rj >= 0 else ap[ri, j]
+        else:
+            for rj in range(nr):
+                P[i, A_ACTIVE[rj]] += ap[rj, i]
+    # A P A^T = (AP) A^T: non-zero only in the active rows and columns
     for e in range(nnz):
         jj, k, v = rows[e], cols[e], vals[e]
-        for i in range(n):
-            P[i, jj] += ap[i, k] * v
-    for i in range(n):
-        for j in range(i + 1, n):
+        for r in range(nr):
+            P[A_ACTIVE[r], jj] += ap[r, k] * v
+    # symmetrise (rows and columns outside the active set were not touched)
+    for r in range(nr):
+        i = A_ACTIVE[r]
+        for j in range(N_ERROR):
             w = 0.5 * (P[i, j] + P[j, i])
             P[i, j] = w
             P[j, i] = w

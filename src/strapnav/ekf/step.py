@@ -25,7 +25,7 @@ import math
 import numpy as np
 
 from . import aiding
-from ._jit import jit
+from ._jit import jit_inline
 from .model import accumulate_transition, propagate, propagate_covariance_inplace
 from .packing import P_COV_PERIOD, P_GPS_DELAY, P_MAX_GAP, P_SPARSE, P_VIOLENT_ACCEL, P_VIOLENT_GYRO
 from .state import (
@@ -89,12 +89,12 @@ def new_memory() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return w, np.zeros(HIST_LEN, dtype=np.int64), np.zeros((HIST_LEN, N_POSVEL))
 
 
-@jit
+@jit_inline
 def lookback_us(p: np.ndarray) -> int:
     return int((p[P_GPS_DELAY] + LOOKBACK_MARGIN_S) * 1e6)
 
 
-@jit
+@jit_inline
 def push_history(x: np.ndarray, w: np.ndarray, hist_t: np.ndarray, hist_x: np.ndarray, t_us: int) -> None:
     hl = hist_t.shape[0]
     i = int(w[W_HIST_I])
@@ -106,7 +106,7 @@ def push_history(x: np.ndarray, w: np.ndarray, hist_t: np.ndarray, hist_x: np.nd
         w[W_HIST_N] += 1
 
 
-@jit
+@jit_inline
 def history_state(x: np.ndarray, t_valid: int, w: np.ndarray, hist_t: np.ndarray, hist_x: np.ndarray) -> np.ndarray:
     """Copy of ``x`` with position/velocity at ``t_valid`` from the state history."""
     out = x.copy()
@@ -130,7 +130,7 @@ def history_state(x: np.ndarray, t_valid: int, w: np.ndarray, hist_t: np.ndarray
     return out
 
 
-@jit
+@jit_inline
 def shift_history(x: np.ndarray, x_before: np.ndarray, w: np.ndarray, hist_t: np.ndarray,
                   hist_x: np.ndarray, t_min: int) -> None:
     """Apply an update's position/velocity correction to the recent history (back to
@@ -145,7 +145,7 @@ def shift_history(x: np.ndarray, x_before: np.ndarray, w: np.ndarray, hist_t: np
             hist_x[ii, c] += x[c] - x_before[c]
 
 
-@jit
+@jit_inline
 def flush(x: np.ndarray, P: np.ndarray, w: np.ndarray, p: np.ndarray, smooth: bool, phi_acc: np.ndarray) -> None:
     """Propagate the covariance over the interval accumulated since the last flush (and,
     when smoothing, chain the transition into ``phi_acc``)."""
@@ -160,7 +160,7 @@ def flush(x: np.ndarray, P: np.ndarray, w: np.ndarray, p: np.ndarray, smooth: bo
     w[W_COV_ACC] = 0.0
 
 
-@jit
+@jit_inline
 def imu_step(x: np.ndarray, P: np.ndarray, w: np.ndarray, hist_t: np.ndarray, hist_x: np.ndarray,
              t_us: int, dt: float, gyro: np.ndarray, accel: np.ndarray, p: np.ndarray,
              smooth: bool, phi_acc: np.ndarray) -> None:
@@ -189,7 +189,7 @@ def imu_step(x: np.ndarray, P: np.ndarray, w: np.ndarray, hist_t: np.ndarray, hi
     push_history(x, w, hist_t, hist_x, t_us)
 
 
-@jit
+@jit_inline
 def violent(gyro: np.ndarray, accel: np.ndarray, p: np.ndarray) -> bool:
     """|body rate| or |specific force| beyond ``imu.violent_gyro`` / ``imu.violent_accel``."""
     g2 = gyro[0] ** 2 + gyro[1] ** 2 + gyro[2] ** 2
@@ -197,7 +197,7 @@ def violent(gyro: np.ndarray, accel: np.ndarray, p: np.ndarray) -> bool:
     return g2 > p[P_VIOLENT_GYRO] ** 2 or a2 > p[P_VIOLENT_ACCEL] ** 2
 
 
-@jit
+@jit_inline
 def fuse(
     x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_t: np.ndarray, hist_x: np.ndarray,
     t_us: int, kind: int, t_valid: int, z_in: np.ndarray, r_in: np.ndarray, dim: int,
@@ -240,14 +240,14 @@ def fuse(
     return True, acc, nis, m, z, zp, H, R, S3
 
 
-@jit
+@jit_inline
 def gap_too_long(dt: float, p: np.ndarray) -> bool:
     """An IMU interval the filter must not predict across (the pipeline re-initialises
     after it); sparse-mode logs are all gaps and never trigger it."""
     return p[P_SPARSE] == 0.0 and dt > p[P_MAX_GAP]
 
 
-@jit
+@jit_inline
 def diverged(x: np.ndarray, P: np.ndarray, aux: np.ndarray) -> bool:
     """The solution has left what the aiding can rescue: a non-finite state, a position
     1-sigma over 1 km or velocity 1-sigma over 100 m/s, a speed over 150 m/s, or a second
@@ -263,7 +263,7 @@ def diverged(x: np.ndarray, P: np.ndarray, aux: np.ndarray) -> bool:
     return aux[A_RESETS] >= DIVERGED_RESETS
 
 
-@jit
+@jit_inline
 def state_flags(x: np.ndarray, aux: np.ndarray, t_s: float) -> int:
     f = 0
     if t_s - aux[A_LAST_POS_OK] > COAST_AFTER_S:
@@ -273,7 +273,7 @@ def state_flags(x: np.ndarray, aux: np.ndarray, t_s: float) -> int:
     return f
 
 
-@jit
+@jit_inline
 def output_row(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, t_us: int,
                p: np.ndarray, smooth: bool, phi_acc: np.ndarray, sd: np.ndarray) -> tuple[bool, int]:
     """An output epoch: (diverged, flags); writes the 1-sigma of every error state into

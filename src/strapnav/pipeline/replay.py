@@ -239,9 +239,8 @@ def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, eng
             break
     assert first_init is not None
     il_all = _concat_innovations([q[4] for q in parts])
-    sol = Solution(np.concatenate([q[0] for q in parts]), np.concatenate([q[1] for q in parts]),
-                   np.concatenate([q[2] for q in parts]), np.concatenate([q[3] for q in parts]),
-                   first_init.origin.llh, il_all, first_init,
+    cols = [parts[0][c] if len(parts) == 1 else np.concatenate([q[c] for q in parts]) for c in range(4)]
+    sol = Solution(*cols, first_init.origin.llh, il_all, first_init,
                    meta={"engine": "kernel", "reinit_s": reinits, "smoothed": smooth})
     if progress:
         progress(1.0)
@@ -273,8 +272,12 @@ def _log_from(log: SensorLog, t0_us: int) -> SensorLog:
 
 
 def _select_innovations(il: InnovationLog, keep: np.ndarray) -> InnovationLog:
+    if keep.all():
+        return il
     return InnovationLog(*(getattr(il, f.name)[keep] for f in fields(InnovationLog)))
 
 
 def _concat_innovations(parts: list[InnovationLog]) -> InnovationLog:
+    if len(parts) == 1:
+        return parts[0]
     return InnovationLog(*(np.concatenate([getattr(q, f.name) for q in parts]) for f in fields(InnovationLog)))
