@@ -14,7 +14,7 @@ import pytest
 from strapnav.earth import C_n_e, geodetic_to_ecef
 from strapnav.ekf.aiding.baro import height_model
 from strapnav.ekf.aiding.gps import position_model, velocity_model
-from strapnav.ekf.aiding.mag import heading_model
+from strapnav.ekf.aiding.mag import field_model, heading_model
 from strapnav.ekf.model import boxminus, boxplus, error_jacobian, error_jacobian_full, propagate
 from strapnav.ekf.packing import pack
 from strapnav.ekf.state import (
@@ -24,11 +24,14 @@ from strapnav.ekf.state import (
     E_ATT,
     E_BA,
     E_BG,
+    E_MAG_BIAS,
+    E_MAG_EARTH,
     E_PITCH,
     E_ROLL,
     E_VE,
     E_VEL,
     E_VN,
+    E_YAW,
     GPS_BIAS,
     I_H,
     I_LAT,
@@ -36,6 +39,9 @@ from strapnav.ekf.state import (
     I_PITCH,
     I_ROLL,
     I_YAW,
+    MAG_BIAS,
+    MAG_EARTH,
+    N_ERROR,
     POS,
     VEL,
 )
@@ -45,8 +51,9 @@ PARAMS = pack(FilterParams())
 
 # finite-difference step per error-state component
 EPS = np.array([0.5, 0.5, 0.5, 1e-3, 1e-3, 1e-3, 1e-5, 1e-5, 1e-5, 1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6,
-                0.01, 0.01, 0.01, 0.01])
+                0.01, 0.01, 0.01, 0.01, 1e-5, 1e-5, 1e-5, 1e-5, 1e-5, 1e-5])
 NX = EPS.size
+assert NX == N_ERROR
 
 
 def random_state(rng: np.random.Generator, fast: bool = False) -> np.ndarray:
@@ -62,6 +69,11 @@ def random_state(rng: np.random.Generator, fast: bool = False) -> np.ndarray:
     x[BG] = rng.normal(0, 0.01, 3)
     x[GPS_BIAS] = rng.normal(0, 1.0, 3)
     x[BARO_BIAS] = rng.normal(0, 1.0, 1)
+    # the magnetometer states from their own generator, so the draws above (and the
+    # caller's later draws) are the ones the seeds always gave
+    mrng = np.random.default_rng(int(abs(x[I_LAT]) * 1e9))
+    x[MAG_EARTH] = mrng.normal(0, 0.3, 3)
+    x[MAG_BIAS] = mrng.normal(0, 0.03, 3)
     return x
 
 
@@ -146,6 +158,51 @@ def test_measurement_jacobians(seed: int) -> None:
     np.testing.assert_allclose(_fd_measurement(lambda s: heading_model(s)[0], x, 1), H[:1], atol=1e-9)
     _, H = height_model(x)
     np.testing.assert_allclose(_fd_measurement(lambda s: height_model(s)[0], x, 1), H[:1], atol=1e-9)
+    _, H = field_model(x)
+    np.testing.assert_allclose(_fd_measurement(lambda s: field_model(s)[0], x, 3), H[:3], atol=1e-8)
+    assert np.abs(H[:3, E_ATT]).max() > 0.01  # the attitude columns are really tested
+
+
+def test_field_model_is_eq_2_35() -> None:
+    """The predicted body field is R_b/nv (eq. 2.35, strapnav.frames) times the earth
+    field plus the bias; H on the bias is the identity and on the field R_b/nv."""
+    from strapnav.frames import C_b_nv
+
+    rng = np.random.default_rng(21)
+    for _ in range(20):
+        x = random_state(rng)
+        z, H = field_model(x)
+        r = C_b_nv(x[E_ATT])
+        np.testing.assert_allclose(z, r @ x[MAG_EARTH] + x[MAG_BIAS], atol=1e-12)
+        np.testing.assert_allclose(H[:, E_MAG_EARTH], r, atol=1e-12)
+        np.testing.assert_allclose(H[:, E_MAG_BIAS], np.eye(3), atol=0)
+    # level, facing east (yaw 90 deg): body y points south, so a north field reads on -y
+    x = np.zeros(NX)
+    x[I_YAW] = np.pi / 2
+    x[MAG_EARTH] = [0.2, 0.0, 0.4]
+    z, H = field_model(x)
+    np.testing.assert_allclose(z, [0.0, -0.2, 0.4], atol=1e-12)
+    # d(z)/d(yaw): rotating the body further east turns the north field towards body -x
+    np.testing.assert_allclose(H[:, E_YAW], [-0.2, 0.0, 0.0], atol=1e-12)
+
+
+def test_magnetometer_states_are_random_walks() -> None:
+    """The field and bias states do not move in propagation, have no rows in A, and get
+    walk^2 dt of process noise (the params' values, not the packed ones)."""
+    from strapnav.ekf.model import process_noise
+
+    rng = np.random.default_rng(9)
+    x = random_state(rng)
+    y = step(x, rng.normal(0, 1, 3), np.array([0.0, 0.0, -9.8]), 0.01)
+    np.testing.assert_array_equal(y[MAG_EARTH], x[MAG_EARTH])
+    np.testing.assert_array_equal(y[MAG_BIAS], x[MAG_BIAS])
+    a = error_jacobian_full(x, rng.normal(0, 1, 3), rng.normal(0, 5, 3), PARAMS)
+    assert not np.any(a[E_MAG_EARTH]) and not np.any(a[E_MAG_BIAS])
+    mp = FilterParams().mag
+    q = process_noise(x, 0.5, 0.005, PARAMS)
+    np.testing.assert_allclose(np.diag(q)[E_MAG_EARTH], mp.earth_walk**2 * 0.5, rtol=1e-12)
+    np.testing.assert_allclose(np.diag(q)[E_MAG_BIAS], mp.bias_walk**2 * 0.5, rtol=1e-12)
+    assert not np.any(q[E_MAG_EARTH][:, :E_MAG_EARTH.start]) and not np.any(q[E_MAG_BIAS][:, :E_MAG_EARTH.start])
 
 
 def test_position_model_is_eq_2_23() -> None:

@@ -96,4 +96,4 @@ def test_layout_is_consistent() -> None:
     assert st.STATE_NAMES[st.I_BB] == "barob" and st.ERROR_NAMES[st.E_D] == "dD"
     assert len({st.W_COV_ACC, st.W_DT_IMU, st.W_HIST_I, st.W_HIST_N, st.W_FLAGS}) == 5
     assert st.W_ACCEL + 3 == st.N_WORK and st.W_GYRO + 3 == st.W_ACCEL
-    assert sorted(st.FLAG_NAMES) == [1, 2, 4, 8]
+    assert sorted(st.FLAG_NAMES) == [1, 2, 4, 8, 32]

@@ -178,18 +178,28 @@ COMPONENTS: dict[str, tuple[tuple[str, ...], str]] = {
     "mag": (("yaw",), "deg"),
     "baro": (("alt",), "m"),
     "level": (("roll", "pitch"), "deg"),
+    "mag3d": (("x", "y", "z"), "gauss"),
 }
 
 
 def gates(params: FilterParams | None) -> dict[tuple[str, int], float]:
     """χ² gate threshold per (source, dof), as the filter applies it."""
-    from .ekf.packing import P_GATE_BARO, P_GATE_MAG, P_GATE_POS3, P_GATE_VEL2, P_GATE_VEL3, pack
+    from .ekf.packing import (
+        P_GATE_BARO,
+        P_GATE_MAG,
+        P_GATE_MAG3,
+        P_GATE_POS3,
+        P_GATE_VEL2,
+        P_GATE_VEL3,
+        pack,
+    )
     from .params import FilterParams
 
     p = pack(params or FilterParams())
     return {("gps_pos", 3): float(p[P_GATE_POS3]), ("gps_vel", 3): float(p[P_GATE_VEL3]),
             ("gps_vel", 2): float(p[P_GATE_VEL2]), ("mag", 1): float(p[P_GATE_MAG]),
-            ("baro", 1): float(p[P_GATE_BARO]), ("level", 2): math.inf}
+            ("baro", 1): float(p[P_GATE_BARO]), ("level", 2): math.inf,
+            ("mag3d", 3): float(p[P_GATE_MAG3])}
 
 
 def innovation_frame(il: InnovationLog, source: str, params: FilterParams | None = None) -> pd.DataFrame:

@@ -1,4 +1,5 @@
-"""Magnetic declination from the World Magnetic Model (via ``pygeomag``).
+"""Magnetic declination, inclination and intensity from the World Magnetic Model (via
+``pygeomag``).
 
 The magnetometer gives magnetic heading; yaw is relative to geodetic north, so the
 declination at the flight's place and date is added (SPEC §6: heading errors of
@@ -27,14 +28,31 @@ def _model(cof: str):  # noqa: ANN202
     return GeoMag(coefficients_file=cof)
 
 
-def declination(lat_rad: float, lon_rad: float, alt_m: float = 0.0, year: float | None = None) -> float:
-    """Declination [rad], east positive, from the WMM for the given year."""
+def _calculate(lat_rad: float, lon_rad: float, alt_m: float, year: float | None):  # noqa: ANN202
     y = DEFAULT_YEAR if year is None or not math.isfinite(year) else float(year)
     y = min(max(y, _MODELS[0][0]), _MODELS[-1][0] + 4.99)
     cof = [c for start, c in _MODELS if start <= y][-1]
-    res = _model(cof).calculate(glat=math.degrees(lat_rad), glon=math.degrees(lon_rad),
-                                alt=alt_m / 1000.0, time=y, allow_date_outside_lifespan=True)
-    return math.radians(res.d)
+    return _model(cof).calculate(glat=math.degrees(lat_rad), glon=math.degrees(lon_rad),
+                                 alt=alt_m / 1000.0, time=y, allow_date_outside_lifespan=True)
+
+
+def declination(lat_rad: float, lon_rad: float, alt_m: float = 0.0, year: float | None = None) -> float:
+    """Declination [rad], east positive, from the WMM for the given year."""
+    return math.radians(_calculate(lat_rad, lon_rad, alt_m, year).d)
+
+
+def field(lat_rad: float, lon_rad: float, alt_m: float = 0.0,
+          year: float | None = None) -> tuple[float, float, float]:
+    """(total intensity [gauss], inclination [rad, down positive], declination [rad, east
+    positive]) from the WMM for the given year (1 gauss = 1e5 nT)."""
+    res = _calculate(lat_rad, lon_rad, alt_m, year)
+    return res.f * 1e-5, math.radians(res.i), math.radians(res.d)
+
+
+def field_ned(intensity: float, inclination: float, declination: float) -> tuple[float, float, float]:
+    """The NED earth-field vector [gauss] of an intensity, inclination and declination."""
+    h = intensity * math.cos(inclination)
+    return h * math.cos(declination), h * math.sin(declination), intensity * math.sin(inclination)
 
 
 def log_year(log: SensorLog) -> float | None:

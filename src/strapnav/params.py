@@ -99,8 +99,36 @@ class MagParams:
     declination: float = 0.0
     #: take the declination from the World Magnetic Model at the first GPS fix
     declination_auto: bool = True
-    #: fuse at most this often: magnetometer errors are correlated in time [Hz]
+    #: fuse heading at most this often: magnetometer errors are correlated in time [Hz]
     max_rate_hz: float = 1.0
+    # --- 3-axis fusion (strapnav.ekf.aiding.mag). Defaults follow PX4 EKF2 where it has
+    # one (EKF2_MAG_TYPE auto, EKF2_MAG_CHK_STR 0.2 gauss, EKF2_MAG_CHK_INC 20 deg).
+    #: fuse the body field as a 3-axis measurement once airborne (heading-only before
+    #: takeoff and while the field is disturbed); false: heading-only fusion throughout
+    fusion_3d: bool = True
+    #: 1-sigma of each body-field component [gauss] (noise, motor interference, the
+    #: soft iron and scale errors that are not estimated)
+    field_sigma: float = 0.015
+    #: chi-square gate probability of the 3-axis update (3 dof)
+    gate_3d: float = 0.9999
+    #: fuse the 3-axis field at most this often [Hz]
+    max_rate_3d_hz: float = 10.0
+    #: random walk of the NED earth-field states [gauss/sqrt(s)]
+    earth_walk: float = 1e-4
+    #: random walk of the body bias (hard iron) states [gauss/sqrt(s)]
+    bias_walk: float = 1e-5
+    #: initial 1-sigma of each earth-field component about the World Magnetic Model [gauss]
+    earth_sigma: float = 0.02
+    #: initial 1-sigma of each bias component, as a fraction of the field intensity
+    bias_sigma_frac: float = 0.05
+    #: the field is "disturbed" (heading-only fusion) when the bias-corrected field norm
+    #: differs from the estimated earth field's by more than this [gauss] ...
+    check_strength: float = 0.2
+    #: ... or its inclination from the estimated field's by more than this [rad]
+    check_inclination: float = 0.35
+    #: the vehicle counts as airborne (3-axis fusion allowed) once its speed exceeded
+    #: this [m/s] (latched)
+    takeoff_speed: float = 1.0
 
 
 @dataclass
@@ -187,10 +215,11 @@ class FilterParams:
         return self
 
 
-_BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto", "delay_auto", "sparse"}
-_PROBABILITIES = {"gate_pos", "gate_vel", "gate"}
+_BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto", "delay_auto", "sparse",
+                   "fusion_3d"}
+_PROBABILITIES = {"gate_pos", "gate_vel", "gate", "gate_3d"}
 _MAY_BE_ZERO = {"delay_s", "offset_tau_s", "pos_walk", "bias_walk", "accel_motion", "gyro_motion",
-                "declination", "accel_bias_walk", "gyro_bias_walk"}
+                "declination", "accel_bias_walk", "gyro_bias_walk", "earth_walk"}
 
 
 def _merge(obj: Any, data: dict[str, Any], where: str, prefix: str = "") -> Any:

@@ -52,9 +52,12 @@ from .state import (
     E_BG,
     E_GB0,
     E_GPS_BIAS,
+    E_MAG_BIAS,
+    E_MAG_EARTH,
     E_POS,
     E_POS0,
     E_VEL,
+    MAG_EARTH,
     N_AUX,
     N_ERROR,
     N_NOMINAL,
@@ -114,6 +117,8 @@ class Aligner:
         self._pairs: deque[tuple[int, float, float, float, float]] = deque()
         self._fast_since: int | None = None
         self._declination_set = False
+        #: WMM (intensity [gauss], inclination [rad]) at the origin, when known
+        self._wmm: tuple[float, float] | None = None
 
     # --------------------------------------------------------------- inputs
     def add_gps(self, t_us: int, llh: np.ndarray, vel: np.ndarray, vel_dim: int,
@@ -213,12 +218,29 @@ class Aligner:
         told the date)."""
         if self._declination_set or not self.params.mag.declination_auto or self.origin is None:
             return
-        from ..geomag import declination
+        from ..geomag import field
 
         year = self.year() if callable(self.year) else self.year
         o = self.origin.llh
-        self.params.mag.declination = declination(o[0], o[1], o[2], year)
+        intensity, inclination, decl = field(o[0], o[1], o[2], year)
+        self.params.mag.declination = decl
+        self._wmm = (intensity, inclination)
         self._declination_set = True
+
+    def _earth_field(self) -> np.ndarray:
+        """Initial NED earth field [gauss] of the 3-axis magnetometer states: the WMM's
+        intensity and inclination at the origin with the declination in use; without
+        the WMM (declination not automatic), those of the latest levelled sample."""
+        from ..geomag import field_ned
+
+        if self._wmm is not None:
+            return np.array(field_ned(self._wmm[0], self._wmm[1], self.params.mag.declination))
+        if self._mag is None:
+            return np.zeros(3)
+        m_l = C_nv_b(self._att[0], self._att[1], 0.0) @ self._mag[1]
+        intensity = float(np.linalg.norm(m_l))
+        return np.array(field_ned(intensity, math.atan2(m_l[2], math.hypot(m_l[0], m_l[1])),
+                                  self.params.mag.declination))
 
     def _try_heading(self, t_us: int) -> InitialState | None:
         self._declination()
@@ -264,6 +286,7 @@ class Aligner:
         x[VEL] = vel
         x[ATT] = [self._att[0], self._att[1], wrap(yaw0 + self._att[2])]
         x[BG] = self._bg
+        x[MAG_EARTH] = self._earth_field()  # the bias (MAG_BIAS) starts at 0
         P = np.zeros((N_ERROR, N_ERROR))
         sig = np.zeros(N_ERROR)
         sig[E_POS] = [fix.sigma_h, fix.sigma_h, fix.sigma_v]
@@ -274,6 +297,9 @@ class Aligner:
         gp = self.params.gps
         sig[E_GPS_BIAS] = [gp.bias_sigma_h, gp.bias_sigma_h, gp.bias_sigma_v]
         sig[E_BARO_BIAS] = fix.sigma_v  # replaced at the first baro sample
+        mp = self.params.mag
+        sig[E_MAG_EARTH] = mp.earth_sigma
+        sig[E_MAG_BIAS] = mp.bias_sigma_frac * max(float(np.linalg.norm(x[MAG_EARTH])), 0.25)
         np.fill_diagonal(P, sig**2)
         # the fix = position + GPS error state: the position inherits the error state's
         # variance with a negative cross-covariance (x = fix, error state = 0)

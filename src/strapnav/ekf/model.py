@@ -28,6 +28,8 @@ from .packing import (
     P_GYR_MOTION,
     P_GYR_NOISE,
     P_GYR_WALK,
+    P_MAG_BIAS_WALK,
+    P_MAG_EARTH_WALK,
     P_POS_WALK,
     P_SPARSE,
 )
@@ -47,6 +49,8 @@ from .state import (
     E_GBD,
     E_GBE,
     E_GBN,
+    E_MB0,
+    E_MF0,
     E_N,
     E_PITCH,
     E_POS0,
@@ -393,6 +397,8 @@ def process_noise(x: np.ndarray, dt_cov: float, dt_imu: float, p: np.ndarray) ->
     force noise (accel_noise^2) plus the between-sample motion term accel_motion^2 *
     dt_imu, isotropic so rotation-invariant. Attitude: gyro noise mapped through S^-1
     (eq. 2.38). Biases: random walks. Position: the GPS-error wander pos_walk.
+    Magnetometer earth field and body bias: random walks (their nominal values are
+    constant between updates, so they add no rows to A).
     """
     q = np.zeros((NX, NX))
     qa = p[P_ACC_NOISE] ** 2 + p[P_ACC_MOTION] ** 2 * dt_imu
@@ -409,6 +415,9 @@ def process_noise(x: np.ndarray, dt_cov: float, dt_imu: float, p: np.ndarray) ->
     q[E_GBE, E_GBE] = 2.0 * p[P_GB_SIGMA_H] ** 2 / tau * dt_cov
     q[E_GBD, E_GBD] = 2.0 * p[P_GB_SIGMA_V] ** 2 / tau * dt_cov
     q[E_BB, E_BB] = p[P_BARO_WALK] ** 2 * dt_cov
+    for i in range(3):
+        q[E_MF0 + i, E_MF0 + i] = p[P_MAG_EARTH_WALK] ** 2 * dt_cov
+        q[E_MB0 + i, E_MB0 + i] = p[P_MAG_BIAS_WALK] ** 2 * dt_cov
     sr, cr = math.sin(x[I_ROLL]), math.cos(x[I_ROLL])
     cp = _guard_cos(math.cos(x[I_PITCH]))
     tp = math.sin(x[I_PITCH]) / cp
@@ -456,6 +465,11 @@ def add_process_noise(P: np.ndarray, x: np.ndarray, dt_cov: float, dt_imu: float
     P[E_GBE, E_GBE] += 2.0 * p[P_GB_SIGMA_H] ** 2 / tau * dt_cov
     P[E_GBD, E_GBD] += 2.0 * p[P_GB_SIGMA_V] ** 2 / tau * dt_cov
     P[E_BB, E_BB] += p[P_BARO_WALK] ** 2 * dt_cov
+    qmf = p[P_MAG_EARTH_WALK] ** 2 * dt_cov
+    qmb = p[P_MAG_BIAS_WALK] ** 2 * dt_cov
+    for i in range(3):
+        P[E_MF0 + i, E_MF0 + i] += qmf
+        P[E_MB0 + i, E_MB0 + i] += qmb
     sr, cr = math.sin(x[I_ROLL]), math.cos(x[I_ROLL])
     cp = _guard_cos(math.cos(x[I_PITCH]))
     tp = math.sin(x[I_PITCH]) / cp

@@ -25,7 +25,10 @@ P_GB_SIGMA_H, P_GB_SIGMA_V, P_GB_TAU, P_BARO_WALK = 28, 29, 30, 31
 P_SPARSE = 32
 #: an IMU gap longer than this re-initialises the filter (not in sparse mode) [s]
 P_MAX_GAP = 33
-N_P = 34
+# 3-axis magnetometer
+P_USE_MAG3, P_MAG3_SIGMA, P_GATE_MAG3, P_MAG3_PERIOD, P_MAG_EARTH_WALK, P_MAG_BIAS_WALK = 34, 35, 36, 37, 38, 39
+P_MAG_CHK_STR, P_MAG_CHK_INC, P_TAKEOFF_SPEED = 40, 41, 42
+N_P = 43
 
 def pack(params: FilterParams) -> np.ndarray:
     """The parameter vector the model, aiding and kernel functions take as ``p``."""
@@ -65,4 +68,13 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_USE_GPS_VEL] = 1.0 if gp.use_vel else 0.0
     p[P_GPS_DELAY] = gp.delay_s
     p[P_RESET_VEL_SIGMA] = params.init.vel_sigma
+    p[P_USE_MAG3] = 1.0 if (mp.use and mp.fusion_3d) else 0.0
+    p[P_MAG3_SIGMA] = mp.field_sigma
+    p[P_GATE_MAG3] = chi2.ppf(mp.gate_3d, 3)
+    p[P_MAG3_PERIOD] = 1.0 / mp.max_rate_3d_hz
+    p[P_MAG_EARTH_WALK] = mp.earth_walk
+    p[P_MAG_BIAS_WALK] = mp.bias_walk
+    p[P_MAG_CHK_STR] = mp.check_strength
+    p[P_MAG_CHK_INC] = mp.check_inclination
+    p[P_TAKEOFF_SPEED] = mp.takeoff_speed
     return p

@@ -5,7 +5,10 @@ position ``[lat, lon, h]`` (rad, rad, m), vehicle-carried NED velocity (m/s), Eu
 angles ``[roll, pitch, yaw]`` (rad), accelerometer bias (m/s^2, body) and gyro bias
 (rad/s, body) -- plus the aiding-sensor error states: the time-correlated GPS position
 error in the takeoff-origin NED frame (first-order Gauss-Markov: fixes are not
-independent) and the barometer's offset from the GPS height reference (random walk).
+independent), the barometer's offset from the GPS height reference (random walk), and
+the magnetometer states of 3-axis fusion (:mod:`strapnav.ekf.aiding.mag`): the NED
+earth magnetic field (gauss) and the body-frame magnetometer bias / hard iron (gauss),
+both slow random walks, as PX4 EKF2 (``mag_I``, ``mag_B``) and ArduPilot EKF3 carry them.
 
 Error state ``dx`` and the covariance ``P`` (:data:`N_ERROR`): the same blocks, except
 that the position error is expressed in local NED metres ``[dN, dE, dD]`` (it keeps P
@@ -23,7 +26,7 @@ Nothing outside this module indexes those arrays with a literal number
 from __future__ import annotations
 
 # ----------------------------------------------------------------- nominal state
-N_NOMINAL = 19
+N_NOMINAL = 25
 N_NAV = 15  #: the navigation states (everything but the aiding-sensor errors)
 
 I_LAT, I_LON, I_H = 0, 1, 2
@@ -33,6 +36,8 @@ I_BAX, I_BAY, I_BAZ = 9, 10, 11
 I_BGX, I_BGY, I_BGZ = 12, 13, 14
 I_GBN, I_GBE, I_GBD = 15, 16, 17
 I_BB = 18
+I_MFN, I_MFE, I_MFD = 19, 20, 21  #: earth magnetic field, NED [gauss]
+I_MBX, I_MBY, I_MBZ = 22, 23, 24  #: magnetometer bias (hard iron), body [gauss]
 
 POS = slice(I_LAT, I_H + 1)  #: lat, lon, h  |  error: dN, dE, dD [m]
 VEL = slice(I_VN, I_VD + 1)  #: vN, vE, vD [m/s]
@@ -41,11 +46,13 @@ BA = slice(I_BAX, I_BAZ + 1)  #: accelerometer bias, body [m/s^2]
 BG = slice(I_BGX, I_BGZ + 1)  #: gyro bias, body [rad/s]
 GPS_BIAS = slice(I_GBN, I_GBD + 1)  #: GPS position error, origin NED [m]
 BARO_BIAS = slice(I_BB, I_BB + 1)  #: baro altitude minus height [m]
+MAG_EARTH = slice(I_MFN, I_MFD + 1)  #: earth magnetic field, NED [gauss]
+MAG_BIAS = slice(I_MBX, I_MBZ + 1)  #: magnetometer bias, body [gauss]
 POSVEL = slice(I_LAT, I_VD + 1)  #: position and velocity (what the state history keeps)
 N_POSVEL = 6
 
 # ------------------------------------------------------------------- error state
-N_ERROR = 19
+N_ERROR = 25
 E_N, E_E, E_D = 0, 1, 2  #: position error in local NED metres
 E_VN, E_VE, E_VD = 3, 4, 5
 E_ROLL, E_PITCH, E_YAW = 6, 7, 8
@@ -53,10 +60,14 @@ E_BAX, E_BAY, E_BAZ = 9, 10, 11
 E_BGX, E_BGY, E_BGZ = 12, 13, 14
 E_GBN, E_GBE, E_GBD = 15, 16, 17
 E_BB = 18
+E_MFN, E_MFE, E_MFD = 19, 20, 21
+E_MBX, E_MBY, E_MBZ = 22, 23, 24
 #: first index of each 3-vector block of the error state (handy in compiled loops)
 E_POS0, E_VEL0, E_ATT0, E_BA0, E_BG0, E_GB0 = E_N, E_VN, E_ROLL, E_BAX, E_BGX, E_GBN
+E_MF0, E_MB0 = E_MFN, E_MBX
 #: first index of each 3-vector block of the nominal state
 I_POS0, I_VEL0, I_ATT0, I_BA0, I_BG0, I_GB0 = I_LAT, I_VN, I_ROLL, I_BAX, I_BGX, I_GBN
+I_MF0, I_MB0 = I_MFN, I_MBX
 
 E_POS = slice(E_N, E_D + 1)
 E_VEL = slice(E_VN, E_VD + 1)
@@ -65,6 +76,8 @@ E_BA = slice(E_BAX, E_BAZ + 1)
 E_BG = slice(E_BGX, E_BGZ + 1)
 E_GPS_BIAS = slice(E_GBN, E_GBD + 1)
 E_BARO_BIAS = slice(E_BB, E_BB + 1)
+E_MAG_EARTH = slice(E_MFN, E_MFD + 1)
+E_MAG_BIAS = slice(E_MBX, E_MBZ + 1)
 
 # Backwards-compatible aliases (compiled code uses the scalar names above).
 N_STATES = N_NOMINAL
@@ -76,18 +89,22 @@ I_GB = I_GBN
 STATE_NAMES = (
     "lat", "lon", "h", "vn", "ve", "vd", "roll", "pitch", "yaw",
     "bax", "bay", "baz", "bgx", "bgy", "bgz", "gpsbn", "gpsbe", "gpsbd", "barob",
+    "magn", "mage", "magd", "magbx", "magby", "magbz",
 )
 ERROR_NAMES = (
     "dN", "dE", "dD", "dvn", "dve", "dvd", "droll", "dpitch", "dyaw",
     "dbax", "dbay", "dbaz", "dbgx", "dbgy", "dbgz", "dgpsbn", "dgpsbe", "dgpsbd", "dbarob",
+    "dmagn", "dmage", "dmagd", "dmagbx", "dmagby", "dmagbz",
 )
 BLOCKS = {"pos": POS, "vel": VEL, "att": ATT, "ba": BA, "bg": BG, "gps_bias": GPS_BIAS,
-          "baro_bias": BARO_BIAS}
+          "baro_bias": BARO_BIAS, "mag_earth": MAG_EARTH, "mag_bias": MAG_BIAS}
 
 # ------------------------------------------------------ aux (non-Kalman memory)
 A_MAG_OFFSET, A_BARO_OFFSET, A_LAST_MAG, A_LAST_BARO, A_LAST_POS_OK, A_BARO_VALID = range(6)
 A_POS_REJECT_SINCE, A_LAST_VEL_OK, A_RESETS = 6, 7, 8
-N_AUX = 9
+#: 3-axis magnetometer: rate-limit clock; 1 once the vehicle has taken off (latched)
+A_LAST_MAG3, A_AIRBORNE = 9, 10
+N_AUX = 11
 
 # -------------------------------------------- work (scalars of the step routine)
 W_COV_ACC = 0  #: covariance interval accumulated since the last flush [s]
@@ -100,8 +117,9 @@ W_ACCEL = 8  #: latest mean specific force (3) [m/s^2]
 N_WORK = 11
 
 # ---------------------------------------------------------- measurement sources
-K_GPS_POS, K_GPS_VEL, K_MAG, K_BARO, K_LEVEL = 0, 1, 2, 3, 4
-KIND_NAMES = ("gps_pos", "gps_vel", "mag", "baro", "level")
+K_GPS_POS, K_GPS_VEL, K_MAG, K_BARO, K_LEVEL, K_MAG3 = 0, 1, 2, 3, 4, 5
+#: "mag" is the heading-only magnetometer fusion, "mag3d" the 3-axis field fusion
+KIND_NAMES = ("gps_pos", "gps_vel", "mag", "baro", "level", "mag3d")
 #: largest measurement dimension; innovation records are sized for it
 M_MAX = 3
 
@@ -109,6 +127,9 @@ M_MAX = 3
 FLAG_GPS_COAST = 1  #: no GPS position accepted in the last 2 s
 FLAG_GIMBAL = 2  #: |pitch| within 1 deg of 90 deg: Euler rates near singular (eq. 2.38)
 FLAG_RESET = 4  #: position/velocity reset to GPS, or re-initialised, since the previous row
-FLAG_MAG_USED = 8  #: a magnetometer heading was fused since the previous row
+FLAG_MAG_USED = 8  #: a magnetometer measurement (heading or 3-axis) was fused since the previous row
+#: the magnetometer was fused as a 3-axis field since the previous row (FLAG_MAG_USED is
+#: set too); FLAG_MAG_USED without it means heading-only fusion
+FLAG_MAG_3D = 32
 FLAG_NAMES = {FLAG_GPS_COAST: "gps_coast", FLAG_GIMBAL: "gimbal", FLAG_RESET: "reset",
-              FLAG_MAG_USED: "mag_used"}
+              FLAG_MAG_USED: "mag_used", FLAG_MAG_3D: "mag_3d"}

@@ -36,6 +36,7 @@ from .state import (
     E_VN,
     FLAG_GIMBAL,
     FLAG_GPS_COAST,
+    FLAG_MAG_3D,
     FLAG_MAG_USED,
     FLAG_RESET,
     I_PITCH,
@@ -43,6 +44,7 @@ from .state import (
     I_VE,
     I_VN,
     K_MAG,
+    K_MAG3,
     M_MAX,
     N_AUX,
     N_ERROR,
@@ -203,6 +205,8 @@ def fuse(
         f |= FLAG_RESET
     if acc and kind == K_MAG:
         f |= FLAG_MAG_USED
+    elif acc and kind == K_MAG3:
+        f |= FLAG_MAG_USED | FLAG_MAG_3D
     w[W_FLAGS] = f
     if acc or reset:
         back = lookback_us(p) + int(HISTORY_SHIFT_STEPS * 1e6 * w[W_DT_IMU])

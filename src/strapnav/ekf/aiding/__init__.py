@@ -32,6 +32,7 @@ from ..state import (
     K_GPS_VEL,
     K_LEVEL,
     K_MAG,
+    K_MAG3,
     KIND_NAMES,
     M_MAX,
     N_ERROR,
@@ -51,7 +52,8 @@ class Source:
 
 SOURCES: tuple[Source, ...] = (
     Source("gps", (K_GPS_POS, K_GPS_VEL), lambda log, o, p: gps.events(log.gps, o, p)),
-    Source("mag", (K_MAG,), lambda log, o, p: mag.events(log.mag) if p.mag.use else Events.empty()),
+    # one event per sample for each of heading and 3-axis fusion (the filter picks one)
+    Source("mag", (K_MAG, K_MAG3), lambda log, o, p: mag.events(log.mag) if p.mag.use else Events.empty()),
     Source("baro", (K_BARO,), lambda log, o, p: baro.events(log.baro) if p.baro.use else Events.empty()),
     Source("level", (K_LEVEL,), lambda log, o, p: level.events(log.imu.t_us, log.imu.accel, p)),
 )
@@ -78,6 +80,8 @@ def due(kind: int, t_s: float, aux: np.ndarray, p: np.ndarray) -> bool:
         return baro.due(t_s, aux, p)
     if kind == K_LEVEL:
         return level.due(t_s, aux, p)
+    if kind == K_MAG3:
+        return mag.due3(t_s, aux, p)
     return False
 
 
@@ -89,6 +93,8 @@ def mark(kind: int, t_s: float, aux: np.ndarray) -> None:
         mag.mark(t_s, aux)
     elif kind == K_BARO:
         baro.mark(t_s, aux)
+    elif kind == K_MAG3:
+        mag.mark3(t_s, aux)
 
 
 @jit
@@ -109,6 +115,8 @@ def measure(
         return baro.measure(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
     if kind == K_LEVEL:
         return level.measure(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    if kind == K_MAG3:
+        return mag.measure3(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
     return False, np.zeros(M_MAX), np.zeros(M_MAX), np.zeros((M_MAX, N_ERROR)), np.zeros((M_MAX, M_MAX)), 0.0, 0
 
 
@@ -140,4 +148,6 @@ def after(
         return mag.after(accepted, x, P, z, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
     if kind == K_BARO:
         return baro.after(accepted, x, P, z, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    if kind == K_MAG3:
+        return mag.after3(accepted, x, P, z, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
     return False

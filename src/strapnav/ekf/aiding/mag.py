@@ -1,15 +1,56 @@
-"""Magnetometer heading -- everything about when and how it is fused.
+"""Magnetometer -- everything about when and how it is fused: the 3-axis field, and
+the heading-only fallback.
 
-* **Events.** Every finite body-frame field sample with a usable norm.
-* **When.** At most ``mag.max_rate_hz`` (errors are correlated in time).
-* **Model.** The body-frame field is levelled with the current roll and pitch (R_b/nv of
+Each finite body-frame field sample (gauss, FRD) with a usable norm yields two events:
+one of the 3-axis source ``mag3d`` (:data:`K_MAG3`) and one of the heading source
+``mag`` (:data:`K_MAG`). Which of them is fused is decided per sample, as PX4 EKF2's
+automatic mode (``EKF2_MAG_TYPE`` = automatic) does: 3-axis fusion in flight, heading
+fusion on the ground (EKF2 starts 3-axis fusion only once ``mag_aligned_in_flight``),
+and no 3-axis fusion while the field is disturbed (EKF2 ``checkMagField``: strength
+against ``EKF2_MAG_CHK_STR`` = 0.2 gauss, inclination against ``EKF2_MAG_CHK_INC`` = 20
+deg of the expected field).
+
+**3-axis fusion** (``mag3d``, at most ``mag.max_rate_3d_hz``, ``mag.fusion_3d``)
+
+* States (:mod:`strapnav.ekf.state`): the NED earth field ``m_n`` (``MAG_EARTH``) and the
+  body-frame bias ``b`` (``MAG_BIAS``: hard iron plus whatever calibration residual the
+  autopilot left), both slow random walks (``mag.earth_walk``, ``mag.bias_walk``). The
+  earth field starts from the World Magnetic Model at the origin and the log's date
+  (intensity, inclination, declination; :func:`strapnav.geomag.field`) with 1-sigma
+  ``mag.earth_sigma`` per component; the bias starts at 0 with 1-sigma
+  ``mag.bias_sigma_frac`` times the field intensity per component.
+* Model: ``m_b = R_b/nv m_n + b`` (R_b/nv of eq. 2.35: NED to body), a 3-vector with
+  1-sigma ``mag.field_sigma`` per component (PX4 fuses the same model, with
+  ``EKF2_MAG_NOISE`` = 0.05 gauss and a 0.01 gauss floor). H covers roll, pitch, yaw,
+  the earth field (R_b/nv) and the bias (identity).
+* Gate: chi-square with 3 dof at probability ``mag.gate_3d``.
+* Used when: the vehicle has taken off (speed once above ``mag.takeoff_speed``,
+  latched in ``aux[A_AIRBORNE]``) and the bias-corrected field agrees with the
+  estimated earth field in norm (``mag.check_strength`` gauss) and inclination
+  (``mag.check_inclination`` rad). Otherwise the heading source takes the sample.
+* The declination lives in the earth-field states, so the heading offset learning of
+  the heading mode (``aux[A_MAG_OFFSET]``) plays no part here.
+* **Not estimated: soft iron and scale factors** (a 3x3 matrix on the field). Their
+  effect is left in ``mag.field_sigma``; estimating them is left for later.
+* What the autopilot applied is respected: ArduPilot logs (DataFlash ``MAG``, MAVLink
+  ``SCALED_IMU``/``RAW_IMU`` through the readers) carry the field with the
+  ``COMPASS_OFS*`` offsets, scale and motor compensation already applied, and PX4's
+  ``vehicle_magnetometer`` is calibrated too; the bias states therefore model the
+  *residual* hard iron after that calibration, which is why their prior is a few
+  percent of the field rather than the raw offsets.
+
+**Heading-only fusion** (``mag``, at most ``mag.max_rate_hz``)
+
+* The bias-corrected body field is levelled with the current roll and pitch (R_b/nv of
   eq. 2.35 with yaw = 0, transposed); its horizontal direction gives magnetic heading;
-  the declination and a slowly learnt offset (hard iron, declination error) turn it
-  into a yaw measurement with sigma ``mag.heading_sigma``.
-* **Gate.** Chi-square at ``mag.gate``.
-* **After.** The heading offset follows yaw (time constant ``offset_tau_s``) while yaw
-  is well determined (1-sigma below ``offset_learn_yaw_sigma``), so declination and
+  the declination of the earth-field states (the WMM's, or ``mag.declination``, until
+  3-axis fusion refines it) and a slowly learnt offset turn it into a yaw
+  measurement with sigma ``mag.heading_sigma``, chi-square gated at ``mag.gate``.
+* After: the heading offset follows yaw (time constant ``offset_tau_s``) while yaw is
+  well determined (1-sigma below ``offset_learn_yaw_sigma``), so declination and
   hard-iron errors stop fighting GPS-derived yaw.
+* Used on the ground before takeoff, while the field is disturbed, and throughout when
+  ``mag.fusion_3d`` is false.
 """
 
 from __future__ import annotations
@@ -24,21 +65,42 @@ from ..events import Events
 from ..model import C_nv_b, wrap
 from ..packing import (
     P_GATE_MAG,
-    P_MAG_DECL,
+    P_GATE_MAG3,
+    P_MAG3_PERIOD,
+    P_MAG3_SIGMA,
+    P_MAG_CHK_INC,
+    P_MAG_CHK_STR,
     P_MAG_LEARN_SIGMA,
     P_MAG_PERIOD,
     P_MAG_SIGMA,
     P_MAG_TAU,
+    P_TAKEOFF_SPEED,
     P_USE_MAG,
+    P_USE_MAG3,
 )
 from ..state import (
+    A_AIRBORNE,
     A_LAST_MAG,
+    A_LAST_MAG3,
     A_MAG_OFFSET,
+    E_MB0,
+    E_MF0,
+    E_PITCH,
+    E_ROLL,
     E_YAW,
+    I_MB0,
+    I_MF0,
+    I_MFD,
+    I_MFE,
+    I_MFN,
     I_PITCH,
     I_ROLL,
+    I_VD,
+    I_VE,
+    I_VN,
     I_YAW,
     K_MAG,
+    K_MAG3,
     M_MAX,
     N_ERROR,
 )
@@ -51,24 +113,82 @@ def events(mag: MagSamples | None) -> Events:
 
 
 def events_at(t_us: int, field_b: np.ndarray) -> Events:
-    """The event of one streamed sample (empty if unusable)."""
+    """The events of one streamed sample (empty if unusable)."""
     return events_from(np.array([t_us], np.int64), np.asarray(field_b, np.float64).reshape(1, 3))
 
 
 def events_from(t_us: np.ndarray, field_b: np.ndarray) -> Events:
-    """Every finite body-frame field sample with a usable norm."""
+    """Every finite body-frame field sample with a usable norm, once for each of the two
+    magnetometer sources (heading and 3-axis: which one fuses it is decided in the
+    filter)."""
     n = t_us.shape[0]
     ok = np.all(np.isfinite(field_b), axis=1) & (np.linalg.norm(field_b, axis=1) > 1e-3)
-    return Events(np.full(n, K_MAG, np.int64), t_us, field_b, np.zeros((n, 3)),
-                  np.ones(n, np.int64)).select(ok)
+    one = Events(np.full(n, K_MAG, np.int64), t_us, field_b, np.zeros((n, 3)), np.ones(n, np.int64)).select(ok)
+    m = len(one)
+    three = Events(np.full(m, K_MAG3, np.int64), one.t_us, one.z, np.zeros((m, 3)), np.full(m, 3, np.int64))
+    return Events.concat([one, three])
 
 
+# ------------------------------------------------------------------ geometry
 @jit
 def magnetic_heading(x: np.ndarray, m_b: np.ndarray) -> float:
     """Tilt-compensated magnetic heading [rad] of body field ``m_b`` at the state's roll/pitch."""
     c = C_nv_b(x[I_ROLL], x[I_PITCH], 0.0)
     m_l = c @ m_b
     return -math.atan2(m_l[1], m_l[0])
+
+
+@jit
+def corrected_field(x: np.ndarray, m_b: np.ndarray) -> np.ndarray:
+    """The body field minus the estimated bias (hard iron)."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = m_b[i] - x[I_MB0 + i]
+    return out
+
+
+@jit
+def field_declination(x: np.ndarray) -> float:
+    """Declination [rad, east positive] of the estimated earth field."""
+    return math.atan2(x[I_MFE], x[I_MFN])
+
+
+@jit
+def field_model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted body field ``R_b/nv m_n + b`` and its Jacobian over the error state
+    (M_MAX x N_ERROR: roll, pitch, yaw, earth field, bias)."""
+    r, pt, y = x[I_ROLL], x[I_PITCH], x[I_YAW]
+    sr, cr = math.sin(r), math.cos(r)
+    sp, cp = math.sin(pt), math.cos(pt)
+    sy, cy = math.sin(y), math.cos(y)
+    c = C_nv_b(r, pt, y)  # body -> NED; its transpose is R_b/nv
+    # derivatives of C_nv_b with respect to roll, pitch and yaw
+    dr = np.zeros((3, 3))
+    dr[0, 1], dr[1, 1], dr[2, 1] = cr * sp * cy + sr * sy, cr * sp * sy - sr * cy, cr * cp
+    dr[0, 2], dr[1, 2], dr[2, 2] = -sr * sp * cy + cr * sy, -sr * sp * sy - cr * cy, -sr * cp
+    dp = np.zeros((3, 3))
+    dp[0, 0], dp[1, 0], dp[2, 0] = -sp * cy, -sp * sy, -cp
+    dp[0, 1], dp[1, 1], dp[2, 1] = sr * cp * cy, sr * cp * sy, -sr * sp
+    dp[0, 2], dp[1, 2], dp[2, 2] = cr * cp * cy, cr * cp * sy, -cr * sp
+    dy = np.zeros((3, 3))
+    dy[0, 0], dy[1, 0] = -cp * sy, cp * cy
+    dy[0, 1], dy[1, 1] = -sr * sp * sy - cr * cy, sr * sp * cy - cr * sy
+    dy[0, 2], dy[1, 2] = -cr * sp * sy + sr * cy, cr * sp * cy + sr * sy
+    z = np.zeros(M_MAX)
+    h = np.zeros((M_MAX, N_ERROR))
+    for i in range(3):
+        s, a, b, d = x[I_MB0 + i], 0.0, 0.0, 0.0
+        for j in range(3):
+            mj = x[I_MF0 + j]
+            s += c[j, i] * mj
+            a += dr[j, i] * mj
+            b += dp[j, i] * mj
+            d += dy[j, i] * mj
+            h[i, E_MF0 + j] = c[j, i]
+        z[i] = s
+        h[i, E_ROLL], h[i, E_PITCH], h[i, E_YAW] = a, b, d
+        h[i, E_MB0 + i] = 1.0
+    return z, h
 
 
 @jit
@@ -81,6 +201,45 @@ def heading_model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return z, h
 
 
+# ------------------------------------------------------------ mode control
+@jit
+def airborne(x: np.ndarray, aux: np.ndarray, p: np.ndarray) -> bool:
+    """True once the speed has exceeded ``mag.takeoff_speed`` (latched in aux): before
+    that, on the ground, only heading is fused (nearby iron, EKF2's rule)."""
+    if aux[A_AIRBORNE] == 0.0:
+        v2 = x[I_VN] ** 2 + x[I_VE] ** 2 + x[I_VD] ** 2
+        if v2 > p[P_TAKEOFF_SPEED] ** 2:
+            aux[A_AIRBORNE] = 1.0
+    return aux[A_AIRBORNE] != 0.0
+
+
+@jit
+def field_consistent(x: np.ndarray, m_b: np.ndarray, p: np.ndarray) -> bool:
+    """The bias-corrected field matches the estimated earth field in norm and
+    inclination (else it is disturbed: heading-only fusion)."""
+    mc = corrected_field(x, m_b)
+    mn, me, md = x[I_MFN], x[I_MFE], x[I_MFD]
+    f_est = math.sqrt(mn * mn + me * me + md * md)
+    f_meas = math.sqrt(mc[0] ** 2 + mc[1] ** 2 + mc[2] ** 2)
+    if abs(f_meas - f_est) > p[P_MAG_CHK_STR]:
+        return False
+    m_l = C_nv_b(x[I_ROLL], x[I_PITCH], 0.0) @ mc
+    inc_meas = math.atan2(m_l[2], math.hypot(m_l[0], m_l[1]))
+    inc_est = math.atan2(md, math.hypot(mn, me))
+    return abs(inc_meas - inc_est) <= p[P_MAG_CHK_INC]
+
+
+@jit
+def use_3d(x: np.ndarray, aux: np.ndarray, m_b: np.ndarray, p: np.ndarray) -> bool:
+    """The automatic mode: does this sample go to 3-axis fusion?"""
+    if p[P_USE_MAG] == 0.0 or p[P_USE_MAG3] == 0.0:
+        return False
+    if not airborne(x, aux, p):
+        return False
+    return field_consistent(x, m_b, p)
+
+
+# ------------------------------------------------------------------ heading
 @jit
 def due(t_s: float, aux: np.ndarray, p: np.ndarray) -> bool:
     return p[P_USE_MAG] != 0.0 and t_s - aux[A_LAST_MAG] >= p[P_MAG_PERIOD] - 1e-9
@@ -99,9 +258,14 @@ def measure(
 ) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, int]:
     z = np.zeros(M_MAX)
     R = np.zeros((M_MAX, M_MAX))
-    heading = magnetic_heading(x, z_in)
     zp, H = heading_model(x_eval)
-    z[0] = wrap(heading + p[P_MAG_DECL] + aux[A_MAG_OFFSET])
+    if use_3d(x, aux, z_in, p):
+        # the 3-axis source takes this sample; the rate-limit clock still ticks (as the
+        # kernel's pre-pass ticks it), so both engines skip the same samples
+        mark(t_s, aux)
+        return False, z, zp, H, R, 0.0, 0
+    heading = magnetic_heading(x, corrected_field(x, z_in))
+    z[0] = wrap(heading + field_declination(x) + aux[A_MAG_OFFSET])
     R[0, 0] = p[P_MAG_SIGMA] ** 2
     return True, z, zp, H, R, p[P_GATE_MAG], 1
 
@@ -125,4 +289,41 @@ def after(
     if tau > 0.0 and math.sqrt(P[E_YAW, E_YAW]) < p[P_MAG_LEARN_SIGMA]:
         err = wrap(x[I_YAW] - z[0])
         aux[A_MAG_OFFSET] = wrap(aux[A_MAG_OFFSET] + min(1.0, p[P_MAG_PERIOD] / tau) * err)
+    return False
+
+
+# ------------------------------------------------------------------- 3-axis
+@jit
+def due3(t_s: float, aux: np.ndarray, p: np.ndarray) -> bool:
+    return p[P_USE_MAG] != 0.0 and p[P_USE_MAG3] != 0.0 and t_s - aux[A_LAST_MAG3] >= p[P_MAG3_PERIOD] - 1e-9
+
+
+@jit
+def mark3(t_s: float, aux: np.ndarray) -> None:
+    aux[A_LAST_MAG3] = t_s
+
+
+@jit
+def measure3(
+    x: np.ndarray, P: np.ndarray, x_eval: np.ndarray, z_in: np.ndarray, r_in: np.ndarray,
+    dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray
+) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, int]:
+    z = np.zeros(M_MAX)
+    R = np.zeros((M_MAX, M_MAX))
+    zp, H = field_model(x)
+    if not use_3d(x, aux, z_in, p):
+        mark3(t_s, aux)  # heading-only for this sample (see measure)
+        return False, z, zp, H, R, 0.0, 0
+    for i in range(3):
+        z[i] = z_in[i]
+        R[i, i] = p[P_MAG3_SIGMA] ** 2
+    return True, z, zp, H, R, p[P_GATE_MAG3], 3
+
+
+@jit
+def after3(
+    accepted: bool, x: np.ndarray, P: np.ndarray, z: np.ndarray, z_in: np.ndarray, r_in: np.ndarray,
+    dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray,
+) -> bool:
+    mark3(t_s, aux)
     return False
