@@ -74,8 +74,9 @@ def test_three_axis_fusion_estimates_yaw_and_hard_iron(flight) -> None:  # noqa:
     assert np.any(sol.flags[ground] & FLAG_MAG_USED) and not np.any(sol.flags[ground] & FLAG_MAG_3D)
     # 50 Hz rows, 10 Hz 3-axis updates: about every fifth row carries the bit
     assert np.mean((sol.flags[air] & FLAG_MAG_3D) != 0) > 0.18
-    # the field sigma (0.015 gauss, sized for real vehicles' motor interference) is
-    # conservative for the simulator's 0.002 gauss noise: NIS well below its 3 dof, never
+    # the field sigma (0.05 gauss, PX4's and ArduPilot's default, sized for real vehicles'
+    # motor interference and uncalibrated soft iron) is conservative for the simulator's
+    # 0.002 gauss noise: NIS well below its 3 dof, never
     # over-confident; every in-flight 3-axis update passes the gate
     il = sol.innovations
     k3 = il.used & (il.kind == KIND_NAMES.index("mag3d"))
@@ -94,13 +95,13 @@ def test_heading_only_mode_still_works(flight) -> None:  # noqa: ANN001
 
 
 def test_disturbed_field_falls_back_to_heading(flight) -> None:  # noqa: ANN001
-    """A field 40 % too strong for 15 s in flight (a nearby magnet): heading-only fusion
-    over it, 3-axis fusion before and after."""
+    """A field 60 % too strong (0.29 gauss, over the 0.2 gauss strength check) for 15 s
+    in flight (a nearby magnet): heading-only fusion over it, 3-axis before and after."""
     mag = flight.log.mag
     t = mag.t_us * 1e-6
     bad = (t >= 50.0) & (t < 65.0)
     fb = mag.field_b.copy()
-    fb[bad] *= 1.4
+    fb[bad] *= 1.6
     log = dataclasses.replace(flight.log, mag=MagSamples(mag.t_us, fb, mag.instance, mag.source))
     sol = replay(log, FilterParams())
     assert _counts(sol, "mag3d", 50.5, 65.0) == 0

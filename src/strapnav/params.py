@@ -108,7 +108,7 @@ class MagParams:
     fusion_3d: bool = True
     #: 1-sigma of each body-field component [gauss] (noise, motor interference, the
     #: soft iron and scale errors that are not estimated)
-    field_sigma: float = 0.015
+    field_sigma: float = 0.05
     #: chi-square gate probability of the 3-axis update (3 dof)
     gate_3d: float = 0.9999
     #: fuse the 3-axis field at most this often [Hz]

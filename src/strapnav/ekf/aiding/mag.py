@@ -21,7 +21,8 @@ deg of the expected field).
   ``mag.bias_sigma_frac`` times the field intensity per component.
 * Model: ``m_b = R_b/nv m_n + b`` (R_b/nv of eq. 2.35: NED to body), a 3-vector with
   1-sigma ``mag.field_sigma`` per component (PX4 fuses the same model, with
-  ``EKF2_MAG_NOISE`` = 0.05 gauss and a 0.01 gauss floor). H covers roll, pitch, yaw,
+  ``EKF2_MAG_NOISE`` = 0.05 gauss and a 0.01 gauss floor; ArduPilot ``EK3_MAG_M_NSE``
+  = 0.05 gauss). H covers roll, pitch, yaw,
   the earth field (R_b/nv) and the bias (identity).
 * Gate: chi-square with 3 dof at probability ``mag.gate_3d``.
 * Used when: the vehicle has taken off (speed once above ``mag.takeoff_speed``,
