@@ -446,6 +446,9 @@ def _a_pattern() -> tuple[np.ndarray, np.ndarray]:
 
 
 A_ROWS, A_COLS = _a_pattern()
+#: the rows of A that have a non-zero, and each pattern entry's position among them
+A_ACTIVE = np.unique(A_ROWS)
+A_SLOT = np.searchsorted(A_ACTIVE, A_ROWS).astype(np.int64)
 
 
 @jit
@@ -496,38 +499,54 @@ def propagate_covariance(
     P: np.ndarray, x: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt_cov: float,
     dt_imu: float, p: np.ndarray
 ) -> np.ndarray:
-    """P <- Phi P Phi^T + Q with the first-order transition Phi = I + A dt over ``dt_cov``.
+    """Phi P Phi^T + Q as a new array (:func:`propagate_covariance_inplace` on a copy)."""
+    out = P.copy()
+    propagate_covariance_inplace(out, x, gyro, accel, dt_cov, dt_imu, p)
+    return out
 
-    A is sparse (about 60 of 361 entries), so Phi P Phi^T = P + AP dt + (AP dt)^T +
-    A P A^T dt^2 is formed over its non-zeros only: about a tenth of the dense cost.
+
+@jit
+def propagate_covariance_inplace(
+    P: np.ndarray, x: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt_cov: float,
+    dt_imu: float, p: np.ndarray
+) -> None:
+    """P <- Phi P Phi^T + Q in place, with the first-order transition Phi = I + A dt over
+    ``dt_cov``.
+
+    A is sparse (about 70 of 625 entries, in 12 of its 25 rows: the bias, baro and
+    magnetometer states are random walks), so Phi P Phi^T = P + AP dt + (AP dt)^T +
+    A P A^T dt^2 is formed over its non-zeros and its non-zero rows only (AP is formed
+    first, so P can then be updated in place).
     """
     a = error_jacobian_full(x, gyro, accel, p)
-    rows, cols = A_ROWS, A_COLS
+    rows, cols, slot = A_ROWS, A_COLS, A_SLOT
     nnz = rows.shape[0]
-    vals = np.empty(nnz)
+    nr = A_ACTIVE.shape[0]
+    # AP dt, compact: row r of ap is row A_ACTIVE[r] of A P dt (the other rows are zero)
+    ap = np.zeros((nr, NX))
     for e in range(nnz):
-        vals[e] = a[rows[e], cols[e]] * dt_cov
-    ap = np.zeros((NX, NX))
-    for e in range(nnz):
-        i, k, v = rows[e], cols[e], vals[e]
+        r, k = slot[e], cols[e]
+        v = a[rows[e], k] * dt_cov
         for j in range(NX):
-            ap[i, j] += v * P[k, j]
-    out = P.copy()
-    for i in range(NX):
+            ap[r, j] += v * P[k, j]
+    for r in range(nr):
+        i = A_ACTIVE[r]
         for j in range(NX):
-            out[i, j] += ap[i, j] + ap[j, i]
-    # A P A^T = (AP) A^T
+            P[i, j] += ap[r, j]
+            P[j, i] += ap[r, j]
+    # A P A^T = (AP) A^T: non-zero only in the active rows and columns
     for e in range(nnz):
-        jj, k, v = rows[e], cols[e], vals[e]
-        for i in range(NX):
-            out[i, jj] += ap[i, k] * v
-    for i in range(NX):
-        for j in range(i + 1, NX):
-            w = 0.5 * (out[i, j] + out[j, i])
-            out[i, j] = w
-            out[j, i] = w
-    add_process_noise(out, x, dt_cov, dt_imu, p)
-    return out
+        jj, k = rows[e], cols[e]
+        v = a[jj, k] * dt_cov
+        for r in range(nr):
+            P[A_ACTIVE[r], jj] += ap[r, k] * v
+    for r in range(nr):
+        i = A_ACTIVE[r]
+        for j in range(NX):
+            w = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = w
+            P[j, i] = w
+    add_process_noise(P, x, dt_cov, dt_imu, p)
 
 
 @jit

@@ -26,7 +26,7 @@ import numpy as np
 
 from . import aiding
 from ._jit import jit
-from .model import accumulate_transition, propagate, propagate_covariance
+from .model import accumulate_transition, propagate, propagate_covariance_inplace
 from .packing import P_COV_PERIOD, P_GPS_DELAY, P_MAX_GAP, P_SPARSE
 from .state import (
     A_LAST_POS_OK,
@@ -153,7 +153,7 @@ def flush(x: np.ndarray, P: np.ndarray, w: np.ndarray, p: np.ndarray, smooth: bo
     a = w[W_ACCEL:W_ACCEL + 3].copy()
     if smooth:
         accumulate_transition(phi_acc, x, g, a, cov, p)
-    P[:, :] = propagate_covariance(P, x, g, a, cov, w[W_DT_IMU], p)
+    propagate_covariance_inplace(P, x, g, a, cov, w[W_DT_IMU], p)
     w[W_COV_ACC] = 0.0
 
 

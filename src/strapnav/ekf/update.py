@@ -97,23 +97,23 @@ def kalman_update(
             v += K[i, a] * y[a]
         dx[i] = v
     boxplus(x, dx)
-    # Joseph form (I - K H) P (I - K H)^T + K R K^T, evaluated in factored order:
-    # M = P - K (H P); then M (I - K H)^T = M - (M H^T) K^T. O(n^2 m) instead of O(n^3).
-    # H P = (P H^T)^T since P is symmetric.
-    M = P.copy()
+    # Joseph form (I - K H) P (I - K H)^T + K R K^T, in one O(n^2 m) pass. With
+    # M = P - K H P (H P = (P H^T)^T, P symmetric) it is M - (M H^T) K^T + K R K^T, and
+    # M H^T = P H^T - K (S - R), so entry (i, j) is P_ij - sum_a K_ia (P H^T)_ja + G_ia K_ja
+    # with G = P H^T - K S: zero for the exact gain P H^T S^-1, so G carries what
+    # rounding in K leaves (what the Joseph form guards against).
+    G = np.empty((n, m))
     for i in range(n):
-        for j in range(n):
-            v = 0.0
-            for a in range(m):
-                v += K[i, a] * PHt[j, a]
-            M[i, j] -= v
-    MHt = _times_ht(M, H)
-    KR = _times_small(K, R)
+        for a in range(m):
+            v = PHt[i, a]
+            for b in range(m):
+                v -= K[i, b] * S[b, a]
+            G[i, a] = v
     for i in range(n):
         for j in range(i, n):
-            v = M[i, j]
+            v = P[i, j]
             for a in range(m):
-                v += -MHt[i, a] * K[j, a] + KR[i, a] * K[j, a]
+                v -= K[i, a] * PHt[j, a] + G[i, a] * K[j, a]
             P[i, j] = v
     for i in range(n):
         for j in range(i):

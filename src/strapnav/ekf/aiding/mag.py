@@ -224,8 +224,12 @@ def field_consistent(x: np.ndarray, m_b: np.ndarray, p: np.ndarray) -> bool:
     f_meas = math.sqrt(mc[0] ** 2 + mc[1] ** 2 + mc[2] ** 2)
     if abs(f_meas - f_est) > p[P_MAG_CHK_STR]:
         return False
-    m_l = C_nv_b(x[I_ROLL], x[I_PITCH], 0.0) @ mc
-    inc_meas = math.atan2(m_l[2], math.hypot(m_l[0], m_l[1]))
+    # levelled field (R_b/nv^T with yaw 0, eq. 2.35): only its down part and the
+    # horizontal norm matter, written out (no BLAS call for a 3-vector)
+    sr, cr = math.sin(x[I_ROLL]), math.cos(x[I_ROLL])
+    sp, cp = math.sin(x[I_PITCH]), math.cos(x[I_PITCH])
+    m_d = -sp * mc[0] + sr * cp * mc[1] + cr * cp * mc[2]
+    inc_meas = math.asin(max(-1.0, min(1.0, m_d / f_meas))) if f_meas > 0.0 else 0.0
     inc_est = math.atan2(md, math.hypot(mn, me))
     return abs(inc_meas - inc_est) <= p[P_MAG_CHK_INC]
 
