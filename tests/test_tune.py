@@ -136,6 +136,7 @@ def _true_values(e: SimErrors) -> dict[str, float]:
 
 def _true_params(e: SimErrors) -> FilterParams:
     p = FilterParams()
+    p.mag.fusion_3d = False  # tune fits the heading fusion's sigma (see the test below)
     for k, v in _true_values(e).items():
         p = set_param(p, k, v)
     for k, v in (("gps.delay_s", TRUE_DELAY), ("baro.bias_walk", e.baro_drift_m_per_sqrt_s),
@@ -159,6 +160,9 @@ def test_tune_recovers_simulated_noise_and_delay() -> None:
     sims = [simulate("multirotor", seed=s, duration_s=DURATION, imu_rate_hz=IMU_RATE,
                      gps_delay_s=TRUE_DELAY, errors=e) for s in SEEDS]
     start = FilterParams()
+    # tune fits mag.heading_sigma from the heading updates; with 3-axis fusion (the
+    # default) heading fusion is only the fallback on the ground, too few updates to fit
+    start.mag.fusion_3d = False
     for i, (k, v) in enumerate(_true_values(e).items()):  # every tunable off by 10x
         start = set_param(start, k, v * (10.0 if i % 2 == 0 else 0.1))
     res = tune([r.log for r in sims], start, jobs=2)
