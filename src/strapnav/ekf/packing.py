@@ -28,7 +28,10 @@ P_MAX_GAP = 33
 #: violent motion: |gyro| [rad/s], |accel| [m/s^2] beyond which the model's noise does not cover a step
 P_VIOLENT_GYRO, P_VIOLENT_ACCEL = 34, 35
 P_GPS_INFLATE = 36
-N_P = 37
+# 3-axis magnetometer
+P_USE_MAG3, P_MAG3_SIGMA, P_GATE_MAG3, P_MAG3_PERIOD, P_MAG_EARTH_WALK, P_MAG_BIAS_WALK = 37, 38, 39, 40, 41, 42
+P_MAG_CHK_STR, P_MAG_CHK_INC, P_TAKEOFF_SPEED = 43, 44, 45
+N_P = 46
 
 def pack(params: FilterParams) -> np.ndarray:
     """The parameter vector the model, aiding and kernel functions take as ``p``."""
@@ -71,4 +74,13 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_USE_GPS_VEL] = 1.0 if gp.use_vel else 0.0
     p[P_GPS_DELAY] = gp.delay_s
     p[P_RESET_VEL_SIGMA] = params.init.vel_sigma
+    p[P_USE_MAG3] = 1.0 if (mp.use and mp.fusion_3d) else 0.0
+    p[P_MAG3_SIGMA] = mp.field_sigma
+    p[P_GATE_MAG3] = chi2.ppf(mp.gate_3d, 3)
+    p[P_MAG3_PERIOD] = 1.0 / mp.max_rate_3d_hz
+    p[P_MAG_EARTH_WALK] = mp.earth_walk
+    p[P_MAG_BIAS_WALK] = mp.bias_walk
+    p[P_MAG_CHK_STR] = mp.check_strength
+    p[P_MAG_CHK_INC] = mp.check_inclination
+    p[P_TAKEOFF_SPEED] = mp.takeoff_speed
     return p

@@ -40,6 +40,7 @@ from .state import (
     FLAG_GIMBAL,
     FLAG_GPS_COAST,
     FLAG_GPS_INFLATED,
+    FLAG_MAG_3D,
     FLAG_MAG_USED,
     FLAG_RESET,
     FLAG_VIOLENT,
@@ -48,6 +49,7 @@ from .state import (
     I_VE,
     I_VN,
     K_MAG,
+    K_MAG3,
     M_MAX,
     N_AUX,
     N_ERROR,
@@ -227,6 +229,8 @@ def fuse(
         f |= FLAG_RESET
     if acc and kind == K_MAG:
         f |= FLAG_MAG_USED
+    elif acc and kind == K_MAG3:
+        f |= FLAG_MAG_USED | FLAG_MAG_3D
     if aux[A_INFLATED] != 0.0:
         f |= FLAG_GPS_INFLATED
         aux[A_INFLATED] = 0.0
