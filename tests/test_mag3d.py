@@ -14,10 +14,11 @@ import math
 import numpy as np
 import pytest
 
-from strapnav.ekf.aiding.mag import field_consistent, use_3d
+from strapnav.ekf.aiding.mag import AFTER_VIOLENT_S, field_consistent, use_3d
 from strapnav.ekf.packing import pack
 from strapnav.ekf.state import (
     A_AIRBORNE,
+    A_LAST_VIOLENT,
     FLAG_MAG_3D,
     FLAG_MAG_USED,
     I_PITCH,
@@ -129,13 +130,19 @@ def test_mode_checks() -> None:
     tilt = C_b_nv(x[I_ROLL:I_YAW + 1]) @ np.array(field_ned(0.48, math.radians(33.0), math.radians(3.0)))
     assert not field_consistent(x, tilt + x[MAG_BIAS], p)
     aux = np.zeros(N_AUX)
-    assert not use_3d(x, aux, m_b, p)  # on the ground
+    aux[A_LAST_VIOLENT] = -1e18
+    assert not use_3d(x, aux, m_b, 100.0, p)  # on the ground
     x[I_VN] = 2.0
-    assert use_3d(x, aux, m_b, p) and aux[A_AIRBORNE] == 1.0
+    assert use_3d(x, aux, m_b, 100.0, p) and aux[A_AIRBORNE] == 1.0
     x[I_VN] = 0.0
-    assert use_3d(x, aux, m_b, p)  # latched: hovering still counts as airborne
+    assert use_3d(x, aux, m_b, 100.0, p)  # latched: hovering still counts as airborne
+    # an impact drops the latch, and moving again within AFTER_VIOLENT_S does not take it
+    aux[A_LAST_VIOLENT] = 101.0
+    x[I_VN] = 2.0
+    assert not use_3d(x, aux, m_b, 101.0 + AFTER_VIOLENT_S - 0.1, p) and aux[A_AIRBORNE] == 0.0
+    assert use_3d(x, aux, m_b, 101.0 + AFTER_VIOLENT_S, p)
     p_off = pack(dataclasses.replace(FilterParams(), mag=dataclasses.replace(FilterParams().mag, fusion_3d=False)))
-    assert not use_3d(x, aux, m_b, p_off)
+    assert not use_3d(x, aux, m_b, 200.0, p_off)
 
 
 def test_world_magnetic_model_field() -> None:

@@ -43,6 +43,7 @@ from .state import (
     A_LAST_BARO,
     A_LAST_MAG,
     A_LAST_POS_OK,
+    A_LAST_VIOLENT,
     A_POS_REJECT_SINCE,
     ATT,
     BG,
@@ -312,5 +313,6 @@ class Aligner:
         aux[A_POS_REJECT_SINCE] = -1.0
         aux[A_LAST_MAG] = -1e18
         aux[A_LAST_BARO] = -1e18
+        aux[A_LAST_VIOLENT] = -1e18
         self.result = InitialState(int(t_us), x, P, aux, self.origin, source, self._static)
         return self.result

@@ -83,7 +83,7 @@ class StrapdownEKF(ExtendedKalmanFilter):
         self.nis = float("nan")
         self.accepted = False
         self.gate = np.inf
-        imu_step(self.x, self.P, self.work, self.hist_t, self.hist_x, self.t_us, 0.0,
+        imu_step(self.x, self.P, self.aux, self.work, self.hist_t, self.hist_x, self.t_us, 0.0,
                  np.zeros(3), np.zeros(3), self.p, False, _NO_PHI)
 
     # ---------------------------------------------------------------- snapshots
@@ -107,7 +107,7 @@ class StrapdownEKF(ExtendedKalmanFilter):
         if t_us is not None:
             self.t_us = int(t_us)
         before = self.work[W_COV_ACC]
-        imu_step(self.x, self.P, self.work, self.hist_t, self.hist_x, self.t_us, float(dt),
+        imu_step(self.x, self.P, self.aux, self.work, self.hist_t, self.hist_x, self.t_us, float(dt),
                  np.asarray(gyro, dtype=np.float64), np.asarray(accel, dtype=np.float64), self.p,
                  False, _NO_PHI)
         if dt > 0.0 and self.work[W_COV_ACC] == 0.0:

@@ -84,7 +84,7 @@ def run_kernel(
     for k in range(n):
         if k > 0 and gap_too_long(dt[k], p):
             return n_out, k, nr
-        imu_step(x, P, w, hist_t, hist_x, t_us[k], dt[k] if k > 0 else 0.0, gyro[k], accel[k], p,
+        imu_step(x, P, aux, w, hist_t, hist_x, t_us[k], dt[k] if k > 0 else 0.0, gyro[k], accel[k], p,
                  smooth, phi_acc)
         epoch = smooth and (out_mask[k] or (e < n_ev and ev_k[e] == k))
         if epoch:

@@ -105,7 +105,8 @@ A_POS_REJECT_SINCE, A_LAST_VEL_OK, A_RESETS = 6, 7, 8
 A_INFLATED = 9  #: GPS covariance widened since the last update (cleared by the step)
 #: 3-axis magnetometer: rate-limit clock; 1 once the vehicle has taken off (latched)
 A_LAST_MAG3, A_AIRBORNE = 10, 11
-N_AUX = 12
+A_LAST_VIOLENT = 12  #: time of the latest violent IMU step [s]
+N_AUX = 13
 
 # -------------------------------------------- work (scalars of the step routine)
 W_COV_ACC = 0  #: covariance interval accumulated since the last flush [s]

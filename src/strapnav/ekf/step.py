@@ -31,9 +31,12 @@ from .packing import P_COV_PERIOD, P_GPS_DELAY, P_MAX_GAP, P_SPARSE, P_VIOLENT_A
 from .state import (
     A_INFLATED,
     A_LAST_POS_OK,
+    A_LAST_VIOLENT,
     A_RESETS,
     E_ATT0,
     E_N,
+    E_PITCH,
+    E_ROLL,
     E_VE,
     E_VEL0,
     E_VN,
@@ -79,6 +82,9 @@ DIVERGED_POS_SIGMA = 1000.0
 DIVERGED_VEL_SIGMA = 100.0
 DIVERGED_SPEED = 150.0
 DIVERGED_RESETS = 2.0
+#: roll or pitch 1-sigma [rad] beyond which the tilt is lost (after a tumble the violent
+#: steps widen it so): the pipeline re-levels from a fresh alignment
+DIVERGED_TILT_SIGMA = 0.6
 #: no accepted GPS position for this long sets FLAG_GPS_COAST [s]
 COAST_AFTER_S = 2.0
 SIN_1DEG = math.sin(math.radians(1.0))
@@ -163,9 +169,9 @@ def flush(x: np.ndarray, P: np.ndarray, w: np.ndarray, p: np.ndarray, smooth: bo
 
 
 @jit_inline
-def imu_step(x: np.ndarray, P: np.ndarray, w: np.ndarray, hist_t: np.ndarray, hist_x: np.ndarray,
-             t_us: int, dt: float, gyro: np.ndarray, accel: np.ndarray, p: np.ndarray,
-             smooth: bool, phi_acc: np.ndarray) -> None:
+def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_t: np.ndarray,
+             hist_x: np.ndarray, t_us: int, dt: float, gyro: np.ndarray, accel: np.ndarray,
+             p: np.ndarray, smooth: bool, phi_acc: np.ndarray) -> None:
     """One IMU interval of length ``dt`` ending at ``t_us`` with mean rate ``gyro`` and
     mean specific force ``accel``."""
     if dt > 0.0:
@@ -186,6 +192,7 @@ def imu_step(x: np.ndarray, P: np.ndarray, w: np.ndarray, hist_t: np.ndarray, hi
                 P[E_VEL0 + i, E_VEL0 + i] += a2
                 P[E_ATT0 + i, E_ATT0 + i] += g2
             w[W_FLAGS] = int(w[W_FLAGS]) | FLAG_VIOLENT
+            aux[A_LAST_VIOLENT] = t_us * 1e-6
         elif w[W_COV_ACC] >= p[P_COV_PERIOD] - 1e-9:
             flush(x, P, w, p, smooth, phi_acc)
     push_history(x, w, hist_t, hist_x, t_us)
@@ -254,13 +261,16 @@ def gap_too_long(dt: float, p: np.ndarray) -> bool:
 @jit_inline
 def diverged(x: np.ndarray, P: np.ndarray, aux: np.ndarray) -> bool:
     """The solution has left what the aiding can rescue: a non-finite state, a position
-    1-sigma over 1 km or velocity 1-sigma over 100 m/s, a speed over 150 m/s, or a second
-    GPS reset. The pipeline then re-initialises from a fresh alignment."""
+    1-sigma over 1 km or velocity 1-sigma over 100 m/s, a roll or pitch 1-sigma over
+    0.6 rad, a speed over 150 m/s, or a second GPS reset. The pipeline then re-initialises from a fresh alignment."""
     for i in range(x.shape[0]):
         if not math.isfinite(x[i]):
             return True
     ps, vs = DIVERGED_POS_SIGMA**2, DIVERGED_VEL_SIGMA**2
     if not (P[E_N, E_N] < ps and P[E_N + 1, E_N + 1] < ps and P[E_VN, E_VN] < vs and P[E_VE, E_VE] < vs):
+        return True
+    ts = DIVERGED_TILT_SIGMA**2
+    if not (P[E_ROLL, E_ROLL] < ts and P[E_PITCH, E_PITCH] < ts):
         return True
     if x[I_VN] * x[I_VN] + x[I_VE] * x[I_VE] + x[I_VD] * x[I_VD] > DIVERGED_SPEED**2:
         return True

@@ -83,6 +83,7 @@ from ..state import (
     A_AIRBORNE,
     A_LAST_MAG,
     A_LAST_MAG3,
+    A_LAST_VIOLENT,
     A_MAG_OFFSET,
     E_MB0,
     E_MF0,
@@ -203,10 +204,21 @@ def heading_model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ------------------------------------------------------------ mode control
+#: after a violent IMU step (an impact, a tumble) the attitude is too poorly known to
+#: read a heading or a field through it: no magnetometer fusion for this long [s]
+AFTER_VIOLENT_S = 10.0
+
+
 @jit
-def airborne(x: np.ndarray, aux: np.ndarray, p: np.ndarray) -> bool:
+def airborne(x: np.ndarray, aux: np.ndarray, t_s: float, p: np.ndarray) -> bool:
     """True once the speed has exceeded ``mag.takeoff_speed`` (latched in aux): before
-    that, on the ground, only heading is fused (nearby iron, EKF2's rule)."""
+    that, on the ground, only heading is fused (nearby iron, EKF2's rule). A violent
+    IMU step (an impact: :func:`strapnav.ekf.step.violent`) drops the latch, and it is
+    not taken again for :data:`AFTER_VIOLENT_S`: a crashed vehicle is on the ground,
+    among whatever iron it hit, with an attitude the filter knows poorly."""
+    if t_s - aux[A_LAST_VIOLENT] < AFTER_VIOLENT_S:
+        aux[A_AIRBORNE] = 0.0
+        return False
     if aux[A_AIRBORNE] == 0.0:
         v2 = x[I_VN] ** 2 + x[I_VE] ** 2 + x[I_VD] ** 2
         if v2 > p[P_TAKEOFF_SPEED] ** 2:
@@ -235,11 +247,11 @@ def field_consistent(x: np.ndarray, m_b: np.ndarray, p: np.ndarray) -> bool:
 
 
 @jit
-def use_3d(x: np.ndarray, aux: np.ndarray, m_b: np.ndarray, p: np.ndarray) -> bool:
+def use_3d(x: np.ndarray, aux: np.ndarray, m_b: np.ndarray, t_s: float, p: np.ndarray) -> bool:
     """The automatic mode: does this sample go to 3-axis fusion?"""
     if p[P_USE_MAG] == 0.0 or p[P_USE_MAG3] == 0.0:
         return False
-    if not airborne(x, aux, p):
+    if not airborne(x, aux, t_s, p):
         return False
     return field_consistent(x, m_b, p)
 
@@ -247,7 +259,8 @@ def use_3d(x: np.ndarray, aux: np.ndarray, m_b: np.ndarray, p: np.ndarray) -> bo
 # ------------------------------------------------------------------ heading
 @jit
 def due(t_s: float, aux: np.ndarray, p: np.ndarray) -> bool:
-    return p[P_USE_MAG] != 0.0 and t_s - aux[A_LAST_MAG] >= p[P_MAG_PERIOD] - 1e-9
+    return (p[P_USE_MAG] != 0.0 and t_s - aux[A_LAST_MAG] >= p[P_MAG_PERIOD] - 1e-9
+            and t_s - aux[A_LAST_VIOLENT] >= AFTER_VIOLENT_S)
 
 
 @jit
@@ -264,7 +277,7 @@ def measure(
     z = np.zeros(M_MAX)
     R = np.zeros((M_MAX, M_MAX))
     zp, H = heading_model(x_eval)
-    if use_3d(x, aux, z_in, p):
+    if use_3d(x, aux, z_in, t_s, p):
         # the 3-axis source takes this sample; the rate-limit clock still ticks (as the
         # kernel's pre-pass ticks it), so both engines skip the same samples
         mark(t_s, aux)
@@ -295,7 +308,8 @@ def after(
 # ------------------------------------------------------------------- 3-axis
 @jit
 def due3(t_s: float, aux: np.ndarray, p: np.ndarray) -> bool:
-    return p[P_USE_MAG] != 0.0 and p[P_USE_MAG3] != 0.0 and t_s - aux[A_LAST_MAG3] >= p[P_MAG3_PERIOD] - 1e-9
+    return (p[P_USE_MAG] != 0.0 and p[P_USE_MAG3] != 0.0 and t_s - aux[A_LAST_MAG3] >= p[P_MAG3_PERIOD] - 1e-9
+            and t_s - aux[A_LAST_VIOLENT] >= AFTER_VIOLENT_S)
 
 
 @jit
@@ -311,7 +325,7 @@ def measure3(
     z = np.zeros(M_MAX)
     R = np.zeros((M_MAX, M_MAX))
     zp, H = field_model(x)
-    if not use_3d(x, aux, z_in, p):
+    if not use_3d(x, aux, z_in, t_s, p):
         mark3(t_s, aux)  # heading-only for this sample (see measure)
         return False, z, zp, H, R, 0.0, 0
     for i in range(3):
