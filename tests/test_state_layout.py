@@ -95,5 +95,11 @@ def test_layout_is_consistent() -> None:
     assert st.STATE_NAMES[st.I_YAW] == "yaw" and st.ERROR_NAMES[st.E_YAW] == "dyaw"
     assert st.STATE_NAMES[st.I_BB] == "barob" and st.ERROR_NAMES[st.E_D] == "dD"
     assert len({st.W_COV_ACC, st.W_DT_IMU, st.W_HIST_I, st.W_HIST_N, st.W_FLAGS}) == 5
-    assert st.W_ACCEL + 3 == st.N_WORK and st.W_GYRO + 3 == st.W_ACCEL
-    assert sorted(st.FLAG_NAMES) == [1, 2, 4, 8]
+    assert st.W_GYRO + 3 == st.W_ACCEL
+    scalars = [st.W_VEL_NIS, st.W_VEL_T, st.W_VEL_BAD_SINCE, st.W_YAW_RESETS, st.W_LAST_YAW_RESET,
+               st.W_MAG_OFF, st.W_YAW_DIS_SINCE]
+    assert sorted(scalars) == list(range(st.W_ACCEL + 3, st.W_GSF))  # no gaps, no overlaps
+    from strapnav.ekf import gsf
+
+    assert st.GSF_SIZE == gsf.gsf_new(st.GSF_MODELS).size and st.W_GSF + st.GSF_SIZE == st.N_WORK
+    assert sorted(st.FLAG_NAMES) == [1, 2, 4, 8, 16]

@@ -156,7 +156,7 @@ def solution_frame(sol: Solution, utc: bool = True) -> pd.DataFrame:
     from .output import CSV_COLUMNS, EXTRA_COLUMNS, csv_table
 
     pd = _pd()
-    table = csv_table(sol.t_us, sol.x, sol.sd, sol.flags, sol.origin_llh)
+    table = csv_table(sol.t_us, sol.x, sol.sd, sol.flags, sol.origin_llh, sol.gsf)
     cols = list(CSV_COLUMNS + EXTRA_COLUMNS)
     df = pd.DataFrame(table, columns=cols)
     df["flags"] = df["flags"].astype(np.int64)

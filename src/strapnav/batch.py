@@ -155,7 +155,7 @@ def _process(path: Path, out: Path, opts: BatchOptions, row: dict[str, Any]) -> 
 
         write_parquet(out, sol, log)
     else:
-        write_solution_csv(out, sol.t_us, sol.x, sol.sd, sol.flags, sol.origin_llh)
+        write_solution_csv(out, sol.t_us, sol.x, sol.sd, sol.flags, sol.origin_llh, sol.gsf)
     row["output"] = out.name
     if opts.report:
         from .report import write_report

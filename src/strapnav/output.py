@@ -18,6 +18,7 @@ from .ekf.state import (
     E_POS,
     E_VEL,
     FLAG_GPS_COAST,
+    FLAG_YAW_RESET,
     I_H,
     I_LAT,
     I_LON,
@@ -36,18 +37,20 @@ CSV_COLUMNS = (
 EXTRA_COLUMNS = (
     "accel_bias_x_mps2", "accel_bias_y_mps2", "accel_bias_z_mps2",
     "gyro_bias_x_dps", "gyro_bias_y_dps", "gyro_bias_z_dps", "flags",
+    "gsf_yaw_deg", "gsf_yaw_sd_deg",
 )
 _FMT = (
     ["%.6f", "%.9f", "%.9f", "%.4f", "%.4f", "%.4f", "%.4f", "%.4f", "%.4f", "%.4f",
      "%.4f", "%.4f", "%.4f"]
     + ["%.4f"] * 9
-    + ["%.5f"] * 3 + ["%.5f"] * 3 + ["%d"]
+    + ["%.5f"] * 3 + ["%.5f"] * 3 + ["%d"] + ["%.4f"] * 2
 )
 
 
 def csv_table(t_us: np.ndarray, x: np.ndarray, sd: np.ndarray, flags: np.ndarray,
-              origin_llh: np.ndarray) -> np.ndarray:
-    """Rows of the output CSV as a float array (n, 29)."""
+              origin_llh: np.ndarray, gsf: np.ndarray | None = None) -> np.ndarray:
+    """Rows of the output CSV as a float array (n, 31); ``gsf`` (n, 2): the EKF-GSF yaw
+    and 1-sigma [rad] (None: NaN, as before the bank's first fix)."""
     n = t_us.shape[0]
     ned = geodetic_to_ned(x[:, POS], origin_llh) if n else np.zeros((0, 3))
     out = np.empty((n, len(CSV_COLUMNS) + len(EXTRA_COLUMNS)))
@@ -64,6 +67,7 @@ def csv_table(t_us: np.ndarray, x: np.ndarray, sd: np.ndarray, flags: np.ndarray
     out[:, 22:25] = x[:, BA]
     out[:, 25:28] = np.degrees(x[:, BG])
     out[:, 28] = flags
+    out[:, 29:31] = np.degrees(gsf) if gsf is not None else np.nan
     return out
 
 
@@ -78,12 +82,12 @@ def csv_header() -> str:
 
 
 def write_solution_csv(path: str | Path, t_us: np.ndarray, x: np.ndarray, sd: np.ndarray,
-                       flags: np.ndarray, origin_llh: np.ndarray) -> None:
+                       flags: np.ndarray, origin_llh: np.ndarray, gsf: np.ndarray | None = None) -> None:
     p = Path(path)
     try:
         with p.open("w", newline="") as fh:
             fh.write(csv_header())
-            write_csv_rows(fh, csv_table(t_us, x, sd, flags, origin_llh))
+            write_csv_rows(fh, csv_table(t_us, x, sd, flags, origin_llh, gsf))
     except OSError as exc:
         raise InputError(f"{p}: cannot write output CSV ({exc.strerror})") from None
 
@@ -108,9 +112,10 @@ class StreamingCsv:
         self.origin_llh = origin_llh
         self.rows = 0
 
-    def write(self, t_us: np.ndarray, x: np.ndarray, sd: np.ndarray, flags: np.ndarray) -> None:
+    def write(self, t_us: np.ndarray, x: np.ndarray, sd: np.ndarray, flags: np.ndarray,
+              gsf: np.ndarray | None = None) -> None:
         assert self.origin_llh is not None
-        write_csv_rows(self.fh, csv_table(t_us, x, sd, flags, self.origin_llh))
+        write_csv_rows(self.fh, csv_table(t_us, x, sd, flags, self.origin_llh, gsf))
         self.fh.flush()
         self.rows += int(t_us.shape[0])
 
@@ -151,6 +156,10 @@ def summary_lines(sol, log=None) -> list[str]:  # noqa: ANN001 - Solution / Sens
             f"mean NIS {s['mean_nis']:.2f} (dof {s['dof']:.0f})"
         )
     lines.append(final_sigma_line(sol.sd_pos_ned[-1], sol.sd_vel[-1], sol.sd_euler[-1]))
+    n_yaw = int(np.count_nonzero(sol.flags & FLAG_YAW_RESET))
+    if n_yaw:
+        lines.append(f"  yaw reset from the EKF-GSF {n_yaw} time(s) (flag yaw_reset; magnetometer no longer fused "
+                     "after it)")
     coast = float(np.mean((sol.flags & FLAG_GPS_COAST) != 0))
     if coast > 0:
         lines.append(f"  coasting without GPS position for {100 * coast:.1f} % of rows")

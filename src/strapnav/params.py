@@ -137,12 +137,36 @@ class InitParams:
 
 
 @dataclass
+class GsfParams:
+    """EKF-GSF yaw estimator (:mod:`strapnav.ekf.gsf`) run by the aligner and the filter."""
+
+    #: run the bank (in-flight yaw alignment without a magnetometer, emergency yaw reset)
+    use: bool = True
+    #: predict the bank over IMU increments gathered to at least this long [s]
+    min_dt_s: float = 0.02
+    #: emergency yaw reset from the GSF (needs ``use``)
+    reset: bool = True
+    #: reset when the GSF yaw differs from the filter's by more than this [rad] ...
+    reset_angle: float = 0.2
+    #: ... the GSF yaw 1-sigma is below this [rad] ...
+    reset_sd: float = 0.15
+    #: ... and the filter's GPS-velocity NIS per dof (low-passed, 1 s) has stayed above
+    #: ``reset_nis`` (or the fixes were rejected) for this long [s]
+    reset_after_s: float = 1.0
+    reset_nis: float = 3.0
+    #: at most this many resets per alignment, at least ``reset_spacing_s`` apart
+    max_resets: int = 3
+    reset_spacing_s: float = 5.0
+
+
+@dataclass
 class FilterParams:
     imu: ImuParams = field(default_factory=ImuParams)
     gps: GpsParams = field(default_factory=GpsParams)
     mag: MagParams = field(default_factory=MagParams)
     baro: BaroParams = field(default_factory=BaroParams)
     init: InitParams = field(default_factory=InitParams)
+    gsf: GsfParams = field(default_factory=GsfParams)
     #: covariance propagation rate [Hz]; the state is propagated at every IMU sample,
     #: the covariance over the accumulated interval at most this often (and always
     #: before an update)
@@ -187,7 +211,8 @@ class FilterParams:
         return self
 
 
-_BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto", "delay_auto", "sparse"}
+_BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto", "delay_auto", "sparse",
+                   "reset", "max_resets"}
 _PROBABILITIES = {"gate_pos", "gate_vel", "gate"}
 _MAY_BE_ZERO = {"delay_s", "offset_tau_s", "pos_walk", "bias_walk", "accel_motion", "gyro_motion",
                 "declination", "accel_bias_walk", "gyro_bias_walk"}

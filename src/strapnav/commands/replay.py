@@ -126,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         sol.meta.update(log=log, params=log_specific(params, log), rate_hz=args.rate)
         write_parquet(out, sol, log)
     else:
-        write_solution_csv(out, sol.t_us, sol.x, sol.sd, sol.flags, sol.origin_llh)
+        write_solution_csv(out, sol.t_us, sol.x, sol.sd, sol.flags, sol.origin_llh, sol.gsf)
     for line in summary_lines(sol, log):
         note(line, args.quiet)
     print(f"wrote {out} ({len(sol)} rows)")

@@ -9,7 +9,11 @@ the filter identically.
    (:func:`strapnav.frames.level_from_specific_force`); when the window is static the
    mean gyro is taken as the initial gyro bias.
 3. Heading: from the magnetometer (tilt-compensated) when there is one and it is
-   enabled. Otherwise in motion (SPEC §6): roll, pitch and a relative yaw are
+   enabled. Otherwise from the EKF-GSF yaw estimator (:mod:`strapnav.ekf.gsf`), a
+   bank that runs on the IMU increments and GPS velocities from the first good fix on:
+   once it is ready (:func:`~strapnav.ekf.gsf.gsf_ready`) the heading is its yaw,
+   with its 1-sigma; the bank's state goes on into the filter (``InitialState.gsf0``).
+   With the GSF off (``gsf.use = false``), in motion (SPEC §6): roll, pitch and a relative yaw are
    integrated with the gyros through S^-1 (eq. 2.38, which does not depend on yaw),
    the specific force is rotated with them (eq. 2.35 with the relative yaw) and
    integrated between GPS velocity fixes; the rotation that best maps these integrated
@@ -38,7 +42,9 @@ from ..frames import level_from_specific_force
 from ..params import FilterParams
 from .aiding.mag import magnetic_heading
 from .events import Origin
+from .gsf import gsf_fuse_velocity, gsf_new, gsf_output, gsf_step
 from .model import C_nv_b, euler_rate, wrap
+from .packing import gsf_cfg
 from .state import (
     A_LAST_BARO,
     A_LAST_MAG,
@@ -55,6 +61,7 @@ from .state import (
     E_POS,
     E_POS0,
     E_VEL,
+    GSF_MODELS,
     N_AUX,
     N_ERROR,
     N_NOMINAL,
@@ -74,8 +81,10 @@ class InitialState:
     P0: np.ndarray
     aux0: np.ndarray
     origin: Origin
-    yaw_source: str  # "magnetometer", "motion", "gps-course", "none"
+    yaw_source: str  # "magnetometer", "gsf", "motion", "gps-course", "none"
     static_start: bool
+    #: the aligner's EKF-GSF bank (packed state), continued by the filter
+    gsf0: np.ndarray | None = None
 
 
 @dataclass
@@ -114,12 +123,24 @@ class Aligner:
         self._pairs: deque[tuple[int, float, float, float, float]] = deque()
         self._fast_since: int | None = None
         self._declination_set = False
+        # EKF-GSF bank: runs from the first good fix on (both paths see the same samples
+        # from there), on the same settings as the filter's
+        self._gsf_on = bool(params.gsf.use)
+        self._gsf = gsf_new(GSF_MODELS)
+        self._gsf_cfg = gsf_cfg(params)
+        self._gsf_min_dt = float(params.gsf.min_dt_s)
 
     # --------------------------------------------------------------- inputs
     def add_gps(self, t_us: int, llh: np.ndarray, vel: np.ndarray, vel_dim: int,
-                sigma_h: float, sigma_v: float) -> None:
+                sigma_h: float, sigma_v: float, sigma_vel: float = math.nan) -> None:
+        """One good fix (stamp ``t_us``); ``sigma_vel``: its velocity 1-sigma per axis
+        [m/s] (as the filter's GPS-velocity events), for the GSF bank."""
         if self.result is not None:
             return
+        if self._gsf_on and vel_dim >= 2:
+            t_valid = int(t_us) - int(round(self.params.gps.delay_s * 1e6))
+            gsf_fuse_velocity(self._gsf, self._gsf_cfg, t_valid * 1e-6, float(vel[0]), float(vel[1]),
+                              float(sigma_vel) ** 2)
         if self.origin is None:
             self.origin = Origin(np.array(llh, dtype=np.float64))
         if self._first_fix_us is None:
@@ -144,6 +165,9 @@ class Aligner:
         if self.result is not None:
             return self.result
         t_us = int(t_us)
+        if self._gsf_on and self._first_fix_us is not None:
+            gsf_step(self._gsf, self._gsf_cfg, float(dt), np.asarray(gyro_mean, dtype=np.float64),
+                     np.asarray(accel_mean, dtype=np.float64), self._gsf_min_dt)
         self._imu.append((t_us, np.array(accel, dtype=np.float64)))
         self._gyro.append(np.array(gyro, dtype=np.float64))
         win = int(self.params.init.level_window_s * 1e6)
@@ -229,7 +253,11 @@ class Aligner:
             x[ATT] = self._att
             yaw = wrap(magnetic_heading(x, self._mag[1]) + mp.declination)
             return self._finish(t_us, yaw - self._att[2], ip.yaw_sigma_mag, "magnetometer")
-        if self._pairs:
+        if self._gsf_on:
+            gyaw, gsd, ready = gsf_output(self._gsf, self._gsf_cfg)
+            if ready:
+                return self._finish(t_us, gyaw - self._att[2], float(gsd), "gsf")
+        if self._pairs and not self._gsf_on:
             cross = sum(p[1] for p in self._pairs)
             dot = sum(p[2] for p in self._pairs)
             norms = sum(p[3] for p in self._pairs)
@@ -286,5 +314,6 @@ class Aligner:
         aux[A_POS_REJECT_SINCE] = -1.0
         aux[A_LAST_MAG] = -1e18
         aux[A_LAST_BARO] = -1e18
-        self.result = InitialState(int(t_us), x, P, aux, self.origin, source, self._static)
+        self.result = InitialState(int(t_us), x, P, aux, self.origin, source, self._static,
+                                   self._gsf.copy() if self._gsf_on else None)
         return self.result

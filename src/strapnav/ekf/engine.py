@@ -12,8 +12,8 @@ and ``log_likelihood``. It calls the same step functions as the compiled kernel
 * ``predict`` propagates the state at every IMU sample but the covariance over the
   accumulated interval at most ``covariance_rate_hz`` times a second (``flush`` forces
   it, and every update does).
-* :meth:`snapshot` / :meth:`restore` copy the whole filter memory (the live session
-  re-runs a step when a measurement arrives late).
+* :meth:`snapshot` / :meth:`restore` copy the whole filter memory, the EKF-GSF bank in
+  ``work`` included (the live session re-runs a step when a measurement arrives late).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from .state import (
     W_GYRO,
 )
 from .step import flush as step_flush
-from .step import fuse, imu_step, new_memory, output_row
+from .step import fuse, gsf_row, imu_step, new_memory, output_row
 from .update import kalman_update
 
 _NO_PHI = np.zeros((0, 0))
@@ -69,6 +69,7 @@ class StrapdownEKF(ExtendedKalmanFilter):
         P0: np.ndarray,
         aux0: np.ndarray,
         t0_us: int,
+        gsf0: np.ndarray | None = None,
     ) -> None:
         super().__init__(dim_x=N_ERROR, dim_z=3)
         self.params = params
@@ -79,7 +80,7 @@ class StrapdownEKF(ExtendedKalmanFilter):
         self.P = np.array(P0, dtype=np.float64)
         self.aux = np.array(aux0, dtype=np.float64)
         self.t_us = int(t0_us)
-        self.work, self.hist_t, self.hist_x = new_memory()
+        self.work, self.hist_t, self.hist_x = new_memory(gsf0)
         self.nis = float("nan")
         self.accepted = False
         self.gate = np.inf
@@ -193,6 +194,12 @@ class StrapdownEKF(ExtendedKalmanFilter):
         return Innovation(source=KIND_NAMES[kind], t_us=int(t_valid_us), z=zm, z_pred=zpm,
                           H=H[:m].copy(), R=R[:m, :m].copy(), S=S[:m, :m].copy(), nis=float(nis),
                           accepted=bool(acc))
+
+    def gsf_yaw(self) -> tuple[float, float]:
+        """The EKF-GSF bank's yaw and 1-sigma [rad] (NaN before its first fix); the bank
+        is part of ``work``, so snapshots carry it."""
+        y, s = gsf_row(self.work, self.p)
+        return float(y), float(s)
 
     def output(self) -> tuple[bool, int, np.ndarray]:
         """An output epoch: (diverged, flags, 1-sigma of the error state)."""

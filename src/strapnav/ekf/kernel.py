@@ -25,7 +25,7 @@ from . import aiding
 from ._jit import jit
 from .state import N_ERROR
 from .step import flush as flush_cov
-from .step import fuse, gap_too_long, imu_step, new_memory, output_row
+from .step import fuse, gap_too_long, gsf_row, imu_step, new_memory, output_row
 
 
 @jit
@@ -53,7 +53,7 @@ def run_kernel(
     x0: np.ndarray, P0: np.ndarray, aux0: np.ndarray, p: np.ndarray,
     ref_e: np.ndarray, c_ref: np.ndarray,
     w: np.ndarray, hist_t: np.ndarray, hist_x: np.ndarray,
-    x_out: np.ndarray, sd_out: np.ndarray, flags_out: np.ndarray, t_out: np.ndarray,
+    x_out: np.ndarray, sd_out: np.ndarray, flags_out: np.ndarray, t_out: np.ndarray, gsf_out: np.ndarray,
     in_used: np.ndarray, in_acc: np.ndarray, in_nis: np.ndarray, in_m: np.ndarray,
     in_z: np.ndarray, in_zp: np.ndarray, in_H: np.ndarray, in_R: np.ndarray, in_S: np.ndarray,
     smooth: bool, rec_row: np.ndarray, rec_xprior: np.ndarray, rec_Pprior: np.ndarray,
@@ -61,7 +61,9 @@ def run_kernel(
 ) -> tuple[int, int, int]:
     """Run the filter over the schedule, writing rows and innovation records in place.
 
-    ``w``/``hist_t``/``hist_x`` are the step memory (:func:`strapnav.ekf.step.new_memory`).
+    ``w``/``hist_t``/``hist_x`` are the step memory (:func:`strapnav.ekf.step.new_memory`,
+    the EKF-GSF bank included). ``gsf_out`` (rows, 2): the bank's yaw and 1-sigma [rad]
+    per row (NaN before its first fix).
     Returns (rows written, IMU index reached, smoother epochs recorded): the index is
     ``len(t_us)`` when the whole schedule ran, else the step at which the filter
     diverged or an IMU gap was too long (:func:`strapnav.ekf.step.gap_too_long`); that
@@ -117,6 +119,9 @@ def run_kernel(
             sd_out[n_out, :] = sd
             flags_out[n_out] = f
             t_out[n_out] = t_us[k]
+            gy, gs = gsf_row(w, p)
+            gsf_out[n_out, 0] = gy
+            gsf_out[n_out, 1] = gs
             if epoch:
                 rec_row[nr] = n_out
             n_out += 1

@@ -7,6 +7,12 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..params import FilterParams
+from .gsf import N_CFG, gsf_config
+
+
+def gsf_cfg(params: FilterParams) -> np.ndarray:
+    """The GSF tuning array the aligner and the filter run their bank with (defaults)."""
+    return gsf_config()
 
 # process noise
 P_ACC_NOISE, P_GYR_NOISE, P_ACC_WALK, P_GYR_WALK, P_ACC_MOTION, P_GYR_MOTION, P_POS_WALK = range(7)
@@ -25,7 +31,13 @@ P_GB_SIGMA_H, P_GB_SIGMA_V, P_GB_TAU, P_BARO_WALK = 28, 29, 30, 31
 P_SPARSE = 32
 #: an IMU gap longer than this re-initialises the filter (not in sparse mode) [s]
 P_MAX_GAP = 33
-N_P = 34
+# EKF-GSF yaw estimator and the emergency yaw reset (params.gsf)
+P_GSF_USE, P_GSF_MIN_DT, P_YAW_RESET, P_YAW_RESET_ANGLE, P_YAW_RESET_SD = 34, 35, 36, 37, 38
+P_YAW_RESET_AFTER, P_YAW_RESET_NIS, P_YAW_RESET_MAX, P_YAW_RESET_SPACING = 39, 40, 41, 42
+P_YAW_RESET_BG_SIGMA = 43  #: gyro-bias 1-sigma after a yaw reset (init.gyro_bias_sigma) [rad/s]
+#: the GSF tuning array (:func:`strapnav.ekf.gsf.gsf_config`, N_CFG entries) from here
+P_GSF_CFG = 44
+N_P = P_GSF_CFG + N_CFG
 
 def pack(params: FilterParams) -> np.ndarray:
     """The parameter vector the model, aiding and kernel functions take as ``p``."""
@@ -65,4 +77,16 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_USE_GPS_VEL] = 1.0 if gp.use_vel else 0.0
     p[P_GPS_DELAY] = gp.delay_s
     p[P_RESET_VEL_SIGMA] = params.init.vel_sigma
+    sp = params.gsf
+    p[P_GSF_USE] = 1.0 if sp.use else 0.0
+    p[P_GSF_MIN_DT] = sp.min_dt_s
+    p[P_YAW_RESET] = 1.0 if sp.use and sp.reset else 0.0
+    p[P_YAW_RESET_ANGLE] = sp.reset_angle
+    p[P_YAW_RESET_SD] = sp.reset_sd
+    p[P_YAW_RESET_AFTER] = sp.reset_after_s
+    p[P_YAW_RESET_NIS] = sp.reset_nis
+    p[P_YAW_RESET_MAX] = sp.max_resets
+    p[P_YAW_RESET_SPACING] = sp.reset_spacing_s
+    p[P_YAW_RESET_BG_SIGMA] = params.init.gyro_bias_sigma
+    p[P_GSF_CFG:P_GSF_CFG + N_CFG] = gsf_cfg(params)
     return p

@@ -97,7 +97,17 @@ W_HIST_N = 3  #: filled slots of the state-history ring
 W_FLAGS = 4  #: output flags pending for the next row
 W_GYRO = 5  #: latest mean body rate (3) [rad/s]
 W_ACCEL = 8  #: latest mean specific force (3) [m/s^2]
-N_WORK = 11
+W_VEL_NIS = 11  #: the filter's GPS-velocity NIS per dof, low-passed over ~1 s
+W_VEL_T = 12  #: time of the last GPS velocity fused [s]
+W_VEL_BAD_SINCE = 13  #: since when W_VEL_NIS is over the reset threshold [s] (< 0: not)
+W_YAW_RESETS = 14  #: emergency yaw resets from the GSF so far
+W_LAST_YAW_RESET = 15  #: time of the last one [s]
+W_MAG_OFF = 16  #: 1 after a GSF yaw reset: the magnetometer is no longer fused
+W_YAW_DIS_SINCE = 17  #: since when the GSF and the filter's yaw disagree while the magnetometer is fused [s]
+W_GSF = 18  #: the EKF-GSF packed state (:mod:`strapnav.ekf.gsf`, GSF_SIZE) from here
+GSF_MODELS = 5  #: yaw hypotheses of the filter's GSF bank
+GSF_SIZE = 24 + 32 * GSF_MODELS  #: gsf.H_SIZE + GSF_MODELS * gsf.M_SIZE (tests check)
+N_WORK = W_GSF + GSF_SIZE
 
 # ---------------------------------------------------------- measurement sources
 K_GPS_POS, K_GPS_VEL, K_MAG, K_BARO, K_LEVEL = 0, 1, 2, 3, 4
@@ -110,5 +120,6 @@ FLAG_GPS_COAST = 1  #: no GPS position accepted in the last 2 s
 FLAG_GIMBAL = 2  #: |pitch| within 1 deg of 90 deg: Euler rates near singular (eq. 2.38)
 FLAG_RESET = 4  #: position/velocity reset to GPS, or re-initialised, since the previous row
 FLAG_MAG_USED = 8  #: a magnetometer heading was fused since the previous row
+FLAG_YAW_RESET = 16  #: yaw reset from the EKF-GSF since the previous row
 FLAG_NAMES = {FLAG_GPS_COAST: "gps_coast", FLAG_GIMBAL: "gimbal", FLAG_RESET: "reset",
-              FLAG_MAG_USED: "mag_used"}
+              FLAG_MAG_USED: "mag_used", FLAG_YAW_RESET: "yaw_reset"}

@@ -26,22 +26,52 @@ import numpy as np
 
 from . import aiding
 from ._jit import jit
+from .gsf import H_SIZE as GSF_H_SIZE
+from .gsf import M_BG as GSF_M_BG
+from .gsf import M_SIZE as GSF_M_SIZE
+from .gsf import M_W as GSF_M_W
+from .gsf import N_CFG as GSF_N_CFG
+from .gsf import gsf_fuse_velocity, gsf_new, gsf_output, gsf_step
 from .model import accumulate_transition, propagate, propagate_covariance
-from .packing import P_COV_PERIOD, P_GPS_DELAY, P_MAX_GAP, P_SPARSE
+from .packing import (
+    P_COV_PERIOD,
+    P_GPS_DELAY,
+    P_GSF_CFG,
+    P_GSF_MIN_DT,
+    P_GSF_USE,
+    P_MAX_GAP,
+    P_SPARSE,
+    P_YAW_RESET,
+    P_YAW_RESET_AFTER,
+    P_YAW_RESET_ANGLE,
+    P_YAW_RESET_BG_SIGMA,
+    P_YAW_RESET_MAX,
+    P_YAW_RESET_NIS,
+    P_YAW_RESET_SD,
+    P_YAW_RESET_SPACING,
+)
 from .state import (
     A_LAST_POS_OK,
     A_RESETS,
+    E_BG0,
     E_N,
     E_VE,
     E_VN,
+    E_YAW,
     FLAG_GIMBAL,
     FLAG_GPS_COAST,
     FLAG_MAG_USED,
     FLAG_RESET,
+    FLAG_YAW_RESET,
+    GSF_MODELS,
+    GSF_SIZE,
+    I_BG0,
     I_PITCH,
     I_VD,
     I_VE,
     I_VN,
+    I_YAW,
+    K_GPS_VEL,
     K_MAG,
     M_MAX,
     N_AUX,
@@ -53,9 +83,17 @@ from .state import (
     W_COV_ACC,
     W_DT_IMU,
     W_FLAGS,
+    W_GSF,
     W_GYRO,
     W_HIST_I,
     W_HIST_N,
+    W_LAST_YAW_RESET,
+    W_MAG_OFF,
+    W_VEL_BAD_SINCE,
+    W_VEL_NIS,
+    W_VEL_T,
+    W_YAW_DIS_SINCE,
+    W_YAW_RESETS,
 )
 from .update import kalman_update
 
@@ -75,13 +113,131 @@ DIVERGED_RESETS = 2.0
 #: no accepted GPS position for this long sets FLAG_GPS_COAST [s]
 COAST_AFTER_S = 2.0
 SIN_1DEG = math.sin(math.radians(1.0))
+#: time constant of the low-passed GPS-velocity NIS that detects a wrong yaw [s]
+VEL_NIS_TAU_S = 1.0
+NO_TIME = -1e18
 
 
-def new_memory() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(work, hist_t, hist_x) of a filter that has not stepped yet."""
+def new_memory(gsf0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(work, hist_t, hist_x) of a filter that has not stepped yet; ``gsf0``: the GSF
+    bank's packed state to continue from (the aligner's), else a fresh bank."""
     w = np.zeros(N_WORK)
     w[W_DT_IMU] = 0.01
+    w[W_VEL_T] = NO_TIME
+    w[W_VEL_BAD_SINCE] = -1.0
+    w[W_YAW_DIS_SINCE] = -1.0
+    w[W_LAST_YAW_RESET] = NO_TIME
+    w[W_GSF:W_GSF + GSF_SIZE] = gsf_new(GSF_MODELS) if gsf0 is None else np.asarray(gsf0, dtype=np.float64)
     return w, np.zeros(HIST_LEN, dtype=np.int64), np.zeros((HIST_LEN, N_POSVEL))
+
+
+@jit
+def gsf_row(w: np.ndarray, p: np.ndarray) -> tuple[float, float]:
+    """The GSF bank's yaw and 1-sigma [rad] for an output row (NaN before its first fix)."""
+    yaw, sd, _ = gsf_output(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG])
+    if not math.isfinite(sd):
+        return math.nan, math.nan
+    return yaw, sd
+
+
+@jit
+def reset_yaw(x: np.ndarray, P: np.ndarray, yaw: float, var: float, bg: np.ndarray, bg_var: float) -> float:
+    """Set the yaw to ``yaw`` (variance ``var``) and the gyro bias to ``bg`` (variance
+    ``bg_var`` per axis); returns the yaw change [rad].
+
+    Reset Jacobian: the new yaw and gyro bias do not depend on the old state, so ``J``
+    is the identity with the yaw and gyro-bias rows zeroed, and
+    ``P <- J P J^T + diag(var, bg_var ...)``: those variances are replaced and their
+    cross-covariances zeroed. The gyro bias is replaced too because the one learnt while
+    the yaw was wrong turns the yaw away again (seen: 2.5 deg/s on a simulated flight
+    with a compass 90 deg off). Nothing else moves: the NED velocity (observed by GPS,
+    not derived from the yaw) is not rotated, and the Euler-angle error state keeps
+    roll and pitch as they are."""
+    d = yaw - x[I_YAW]
+    d = d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi))
+    x[I_YAW] = x[I_YAW] + d
+    x[I_YAW] = x[I_YAW] - 2.0 * math.pi * math.floor((x[I_YAW] + math.pi) / (2.0 * math.pi))
+    for i in range(3):
+        x[I_BG0 + i] = bg[i]
+    for j in range(N_ERROR):
+        P[E_YAW, j] = 0.0
+        P[j, E_YAW] = 0.0
+        for i in range(3):
+            P[E_BG0 + i, j] = 0.0
+            P[j, E_BG0 + i] = 0.0
+    P[E_YAW, E_YAW] = var
+    for i in range(3):
+        P[E_BG0 + i, E_BG0 + i] = bg_var
+    return d
+
+
+@jit
+def gsf_gyro_bias(g: np.ndarray) -> np.ndarray:
+    """Weighted mean gyro bias of the GSF bank's models [rad/s, body]."""
+    out = np.zeros(3)
+    for k in range(int(g[0])):
+        o = GSF_H_SIZE + k * GSF_M_SIZE
+        for i in range(3):
+            out[i] += g[o + GSF_M_W] * g[o + GSF_M_BG + i]
+    return out
+
+
+@jit
+def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: np.ndarray, t_s: float,
+              nis_dof: float, accepted: bool) -> bool:
+    """After a GPS velocity: detect a wrong yaw and reset it from the GSF; True on a reset.
+
+    Two detectors, each of which must hold for ``P_YAW_RESET_AFTER`` seconds:
+
+    1. the filter's GPS-velocity NIS per dof, low-passed (``VEL_NIS_TAU_S``; a rejected
+       fix counts as twice the threshold), stays above ``P_YAW_RESET_NIS``;
+    2. the GSF and the filter's yaw disagree by more than ``P_YAW_RESET_ANGLE`` (the
+       GPS velocity has pulled the filter only part of the way from a wrong compass, or
+       a gyro bias learnt while the yaw was wrong turns it away again).
+
+    Either, with the GSF ready, its 1-sigma below ``P_YAW_RESET_SD`` and its yaw more
+    than ``P_YAW_RESET_ANGLE`` from the filter's, resets the yaw (:func:`reset_yaw`,
+    variance from the GSF; the gyro bias from the bank's); the magnetometer, which the reset has shown to be wrong, is
+    no longer fused after it."""
+    thr = p[P_YAW_RESET_NIS]
+    v = nis_dof if math.isfinite(nis_dof) else 0.0
+    if not accepted:
+        v = max(v, 2.0 * thr)
+    dt = t_s - w[W_VEL_T]
+    c = 1.0 if w[W_VEL_T] <= NO_TIME else min(max(dt, 0.0) / VEL_NIS_TAU_S, 1.0)
+    w[W_VEL_T] = t_s
+    w[W_VEL_NIS] += c * (v - w[W_VEL_NIS])
+    if w[W_VEL_NIS] <= thr:
+        w[W_VEL_BAD_SINCE] = -1.0
+    elif w[W_VEL_BAD_SINCE] < 0.0:
+        w[W_VEL_BAD_SINCE] = t_s
+    yaw, sd, ready = gsf_output(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG])
+    d = yaw - x[I_YAW]
+    d = d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi))
+    good = ready and sd < p[P_YAW_RESET_SD]
+    far = good and abs(d) > p[P_YAW_RESET_ANGLE]
+    if not far:
+        w[W_YAW_DIS_SINCE] = -1.0
+    elif w[W_YAW_DIS_SINCE] < 0.0:
+        w[W_YAW_DIS_SINCE] = t_s
+    if p[P_YAW_RESET] == 0.0 or not far:
+        return False
+    after = p[P_YAW_RESET_AFTER]
+    vel_bad = w[W_VEL_BAD_SINCE] >= 0.0 and t_s - w[W_VEL_BAD_SINCE] >= after
+    dis = w[W_YAW_DIS_SINCE] >= 0.0 and t_s - w[W_YAW_DIS_SINCE] >= after
+    if not (vel_bad or dis):
+        return False
+    if w[W_YAW_RESETS] >= p[P_YAW_RESET_MAX] or t_s - w[W_LAST_YAW_RESET] < p[P_YAW_RESET_SPACING]:
+        return False
+    g = w[W_GSF:W_GSF + GSF_SIZE]
+    reset_yaw(x, P, yaw, sd * sd, gsf_gyro_bias(g), p[P_YAW_RESET_BG_SIGMA] ** 2)
+    w[W_YAW_RESETS] += 1.0
+    w[W_LAST_YAW_RESET] = t_s
+    w[W_MAG_OFF] = 1.0
+    w[W_VEL_BAD_SINCE] = -1.0
+    w[W_YAW_DIS_SINCE] = -1.0
+    w[W_VEL_NIS] = 0.0
+    return True
 
 
 @jit
@@ -170,6 +326,9 @@ def imu_step(x: np.ndarray, P: np.ndarray, w: np.ndarray, hist_t: np.ndarray, hi
             w[W_ACCEL + i] = accel[i]
         if w[W_COV_ACC] >= p[P_COV_PERIOD] - 1e-9:
             flush(x, P, w, p, smooth, phi_acc)
+        if p[P_GSF_USE] != 0.0:
+            gsf_step(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG], dt, gyro, accel,
+                     p[P_GSF_MIN_DT])
     push_history(x, w, hist_t, hist_x, t_us)
 
 
@@ -187,7 +346,7 @@ def fuse(
     """
     t_s = t_us * 1e-6
     S3 = np.zeros((M_MAX, M_MAX))
-    if not aiding.due(kind, t_s, aux, p):
+    if not aiding.due(kind, t_s, aux, p) or (kind == K_MAG and w[W_MAG_OFF] != 0.0):
         return False, False, np.nan, 0, np.zeros(M_MAX), np.zeros(M_MAX), np.zeros((M_MAX, N_ERROR)), S3, S3
     flush(x, P, w, p, smooth, phi_acc)
     x_eval = history_state(x, t_valid, w, hist_t, hist_x)
@@ -203,6 +362,11 @@ def fuse(
         f |= FLAG_RESET
     if acc and kind == K_MAG:
         f |= FLAG_MAG_USED
+    if kind == K_GPS_VEL and p[P_GSF_USE] != 0.0 and m >= 2:
+        gsf_fuse_velocity(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG], t_valid * 1e-6,
+                          z[0], z[1], R[0, 0])
+        if yaw_watch(x, P, aux, w, p, t_s, nis / m, acc):
+            f |= FLAG_YAW_RESET
     w[W_FLAGS] = f
     if acc or reset:
         back = lookback_us(p) + int(HISTORY_SHIFT_STEPS * 1e6 * w[W_DT_IMU])

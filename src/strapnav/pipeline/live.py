@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from ..ekf.state import FLAG_GPS_COAST
+from ..ekf.state import FLAG_GPS_COAST, FLAG_YAW_RESET
 from ..errors import InputError
 from ..io.live import (
     DEFAULT_RATES_HZ,
@@ -106,6 +106,7 @@ class LiveStats:
     reboots: int = 0
     rows: int = 0
     rows_coast: int = 0
+    yaw_resets: int = 0
     first_t_us: int | None = None
     last_row: OutputRow | None = None
     gps_fix: int = 0
@@ -493,6 +494,8 @@ class LiveFusion:
             s.first_t_us = r.t_us
         if r.flags & FLAG_GPS_COAST:
             s.rows_coast += 1
+        if r.flags & FLAG_YAW_RESET:
+            s.yaw_resets += 1
         s.last_row = r
         if self.on_final is not None:
             self.on_final(r)
@@ -538,6 +541,9 @@ class LiveFusion:
                 lines.append(f"  {name:8s}: {acc:6d} accepted, {rej:5d} rejected")
             r = s.last_row
             lines.append(final_sigma_line(r.sd_pos_ned, r.sd_vel, r.sd_euler))
+            if s.yaw_resets:
+                lines.append(f"  yaw reset from the EKF-GSF {s.yaw_resets} time(s) (flag yaw_reset; magnetometer "
+                             "no longer fused after it)")
             if s.rows_coast:
                 lines.append(f"  coasting without GPS position for {100.0 * s.rows_coast / s.rows:.1f} % of rows")
         else:
@@ -862,7 +868,7 @@ class LiveSession:
             x = np.array([r.x for r in rows])
             sd = np.array([r.sd for r in rows])
             fl = np.array([r.flags for r in rows], dtype=np.int64)
-            self.csv.write(t, x, sd, fl)
+            self.csv.write(t, x, sd, fl, np.array([r.gsf for r in rows]).reshape(-1, 2))
         rows.clear()
 
     def _loop(self, t_start: float) -> None:

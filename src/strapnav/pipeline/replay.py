@@ -53,7 +53,7 @@ def align_log(log: SensorLog, params: FilterParams, origin_llh: np.ndarray | Non
     good = gps.good(params.gps.min_fix)
     if not good.any():
         raise NoUsableData(f"{log.meta.get('path', 'log')}: no usable GPS fix (fix type >= {params.gps.min_fix}) in the log")
-    sh, sv, _ = gps_source.sigmas(gps, params)
+    sh, sv, ss = gps_source.sigmas(gps, params)
     vel, vdim = gps_source.velocity(gps)
     llh = gps.llh
     dt, gm, am = increments if increments is not None else imu_increments(log.imu)
@@ -78,7 +78,8 @@ def align_log(log: SensorLog, params: FilterParams, origin_llh: np.ndarray | Non
                     return res, i
             elif s == GPS:
                 if good[i]:
-                    al.add_gps(int(gps.t_us[i]), llh[i], vel[i], int(vdim[i]), float(sh[i]), float(sv[i]))
+                    al.add_gps(int(gps.t_us[i]), llh[i], vel[i], int(vdim[i]), float(sh[i]), float(sv[i]),
+                              float(ss[i]))
             elif s == MAG and use_mag:
                 assert log.mag is not None
                 al.add_mag(int(log.mag.t_us[i]), log.mag.field_b[i])
@@ -142,7 +143,7 @@ def _replay_segments(log: SensorLog, params: FilterParams | None, rate_hz: float
         flags = s.flags.copy()
         if parts:
             flags[:1] |= FLAG_RESET
-        parts.append((s.t_us, s.x, s.sd, flags, s.innovations))
+        parts.append((s.t_us, s.x, s.sd, flags, s.innovations, s.gsf))
         meta_segs.append({"segment": k + 1, "rows": (row, row + len(s)), "main": segs[k] is log})
         reinits.extend(s.meta.get("reinit_s", []))
         row += len(s)
@@ -151,7 +152,7 @@ def _replay_segments(log: SensorLog, params: FilterParams | None, rate_hz: float
     meta.update({"reinit_s": reinits, "segments": meta_segs, "segment_errors": errors})
     return Solution(np.concatenate([q[0] for q in parts]), np.concatenate([q[1] for q in parts]),
                     np.concatenate([q[2] for q in parts]), np.concatenate([q[3] for q in parts]),
-                    first.origin_llh, il, first.init, meta=meta)
+                    first.origin_llh, il, first.init, meta=meta, gsf=np.concatenate([q[5] for q in parts]))
 
 
 def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, engine: str,
@@ -172,7 +173,7 @@ def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, eng
     dt_all, gm_all, am_all = imu_increments(log.imu)
     if progress:
         progress(0.0)
-    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, InnovationLog]] = []
+    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, InnovationLog, np.ndarray]] = []
     reinits: list[float] = []
     first_init: InitialState | None = None
     seg_log = log
@@ -203,12 +204,13 @@ def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, eng
         il.kind[:] = ev.kind
         rec = _smoother_buffers(n_out + int(np.unique(ev_k).size) if smooth else 0,
                                 log, max_smoother_bytes, rate_hz)
-        w, hist_t, hist_x = new_memory()
+        w, hist_t, hist_x = new_memory(init.gsf0)
+        gsf_out = np.full((n_out, 2), np.nan)
         n, k_stop, n_rec = run_kernel(
             t, dt, np.ascontiguousarray(gm), np.ascontiguousarray(am), ev_k, ev.kind, ev.t_us,
             np.ascontiguousarray(ev.z), np.ascontiguousarray(ev.r), ev.dim, mask,
             init.x0, init.P0, init.aux0, p, init.origin.ref_e, init.origin.c_ref,
-            w, hist_t, hist_x, x_out, sd_out, flags, t_out,
+            w, hist_t, hist_x, x_out, sd_out, flags, t_out, gsf_out,
             il.used, il.accepted, il.nis, il.dof, il.z, il.z_pred, il.H, il.R, il.S,
             smooth, *rec,
         )
@@ -223,7 +225,7 @@ def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, eng
         if parts:
             flags[:1] |= FLAG_RESET
         keep = ev_k < k_stop
-        parts.append((t_out[:n], x_out[:n], sd_out[:n], flags[:n], _select_innovations(il, keep)))
+        parts.append((t_out[:n], x_out[:n], sd_out[:n], flags[:n], _select_innovations(il, keep), gsf_out[:n]))
         if progress:
             progress((k0 + k_stop) / len(log.imu))
         if k_stop >= t.shape[0]:
@@ -242,7 +244,8 @@ def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, eng
     sol = Solution(np.concatenate([q[0] for q in parts]), np.concatenate([q[1] for q in parts]),
                    np.concatenate([q[2] for q in parts]), np.concatenate([q[3] for q in parts]),
                    first_init.origin.llh, il_all, first_init,
-                   meta={"engine": "kernel", "reinit_s": reinits, "smoothed": smooth})
+                   meta={"engine": "kernel", "reinit_s": reinits, "smoothed": smooth},
+                   gsf=np.concatenate([q[5] for q in parts]))
     if progress:
         progress(1.0)
     return sol

@@ -121,12 +121,24 @@ class _StateAccess:
 
 @dataclass
 class OutputRow(_StateAccess):
-    """One output epoch of a streaming filter."""
+    """One output epoch of a streaming filter (``gsf``: the EKF-GSF yaw and 1-sigma
+    [rad], NaN before the bank's first fix)."""
 
     t_us: int
     x: np.ndarray
     sd: np.ndarray
     flags: int
+    gsf: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+
+    @property
+    def gsf_yaw(self) -> float:
+        """EKF-GSF yaw [rad] (NaN before the bank's first fix)."""
+        return float(self.gsf[0])
+
+    @property
+    def gsf_yaw_sd(self) -> float:
+        """EKF-GSF yaw 1-sigma [rad] (NaN before the bank's first fix)."""
+        return float(self.gsf[1])
 
 
 @dataclass
@@ -147,9 +159,35 @@ class Solution(_StateAccess):
     innovations: InnovationLog
     init: InitialState
     meta: dict = field(default_factory=dict)
+    #: (n, 2) EKF-GSF yaw and its 1-sigma [rad] per row (NaN before its first fix);
+    #: None: not recorded (all NaN)
+    gsf: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.gsf is None:
+            self.gsf = np.full((len(self), 2), np.nan)
 
     def __len__(self) -> int:
         return int(self.t_us.shape[0])
+
+    @property
+    def gsf_yaw(self) -> np.ndarray:
+        """EKF-GSF yaw per row [rad] (NaN before the bank's first fix)."""
+        assert self.gsf is not None
+        return self.gsf[:, 0]
+
+    @property
+    def gsf_yaw_sd(self) -> np.ndarray:
+        """EKF-GSF yaw 1-sigma per row [rad] (NaN before the bank's first fix)."""
+        assert self.gsf is not None
+        return self.gsf[:, 1]
+
+    @property
+    def yaw_resets(self) -> int:
+        """Emergency yaw resets from the EKF-GSF (rows flagged ``yaw_reset``)."""
+        from ..ekf.state import FLAG_YAW_RESET
+
+        return int(np.count_nonzero(self.flags & FLAG_YAW_RESET))
 
     @property
     def time_s(self) -> np.ndarray:
@@ -194,5 +232,6 @@ class Solution(_StateAccess):
 
     def rows(self, sel: slice | np.ndarray) -> Solution:
         """The rows ``sel`` as a solution of their own (same origin and innovations)."""
+        assert self.gsf is not None
         return Solution(self.t_us[sel], self.x[sel], self.sd[sel], self.flags[sel], self.origin_llh,
-                        self.innovations, self.init, dict(self.meta))
+                        self.innovations, self.init, dict(self.meta), self.gsf[sel])

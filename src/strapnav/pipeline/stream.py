@@ -229,7 +229,7 @@ class Navigator:
         if self._reinit_flag:
             flags |= FLAG_RESET
             self._reinit_flag = False
-        row = OutputRow(t_us, ekf.x.copy(), sd, flags)
+        row = OutputRow(t_us, ekf.x.copy(), sd, flags, np.array(ekf.gsf_yaw()))
         self.rows.append(row)
         return row
 
@@ -260,13 +260,14 @@ class Navigator:
             return None
         self.init = res
         self.first_init = self.first_init or res
-        self.ekf = StrapdownEKF(self.params, res.origin.ref_e, res.origin.c_ref, res.x0, res.P0, res.aux0, t_us)
+        self.ekf = StrapdownEKF(self.params, res.origin.ref_e, res.origin.c_ref, res.x0, res.P0, res.aux0, t_us,
+                                res.gsf0)
         div, flags, sd = self.ekf.output()
         self._last_bin = output_due(t_us, None, self.rate_hz)[1]
         if self._reinit_flag:
             flags |= FLAG_RESET
             self._reinit_flag = False
-        row = OutputRow(t_us, self.ekf.x.copy(), sd, flags)
+        row = OutputRow(t_us, self.ekf.x.copy(), sd, flags, np.array(self.ekf.gsf_yaw()))
         self.rows.append(row)
         return row
 
@@ -275,11 +276,12 @@ class Navigator:
             gps = payload
             assert isinstance(gps, GpsSamples)
             good = gps.good(self.params.gps.min_fix)
-            sh, sv, _ = gps_source.sigmas(gps, self.params)
+            sh, sv, ss = gps_source.sigmas(gps, self.params)
             vel, vdim = gps_source.velocity(gps)
             llh = gps.llh
             for i in np.nonzero(good)[0]:
-                self.aligner.add_gps(int(gps.t_us[i]), llh[i], vel[i], int(vdim[i]), float(sh[i]), float(sv[i]))
+                self.aligner.add_gps(int(gps.t_us[i]), llh[i], vel[i], int(vdim[i]), float(sh[i]), float(sv[i]),
+                                     float(ss[i]))
         elif kind == "MAG":
             self.aligner.add_mag(t_us, payload)  # type: ignore[arg-type]
 
@@ -342,7 +344,8 @@ class Navigator:
                                         [t for _, t, _ in self.innovations])
         m = {"reinit_s": list(self.reinit_s)}
         m.update(meta or {})
-        return Solution(t, x, sd, fl, self.first_init.origin.llh, il, self.first_init, meta=m)
+        gsf = np.array([r.gsf for r in self.rows]).reshape(n, 2)
+        return Solution(t, x, sd, fl, self.first_init.origin.llh, il, self.first_init, meta=m, gsf=gsf)
 
 
 def replay_stream(log: SensorLog, params: FilterParams, rate_hz: float,
