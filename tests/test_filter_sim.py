@@ -52,10 +52,12 @@ def test_fixedwing_accuracy_and_consistency(seed: int) -> None:
 
 
 def test_multirotor_without_magnetometer_aligns_in_motion() -> None:
-    """No magnetometer: heading from matching IMU and GPS velocity changes (SPEC §6)."""
+    """No magnetometer and the EKF-GSF off (the fallback): heading from matching IMU and
+    GPS velocity changes (SPEC §6)."""
     r = simulate("multirotor", seed=2)
     params = FilterParams()
     params.mag.use = False
+    params.gsf.use = False
     sol = replay(r.log, params)
     assert sol.init.yaw_source == "motion"
     # the vehicle starts moving at ~17 s; alignment needs a few m/s of velocity change

@@ -157,6 +157,11 @@ class GsfParams:
     #: at most this many resets per alignment, at least ``reset_spacing_s`` apart
     max_resets: int = 3
     reset_spacing_s: float = 5.0
+    #: while no magnetometer is fused, fuse the GSF yaw (ready, 1-sigma below
+    #: ``reset_sd``) as a heading at most this often [Hz] (0: never) ...
+    heading_rate_hz: float = 1.0
+    #: ... with the GSF 1-sigma times this (its errors are correlated over many fixes)
+    heading_sigma_scale: float = 2.0
 
 
 @dataclass
@@ -215,7 +220,7 @@ _BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto"
                    "reset", "max_resets"}
 _PROBABILITIES = {"gate_pos", "gate_vel", "gate"}
 _MAY_BE_ZERO = {"delay_s", "offset_tau_s", "pos_walk", "bias_walk", "accel_motion", "gyro_motion",
-                "declination", "accel_bias_walk", "gyro_bias_walk"}
+                "declination", "accel_bias_walk", "gyro_bias_walk", "heading_rate_hz"}
 
 
 def _merge(obj: Any, data: dict[str, Any], where: str, prefix: str = "") -> Any:

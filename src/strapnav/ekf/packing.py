@@ -35,8 +35,11 @@ P_MAX_GAP = 33
 P_GSF_USE, P_GSF_MIN_DT, P_YAW_RESET, P_YAW_RESET_ANGLE, P_YAW_RESET_SD = 34, 35, 36, 37, 38
 P_YAW_RESET_AFTER, P_YAW_RESET_NIS, P_YAW_RESET_MAX, P_YAW_RESET_SPACING = 39, 40, 41, 42
 P_YAW_RESET_BG_SIGMA = 43  #: gyro-bias 1-sigma after a yaw reset (init.gyro_bias_sigma) [rad/s]
+#: fuse the GSF yaw as a heading while no magnetometer is fused: period [s] (0: never),
+#: sigma scale on the GSF 1-sigma, chi-square gate
+P_GSF_YAW_PERIOD, P_GSF_YAW_SCALE, P_GATE_GSF_YAW = 44, 45, 46
 #: the GSF tuning array (:func:`strapnav.ekf.gsf.gsf_config`, N_CFG entries) from here
-P_GSF_CFG = 44
+P_GSF_CFG = 47
 N_P = P_GSF_CFG + N_CFG
 
 def pack(params: FilterParams) -> np.ndarray:
@@ -88,5 +91,8 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_YAW_RESET_MAX] = sp.max_resets
     p[P_YAW_RESET_SPACING] = sp.reset_spacing_s
     p[P_YAW_RESET_BG_SIGMA] = params.init.gyro_bias_sigma
+    p[P_GSF_YAW_PERIOD] = 1.0 / sp.heading_rate_hz if sp.use and sp.heading_rate_hz > 0 else 0.0
+    p[P_GSF_YAW_SCALE] = sp.heading_sigma_scale
+    p[P_GATE_GSF_YAW] = chi2.ppf(mp.gate, 1)
     p[P_GSF_CFG:P_GSF_CFG + N_CFG] = gsf_cfg(params)
     return p

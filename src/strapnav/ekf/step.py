@@ -35,10 +35,13 @@ from .gsf import gsf_fuse_velocity, gsf_new, gsf_output, gsf_step
 from .model import accumulate_transition, propagate, propagate_covariance
 from .packing import (
     P_COV_PERIOD,
+    P_GATE_GSF_YAW,
     P_GPS_DELAY,
     P_GSF_CFG,
     P_GSF_MIN_DT,
     P_GSF_USE,
+    P_GSF_YAW_PERIOD,
+    P_GSF_YAW_SCALE,
     P_MAX_GAP,
     P_SPARSE,
     P_YAW_RESET,
@@ -51,6 +54,7 @@ from .packing import (
     P_YAW_RESET_SPACING,
 )
 from .state import (
+    A_LAST_MAG,
     A_LAST_POS_OK,
     A_RESETS,
     E_BG0,
@@ -84,6 +88,7 @@ from .state import (
     W_DT_IMU,
     W_FLAGS,
     W_GSF,
+    W_GSF_YAW_T,
     W_GYRO,
     W_HIST_I,
     W_HIST_N,
@@ -127,6 +132,7 @@ def new_memory(gsf0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, 
     w[W_VEL_BAD_SINCE] = -1.0
     w[W_YAW_DIS_SINCE] = -1.0
     w[W_LAST_YAW_RESET] = NO_TIME
+    w[W_GSF_YAW_T] = NO_TIME
     w[W_GSF:W_GSF + GSF_SIZE] = gsf_new(GSF_MODELS) if gsf0 is None else np.asarray(gsf0, dtype=np.float64)
     return w, np.zeros(HIST_LEN, dtype=np.int64), np.zeros((HIST_LEN, N_POSVEL))
 
@@ -169,6 +175,34 @@ def reset_yaw(x: np.ndarray, P: np.ndarray, yaw: float, var: float, bg: np.ndarr
     for i in range(3):
         P[E_BG0 + i, E_BG0 + i] = bg_var
     return d
+
+
+@jit
+def gsf_heading(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: np.ndarray, t_s: float) -> bool:
+    """While no magnetometer is fused (none in the last 5 s, or off after a reset), fuse
+    the GSF yaw as a heading measurement at most every ``P_GSF_YAW_PERIOD`` seconds,
+    with ``R = (P_GSF_YAW_SCALE * σ_GSF)^2`` (inflated: the bank's errors are correlated
+    over many GPS fixes) and the magnetometer's chi-square gate; only a ready bank with
+    a 1-sigma below ``P_YAW_RESET_SD``. As ArduPilot EKF3's GSF yaw source, it keeps a
+    vehicle flying straight from drifting on its gyro-z bias. True when fused."""
+    if p[P_GSF_YAW_PERIOD] <= 0.0 or t_s - w[W_GSF_YAW_T] < p[P_GSF_YAW_PERIOD] - 1e-9:
+        return False
+    if w[W_MAG_OFF] == 0.0 and t_s - aux[A_LAST_MAG] < 5.0:
+        return False
+    yaw, sd, ready = gsf_output(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG])
+    if not ready or not sd < p[P_YAW_RESET_SD]:
+        return False
+    w[W_GSF_YAW_T] = t_s
+    d = yaw - x[I_YAW]
+    d = d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi))
+    H = np.zeros((1, N_ERROR))
+    H[0, E_YAW] = 1.0
+    R = np.zeros((1, 1))
+    R[0, 0] = (p[P_GSF_YAW_SCALE] * sd) ** 2
+    y = np.zeros(1)
+    y[0] = d
+    _, acc, _, _ = kalman_update(x, P, y, H, R, p[P_GATE_GSF_YAW])
+    return acc
 
 
 @jit
@@ -358,6 +392,7 @@ def fuse(
     nis, acc, S, _ = kalman_update(x, P, y, np.ascontiguousarray(H[:m]), np.ascontiguousarray(R[:m, :m]), gate)
     reset = aiding.after(kind, acc, x, P, z, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
     f = int(w[W_FLAGS])
+    moved = False
     if reset:
         f |= FLAG_RESET
     if acc and kind == K_MAG:
@@ -367,8 +402,10 @@ def fuse(
                           z[0], z[1], R[0, 0])
         if yaw_watch(x, P, aux, w, p, t_s, nis / m, acc):
             f |= FLAG_YAW_RESET
+        elif gsf_heading(x, P, aux, w, p, t_s):
+            moved = True  # shift the history by what this update moved too
     w[W_FLAGS] = f
-    if acc or reset:
+    if acc or reset or moved:
         back = lookback_us(p) + int(HISTORY_SHIFT_STEPS * 1e6 * w[W_DT_IMU])
         shift_history(x, x_before, w, hist_t, hist_x, t_us - back)
     for a in range(m):
