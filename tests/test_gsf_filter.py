@@ -1,0 +1,137 @@
+"""The EKF-GSF inside the filter: in-flight yaw alignment without a magnetometer, the
+emergency yaw reset, the gsf_yaw columns (short simulated flights, truth as reference)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from strapnav.ekf.state import (
+    E_BG,
+    E_YAW,
+    FLAG_NAMES,
+    FLAG_YAW_RESET,
+    I_BG0,
+    I_YAW,
+    N_ERROR,
+    N_NOMINAL,
+)
+from strapnav.ekf.step import reset_yaw
+from strapnav.output import (
+    CSV_COLUMNS,
+    EXTRA_COLUMNS,
+    read_solution_csv,
+    summary_lines,
+    write_solution_csv,
+)
+from strapnav.params import FilterParams
+from strapnav.pipeline.replay import replay
+from strapnav.sim import SimErrors, simulate
+
+
+def _yaw_err_deg(sol, truth) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: ANN001
+    t_true = (truth.t_us - truth.t_us[0]) * 1e-6
+    t = (sol.t_us - truth.t_us[0]) * 1e-6
+    yt = np.interp(t, t_true, np.unwrap(truth.euler[:, 2]))
+    wrap = lambda a: np.degrees((a + np.pi) % (2 * np.pi) - np.pi)  # noqa: E731
+    return t, wrap(sol.euler[:, 2] - yt), wrap(sol.gsf_yaw - yt)
+
+
+@pytest.fixture(scope="module")
+def fault_run():
+    """Multirotor whose compass reads 90 deg off from the start (wrong orientation)."""
+    r = simulate("multirotor", seed=1, duration_s=50.0, imu_rate_hz=100.0,
+                 errors=SimErrors(mag_failure_s=0.0, mag_failure_deg=90.0))
+    return r, replay(r.log, FilterParams(), rate_hz=10.0)
+
+
+def test_reset_jacobian_matches_explicit_form() -> None:
+    """P+ = J P J^T + diag(var_yaw, var_bg) with J = I minus the yaw and gyro-bias rows."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(N_ERROR, N_ERROR))
+    P = a @ a.T + np.eye(N_ERROR)
+    x = rng.normal(size=N_NOMINAL)
+    x[I_YAW] = math.radians(170.0)
+    J = np.eye(N_ERROR)
+    J[E_YAW, :] = 0.0
+    J[E_BG, :] = 0.0
+    Q = np.zeros((N_ERROR, N_ERROR))
+    Q[E_YAW, E_YAW] = 0.01
+    Q[E_BG, E_BG] = np.eye(3) * 1e-6
+    want = J @ P @ J.T + Q
+    bg = np.array([1e-3, -2e-3, 3e-3])
+    x2, P2 = x.copy(), P.copy()
+    d = reset_yaw(x2, P2, math.radians(-170.0), 0.01, bg, 1e-6)
+    np.testing.assert_allclose(P2, want, atol=1e-15)
+    assert d == pytest.approx(math.radians(20.0))  # the short way round
+    assert x2[I_YAW] == pytest.approx(math.radians(-170.0))
+    np.testing.assert_array_equal(x2[I_BG0:I_BG0 + 3], bg)
+    keep = np.ones(N_NOMINAL, bool)
+    keep[[I_YAW, I_BG0, I_BG0 + 1, I_BG0 + 2]] = False
+    np.testing.assert_array_equal(x2[keep], x[keep])  # velocity is not rotated
+
+
+def test_no_magnetometer_aligns_from_gsf_in_flight() -> None:
+    """Fixed wing without magnetometer: heading from the GSF at the first turn (~13 s),
+    then within 5 deg of truth; the gsf columns are NaN before the bank's first fix."""
+    r = simulate("fixedwing", seed=3, duration_s=40.0, imu_rate_hz=100.0, with_mag=False)
+    sol = replay(r.log, FilterParams(), rate_hz=10.0)
+    assert sol.init.yaw_source == "gsf"
+    t_align = (sol.init.t_us - r.truth.t_us[0]) * 1e-6
+    assert t_align < 13.0 + 15.0
+    t, err, gerr = _yaw_err_deg(sol, r.truth)
+    late = t > t_align + 10.0
+    assert np.max(np.abs(err[late])) < 5.0
+    assert np.nanmax(np.abs(gerr[late])) < 5.0
+    assert np.all(np.isfinite(sol.gsf_yaw_sd[late])) and np.all(sol.gsf_yaw_sd[late] < math.radians(10.0))
+    assert sol.yaw_resets == 0
+
+
+def test_magnetometer_fault_is_reset_from_gsf(fault_run, tmp_path) -> None:  # noqa: ANN001
+    r, sol = fault_run
+    assert sol.init.yaw_source == "magnetometer"
+    t, err, gerr = _yaw_err_deg(sol, r.truth)
+    assert np.median(np.abs(err[t < 20.0])) > 60.0  # the fault is real
+    flagged = (sol.flags & FLAG_YAW_RESET) != 0
+    assert flagged.sum() == sol.yaw_resets >= 1
+    t_reset = t[np.argmax(flagged)]
+    # the GSF gets its fix at the first manoeuvre (~29 s); the reset follows within 5 s
+    good_gsf = np.nonzero(sol.gsf_yaw_sd < FilterParams().gsf.reset_sd)[0]
+    assert t_reset - t[good_gsf[0]] <= 5.0
+    after = t >= t_reset
+    assert np.max(np.abs(err[after])) <= 15.0
+    assert np.max(np.abs(err[t >= t_reset + 5.0])) <= 10.0
+    # CSV: flag bit, columns after the existing ones, NaN before the bank's first fix
+    assert FLAG_NAMES[FLAG_YAW_RESET] == "yaw_reset"
+    out = tmp_path / "s.csv"
+    write_solution_csv(out, sol.t_us, sol.x, sol.sd, sol.flags, sol.origin_llh, sol.gsf)
+    cols = read_solution_csv(out)
+    names = list(CSV_COLUMNS + EXTRA_COLUMNS)
+    assert names[-2:] == ["gsf_yaw_deg", "gsf_yaw_sd_deg"] and names[-3] == "flags"
+    assert cols["gsf_yaw_sd_deg"][0] > 60.0  # the bank starts with its hypotheses spread
+    np.testing.assert_allclose(cols["gsf_yaw_deg"][after], np.degrees(sol.gsf_yaw[after]), atol=1e-4)
+    assert ((cols["flags"].astype(int) & FLAG_YAW_RESET) != 0).sum() == sol.yaw_resets
+    assert any("yaw reset from the EKF-GSF 1 time" in ln for ln in summary_lines(sol))
+
+
+def test_gsf_row_is_nan_before_the_first_fix() -> None:
+    from strapnav.ekf.packing import pack
+    from strapnav.ekf.step import gsf_row, new_memory
+
+    w, _, _ = new_memory()
+    assert all(math.isnan(v) for v in gsf_row(w, pack(FilterParams())))
+
+
+def test_engine_carries_the_bank_and_matches_kernel() -> None:
+    """The streaming (filterpy) path runs the same bank and the same reset (fixed wing,
+    compass 90 deg off: reset at the first turn)."""
+    r = simulate("fixedwing", seed=0, duration_s=18.0, imu_rate_hz=50.0,
+                 errors=SimErrors(mag_failure_s=0.0, mag_failure_deg=90.0))
+    sol = replay(r.log, FilterParams(), rate_hz=10.0)
+    assert sol.yaw_resets == 1
+    s2 = replay(r.log, FilterParams(), rate_hz=10.0, engine="filterpy")
+    np.testing.assert_array_equal(s2.flags, sol.flags)
+    np.testing.assert_allclose(s2.gsf, sol.gsf, atol=1e-6, equal_nan=True)
+    np.testing.assert_allclose(s2.x, sol.x, atol=1e-6)
