@@ -38,8 +38,9 @@ P_YAW_RESET_BG_SIGMA = 43  #: gyro-bias 1-sigma after a yaw reset (init.gyro_bia
 #: fuse the GSF yaw as a heading while no magnetometer is fused: period [s] (0: never),
 #: sigma scale on the GSF 1-sigma, chi-square gate
 P_GSF_YAW_PERIOD, P_GSF_YAW_SCALE, P_GATE_GSF_YAW = 44, 45, 46
+P_YAW_RESET_DISAGREE = 47  #: seconds of GSF disagreement that reset the yaw
 #: the GSF tuning array (:func:`strapnav.ekf.gsf.gsf_config`, N_CFG entries) from here
-P_GSF_CFG = 47
+P_GSF_CFG = 48
 N_P = P_GSF_CFG + N_CFG
 
 def pack(params: FilterParams) -> np.ndarray:
@@ -94,5 +95,6 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_GSF_YAW_PERIOD] = 1.0 / sp.heading_rate_hz if sp.use and sp.heading_rate_hz > 0 else 0.0
     p[P_GSF_YAW_SCALE] = sp.heading_sigma_scale
     p[P_GATE_GSF_YAW] = chi2.ppf(mp.gate, 1)
+    p[P_YAW_RESET_DISAGREE] = sp.reset_disagree_s
     p[P_GSF_CFG:P_GSF_CFG + N_CFG] = gsf_cfg(params)
     return p

@@ -48,6 +48,7 @@ from .packing import (
     P_YAW_RESET_AFTER,
     P_YAW_RESET_ANGLE,
     P_YAW_RESET_BG_SIGMA,
+    P_YAW_RESET_DISAGREE,
     P_YAW_RESET_MAX,
     P_YAW_RESET_NIS,
     P_YAW_RESET_SD,
@@ -221,11 +222,13 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
               nis_dof: float, accepted: bool) -> bool:
     """After a GPS velocity: detect a wrong yaw and reset it from the GSF; True on a reset.
 
-    Two detectors, each of which must hold for ``P_YAW_RESET_AFTER`` seconds:
+    Two detectors:
 
     1. the filter's GPS-velocity NIS per dof, low-passed (``VEL_NIS_TAU_S``; a rejected
-       fix counts as twice the threshold), stays above ``P_YAW_RESET_NIS``;
-    2. the GSF and the filter's yaw disagree by more than ``P_YAW_RESET_ANGLE`` (the
+       fix counts as twice the threshold), stays above ``P_YAW_RESET_NIS`` for
+       ``P_YAW_RESET_AFTER`` seconds;
+    2. the GSF and the filter's yaw disagree by more than ``P_YAW_RESET_ANGLE`` for
+       ``P_YAW_RESET_DISAGREE`` seconds (the
        GPS velocity has pulled the filter only part of the way from a wrong compass, or
        a gyro bias learnt while the yaw was wrong turns it away again).
 
@@ -258,7 +261,7 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
         return False
     after = p[P_YAW_RESET_AFTER]
     vel_bad = w[W_VEL_BAD_SINCE] >= 0.0 and t_s - w[W_VEL_BAD_SINCE] >= after
-    dis = w[W_YAW_DIS_SINCE] >= 0.0 and t_s - w[W_YAW_DIS_SINCE] >= after
+    dis = w[W_YAW_DIS_SINCE] >= 0.0 and t_s - w[W_YAW_DIS_SINCE] >= p[P_YAW_RESET_DISAGREE]
     if not (vel_bad or dis):
         return False
     if w[W_YAW_RESETS] >= p[P_YAW_RESET_MAX] or t_s - w[W_LAST_YAW_RESET] < p[P_YAW_RESET_SPACING]:
