@@ -18,7 +18,8 @@ magnetometer and the emergency yaw reset (simulated flights with truth).
 ``fault`` (magnetometer failure, ``SimErrors(mag_failure_s, mag_failure_deg)``): the
 compass reads ``DEG`` off from ``T`` on. Per seed: resets (times), ``gsf_rdy``: the
 first time the filter's GSF was ready after the fault, ``t_reset - max(T, gsf_rdy)``
-(goal <= 5 s), and ``max_after``: max |yaw error| after the first reset (goal <= 10).
+(goal <= 5 s), ``max_after``: max |yaw error| after the first reset (goal <= 10), and
+``max_rdy15``: max |yaw error| from 15 s after ``gsf_rdy`` on (with or without a reset).
 
 ``disturbance`` (``--mag-disturbance 30 5 20``: 30 deg for 20 s from 5 s): max |yaw
 error| from the start, resets.
@@ -85,7 +86,8 @@ def fault_case(scenario: str, seed: int, t_fail: float, deg: float) -> dict:
     return {"resets": rs, "gsf_rdy": t_rdy, "delay": first - max(t_fail, t_rdy),
             "max_before": float(np.max(np.abs(err[pre, 2]))) if pre.any() else float("nan"),
             "max_after": float(np.max(np.abs(err[after, 2]))) if after.any() else float("nan"),
-            "rms_after": _rms(err[after, 2]), "reinit": len(sol.meta.get("reinit_s", []))}  # fmt: skip
+            "rms_after": _rms(err[after, 2]), "reinit": len(sol.meta.get("reinit_s", [])),
+            "max_rdy15": float(np.max(np.abs(err[t >= t_rdy + 15.0, 2]))) if ready.size else float("nan")}  # fmt: skip
 
 
 def disturbance_case(scenario: str, seed: int) -> dict:
@@ -123,13 +125,13 @@ def main() -> int:
         for t_fail, deg in args.fault or [(0.0, 90.0), (60.0, 45.0)]:
             print(f"\nmagnetometer failure: {deg:g} deg from t = {t_fail:g} s (default heading-only mag fusion)")
             print(f"{'case':<11}{'seed':>5}{'gsf_rdy':>8}{'delay':>7}{'max_before':>11}{'max_after':>10}"
-                  f"{'rms_after':>10}{'reinit':>7}  resets [s]")  # fmt: skip
+                  f"{'rms_after':>10}{'max_rdy15':>10}{'reinit':>7}  resets [s]")  # fmt: skip
             for sc in scen:
                 for s in args.seeds:
                     r = fault_case(sc, s, t_fail, deg)
                     rs = " ".join(f"{v:.1f}" for v in r["resets"]) or "-"
                     print(f"{sc:<11}{s:>5}{r['gsf_rdy']:>8.1f}{r['delay']:>7.1f}{r['max_before']:>11.2f}"
-                          f"{r['max_after']:>10.2f}{r['rms_after']:>10.2f}{r['reinit']:>7d}  {rs}")  # fmt: skip
+                          f"{r['max_after']:>10.2f}{r['rms_after']:>10.2f}{r['max_rdy15']:>10.2f}{r['reinit']:>7d}  {rs}")  # fmt: skip
     if "disturbance" in args.parts:
         print("\nmagnetic disturbance 30 deg for 20 s from t = 5 s")
         print(f"{'case':<11}{'seed':>5}{'max':>7}{'at [s]':>7}{'rms>60s':>8}{'resets':>7}")

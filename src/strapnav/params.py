@@ -155,7 +155,7 @@ class GsfParams:
     reset_after_s: float = 1.0
     reset_nis: float = 3.0
     #: ... or the GSF and the filter's yaw have disagreed by ``reset_angle`` for this long [s]
-    reset_disagree_s: float = 20.0
+    reset_disagree_s: float = 10.0
     #: at most this many resets per alignment, at least ``reset_spacing_s`` apart
     max_resets: int = 3
     reset_spacing_s: float = 5.0
