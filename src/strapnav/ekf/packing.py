@@ -7,6 +7,12 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..params import FilterParams
+from .gsf import N_CFG, gsf_config
+
+
+def gsf_cfg(params: FilterParams) -> np.ndarray:
+    """The GSF tuning array the aligner and the filter run their bank with (defaults)."""
+    return gsf_config()
 
 # process noise
 P_ACC_NOISE, P_GYR_NOISE, P_ACC_WALK, P_GYR_WALK, P_ACC_MOTION, P_GYR_MOTION, P_POS_WALK = range(7)
@@ -31,7 +37,17 @@ P_GPS_INFLATE = 36
 # 3-axis magnetometer
 P_USE_MAG3, P_MAG3_SIGMA, P_GATE_MAG3, P_MAG3_PERIOD, P_MAG_EARTH_WALK, P_MAG_BIAS_WALK = 37, 38, 39, 40, 41, 42
 P_MAG_CHK_STR, P_MAG_CHK_INC, P_TAKEOFF_SPEED = 43, 44, 45
-N_P = 46
+# EKF-GSF yaw estimator and the emergency yaw reset (params.gsf)
+P_GSF_USE, P_GSF_MIN_DT, P_YAW_RESET, P_YAW_RESET_ANGLE, P_YAW_RESET_SD = 46, 47, 48, 49, 50
+P_YAW_RESET_AFTER, P_YAW_RESET_NIS, P_YAW_RESET_MAX, P_YAW_RESET_SPACING = 51, 52, 53, 54
+P_YAW_RESET_BG_SIGMA = 55  #: gyro-bias 1-sigma after a yaw reset (init.gyro_bias_sigma) [rad/s]
+#: fuse the GSF yaw as a heading while no magnetometer is fused: period [s] (0: never),
+#: sigma scale on the GSF 1-sigma, chi-square gate
+P_GSF_YAW_PERIOD, P_GSF_YAW_SCALE, P_GATE_GSF_YAW = 56, 57, 58
+P_YAW_RESET_DISAGREE = 59  #: seconds of GSF disagreement that reset the yaw
+#: the GSF tuning array (:func:`strapnav.ekf.gsf.gsf_config`, N_CFG entries) from here
+P_GSF_CFG = 60
+N_P = P_GSF_CFG + N_CFG
 
 def pack(params: FilterParams) -> np.ndarray:
     """The parameter vector the model, aiding and kernel functions take as ``p``."""
@@ -83,4 +99,20 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_MAG_CHK_STR] = mp.check_strength
     p[P_MAG_CHK_INC] = mp.check_inclination
     p[P_TAKEOFF_SPEED] = mp.takeoff_speed
+    sp = params.gsf
+    p[P_GSF_USE] = 1.0 if sp.use else 0.0
+    p[P_GSF_MIN_DT] = sp.min_dt_s
+    p[P_YAW_RESET] = 1.0 if sp.use and sp.reset else 0.0
+    p[P_YAW_RESET_ANGLE] = sp.reset_angle
+    p[P_YAW_RESET_SD] = sp.reset_sd
+    p[P_YAW_RESET_AFTER] = sp.reset_after_s
+    p[P_YAW_RESET_NIS] = sp.reset_nis
+    p[P_YAW_RESET_MAX] = sp.max_resets
+    p[P_YAW_RESET_SPACING] = sp.reset_spacing_s
+    p[P_YAW_RESET_BG_SIGMA] = params.init.gyro_bias_sigma
+    p[P_GSF_YAW_PERIOD] = 1.0 / sp.heading_rate_hz if sp.use and sp.heading_rate_hz > 0 else 0.0
+    p[P_GSF_YAW_SCALE] = sp.heading_sigma_scale
+    p[P_GATE_GSF_YAW] = chi2.ppf(mp.gate, 1)
+    p[P_YAW_RESET_DISAGREE] = sp.reset_disagree_s
+    p[P_GSF_CFG:P_GSF_CFG + N_CFG] = gsf_cfg(params)
     return p
