@@ -376,7 +376,9 @@ def _check_csv(path: Path) -> tuple[bool, int]:
         next(fh, None)
         for line in fh:
             rows += 1
-            for v in line.split(","):
+            for v in line.rstrip("\n").split(","):
+                if v == "":  # a value not available yet (the EKF-GSF columns before its first fix)
+                    continue
                 try:
                     if not math.isfinite(float(v)):
                         return False, rows

@@ -75,7 +75,7 @@ def read_csv(path: Path) -> tuple[list[str], dict[str, np.ndarray]]:
     with path.open(newline="") as fh:
         rows = list(csv.reader(fh))
     header = rows[0]
-    data = np.array(rows[1:], dtype=float)
+    data = np.array([[v if v != "" else "nan" for v in r] for r in rows[1:]], dtype=float)
     return header, {name: data[:, i] for i, name in enumerate(header)}
 
 

@@ -74,9 +74,11 @@ def csv_table(t_us: np.ndarray, x: np.ndarray, sd: np.ndarray, flags: np.ndarray
 
 
 def write_csv_rows(fh: TextIO, table: np.ndarray) -> None:
+    """Rows of :func:`csv_table`; a value not available yet (the EKF-GSF columns before
+    its first GPS velocity) is an empty field, never ``nan``."""
     buf = io.StringIO()
     np.savetxt(buf, table, fmt=_FMT, delimiter=",")
-    fh.write(buf.getvalue())
+    fh.write(buf.getvalue().replace(",nan,nan\n", ",,\n"))
 
 
 def csv_header() -> str:

@@ -62,6 +62,7 @@ from .state import (
     A_LAST_POS_OK,
     A_LAST_VIOLENT,
     A_RESETS,
+    A_YAW_CONFIRMED,
     E_ATT0,
     E_BG0,
     E_N,
@@ -268,6 +269,8 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     d = d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi))
     good = ready and sd < p[P_YAW_RESET_SD]
     far = good and abs(d) > p[P_YAW_RESET_ANGLE]
+    if good:
+        aux[A_YAW_CONFIRMED] = 0.0 if far else 1.0
     if not far:
         w[W_YAW_DIS_SINCE] = -1.0
     elif w[W_YAW_DIS_SINCE] < 0.0:
