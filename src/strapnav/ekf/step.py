@@ -62,7 +62,6 @@ from .state import (
     A_LAST_POS_OK,
     A_LAST_VIOLENT,
     A_RESETS,
-    A_YAW_CONFIRMED,
     E_ATT0,
     E_BG0,
     E_N,
@@ -194,6 +193,36 @@ def reset_yaw(x: np.ndarray, P: np.ndarray, yaw: float, var: float, bg: np.ndarr
     return d
 
 
+#: horizontal position variance after a yaw reset, at least [m^2]
+YAW_RESET_POS_VAR = 25.0
+
+
+@jit
+def reset_horizontal_velocity(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
+    """Set north/east velocity to the GPS velocity ``z`` (variance ``R``), with the same
+    reset Jacobian as :func:`reset_yaw` (rows zeroed, variance replaced). Done with a
+    yaw reset, as EKF2 does: the velocity flown under a wrong yaw is off by metres per
+    second, and the fixes the gate rejected meanwhile would otherwise return through
+    the widened covariance and pull the new yaw away again."""
+    for a in range(2):
+        x[I_VN + a] = z[a]
+        e = E_VN + a
+        for j in range(N_ERROR):
+            P[e, j] = 0.0
+            P[j, e] = 0.0
+        P[e, e] = R[a, a]
+    # the horizontal position drifted under the wrong yaw too: its correlations with
+    # the old yaw are meaningless, and its variance is widened so that the next fixes
+    # move the position rather than the new yaw
+    for a in range(2):
+        e = E_N + a
+        var = max(P[e, e], YAW_RESET_POS_VAR)
+        for j in range(N_ERROR):
+            P[e, j] = 0.0
+            P[j, e] = 0.0
+        P[e, e] = var
+
+
 @jit
 def gsf_heading(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: np.ndarray, t_s: float) -> bool:
     """While no magnetometer is fused (none in the last 5 s, or off after a reset), fuse
@@ -235,7 +264,7 @@ def gsf_gyro_bias(g: np.ndarray) -> np.ndarray:
 
 @jit
 def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: np.ndarray, t_s: float,
-              nis_dof: float, accepted: bool) -> bool:
+              nis_dof: float, accepted: bool, z: np.ndarray, R: np.ndarray) -> bool:
     """After a GPS velocity: detect a wrong yaw and reset it from the GSF; True on a reset.
 
     Two detectors:
@@ -269,8 +298,6 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     d = d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi))
     good = ready and sd < p[P_YAW_RESET_SD]
     far = good and abs(d) > p[P_YAW_RESET_ANGLE]
-    if good:
-        aux[A_YAW_CONFIRMED] = 0.0 if far else 1.0
     if not far:
         w[W_YAW_DIS_SINCE] = -1.0
     elif w[W_YAW_DIS_SINCE] < 0.0:
@@ -286,6 +313,7 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
         return False
     g = w[W_GSF:W_GSF + GSF_SIZE]
     reset_yaw(x, P, yaw, sd * sd, gsf_gyro_bias(g), p[P_YAW_RESET_BG_SIGMA] ** 2)
+    reset_horizontal_velocity(x, P, z, R)
     w[W_YAW_RESETS] += 1.0
     w[W_LAST_YAW_RESET] = t_s
     w[W_MAG_OFF] = 1.0
@@ -446,7 +474,7 @@ def fuse(
     if kind == K_GPS_VEL and p[P_GSF_USE] != 0.0 and m >= 2:
         gsf_fuse_velocity(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG], t_valid * 1e-6,
                           z[0], z[1], R[0, 0])
-        if yaw_watch(x, P, aux, w, p, t_s, nis / m, acc):
+        if yaw_watch(x, P, aux, w, p, t_s, nis / m, acc, z, R):
             f |= FLAG_YAW_RESET
         elif gsf_heading(x, P, aux, w, p, t_s):
             moved = True  # shift the history by what this update moved too

@@ -28,10 +28,7 @@ deg of the expected field).
 * Used when: the vehicle has taken off (speed once above ``mag.takeoff_speed``,
   latched in ``aux[A_AIRBORNE]``) and the bias-corrected field agrees with the
   estimated earth field in norm (``mag.check_strength`` gauss) and inclination
-  (``mag.check_inclination`` rad), and (with the EKF-GSF on) the GSF has confirmed the
-  filter's yaw (``aux[A_YAW_CONFIRMED]``: ready and within ``gsf.reset_angle``; as
-  EKF2 waits for its in-flight yaw alignment). Otherwise the heading source takes the
-  sample. No 3-axis updates after a violent IMU step for ``AFTER_VIOLENT_S``.
+  (``mag.check_inclination`` rad). Otherwise the heading source takes the sample. No 3-axis updates after a violent IMU step for ``AFTER_VIOLENT_S``.
 * The declination lives in the earth-field states, so the heading offset learning of
   the heading mode (``aux[A_MAG_OFFSET]``) plays no part here.
 * **Not estimated: soft iron and scale factors** (a 3x3 matrix on the field). Their
@@ -70,7 +67,6 @@ from ..model import C_nv_b, angle_first_residual, wrap
 from ..packing import (
     P_GATE_MAG,
     P_GATE_MAG3,
-    P_GSF_USE,
     P_MAG3_PERIOD,
     P_MAG3_SIGMA,
     P_MAG_CHK_INC,
@@ -89,7 +85,6 @@ from ..state import (
     A_LAST_MAG3,
     A_LAST_VIOLENT,
     A_MAG_OFFSET,
-    A_YAW_CONFIRMED,
     E_MB0,
     E_MF0,
     E_PITCH,
@@ -257,11 +252,6 @@ def use_3d(x: np.ndarray, aux: np.ndarray, m_b: np.ndarray, t_s: float, p: np.nd
     if p[P_USE_MAG] == 0.0 or p[P_USE_MAG3] == 0.0:
         return False
     if not airborne(x, aux, t_s, p):
-        return False
-    if p[P_GSF_USE] != 0.0 and aux[A_YAW_CONFIRMED] == 0.0:
-        # not before the EKF-GSF has confirmed the heading: a compass mounted the wrong
-        # way passes the norm and inclination checks, and its 3-axis updates would pull
-        # roll and pitch as well as yaw (the reset then inherits a wrong tilt)
         return False
     return field_consistent(x, m_b, p)
 
