@@ -6,6 +6,7 @@ import numpy as np
 
 from ._jit import jit
 from .model import boxplus
+from .state import E_PITCH, E_ROLL
 
 
 @jit
@@ -63,13 +64,19 @@ def _times_small(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 @jit
 def kalman_update(
-    x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float
+    x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float,
+    hold_tilt: bool = False,
 ) -> tuple[float, bool, np.ndarray, np.ndarray]:
     """Chi-square-gated EKF update in error-state form.
 
     ``y`` (m,), ``H`` (m, N_ERROR), ``R`` (m,m). Returns (NIS, accepted, S, K). When
     accepted, ``x`` receives dx = K y through :func:`strapnav.ekf.model.boxplus` and
     ``P`` the Joseph form (I - K H) P (I - K H)^T + K R K^T, symmetrised.
+
+    ``hold_tilt``: roll and pitch are "consider" states of this update (Schmidt): their
+    gain rows are zero, so the measurement does not move them, while H still carries
+    their uncertainty into S. The Joseph form is the exact covariance for any gain, so
+    P stays consistent.
     """
     n = P.shape[0]
     m = y.shape[0]
@@ -90,6 +97,10 @@ def kalman_update(
     K = _times_small(PHt, Si)
     if not (nis <= gate):  # also rejects NaN
         return nis, False, S, K
+    if hold_tilt:
+        for a in range(m):
+            K[E_ROLL, a] = 0.0
+            K[E_PITCH, a] = 0.0
     dx = np.zeros(n)
     for i in range(n):
         v = 0.0

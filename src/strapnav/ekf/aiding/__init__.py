@@ -121,6 +121,15 @@ def measure(
 
 
 @jit
+def holds_tilt(kind: int) -> bool:
+    """Sources whose updates must not move roll and pitch (they are consider states of
+    the update, :func:`strapnav.ekf.update.kalman_update`)."""
+    if kind == K_MAG3:
+        return mag.HOLDS_TILT
+    return False
+
+
+@jit
 def residual(kind: int, z: np.ndarray, zp: np.ndarray, m: int) -> np.ndarray:
     """Innovation z - z_pred (angles wrapped to (-pi, pi])."""
     if kind == K_MAG:

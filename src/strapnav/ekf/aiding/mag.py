@@ -203,6 +203,13 @@ def heading_model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return z, h
 
 
+#: 3-axis updates correct yaw, the earth field and the bias, never roll and pitch: tilt is
+#: observed well by GPS velocity and the accelerometers, while a field error (residual
+#: soft iron, motor currents, a compass mounted the wrong way) would otherwise tilt the
+#: attitude with a small sigma -- and a wrong tilt turns later GPS velocity innovations
+#: into yaw errors. Roll and pitch stay in H, so their uncertainty is in S.
+HOLDS_TILT = True
+
 # ------------------------------------------------------------ mode control
 #: after a violent IMU step (an impact, a tumble) the attitude is too poorly known to
 #: read a heading or a field through it: no magnetometer fusion for this long [s]
