@@ -85,7 +85,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._jit import jit
+from ._jit import jit, jit_inline
 
 G0 = 9.80665
 TWO_PI = 2.0 * math.pi
@@ -442,6 +442,18 @@ def gsf_flush(s: np.ndarray, cfg: np.ndarray) -> None:
         gsf_predict(s, cfg, t, g, a)
 
 
+@jit_inline
+def gsf_accumulate(buf: np.ndarray, o: int, dt: float, gyro: np.ndarray, accel: np.ndarray) -> float:
+    """Add one IMU increment to the pending sums of the bank stored at ``buf[o:]``;
+    returns the pending time. (Inlined into the filter's IMU step, which holds the bank
+    in its work vector: the per-sample part of the bank then costs no call.)"""
+    buf[o + H_PEND] += dt
+    for j in range(3):
+        buf[o + H_PEND + 1 + j] += gyro[j] * dt
+        buf[o + H_PEND + 4 + j] += accel[j] * dt
+    return buf[o + H_PEND]
+
+
 @jit
 def gsf_step(s: np.ndarray, cfg: np.ndarray, dt: float, gyro: np.ndarray, accel: np.ndarray, min_dt: float) -> None:
     """Accumulate one IMU increment; predict once ``min_dt`` seconds have gathered (the
@@ -452,11 +464,7 @@ def gsf_step(s: np.ndarray, cfg: np.ndarray, dt: float, gyro: np.ndarray, accel:
     if min_dt <= 0.0 and s[H_PEND] == 0.0:
         gsf_predict(s, cfg, dt, gyro, accel)
         return
-    s[H_PEND] += dt
-    for j in range(3):
-        s[H_PEND + 1 + j] += gyro[j] * dt
-        s[H_PEND + 4 + j] += accel[j] * dt
-    if s[H_PEND] >= min_dt:
+    if gsf_accumulate(s, 0, dt, gyro, accel) >= min_dt:
         gsf_flush(s, cfg)
 
 

@@ -31,7 +31,7 @@ from .gsf import M_BG as GSF_M_BG
 from .gsf import M_SIZE as GSF_M_SIZE
 from .gsf import M_W as GSF_M_W
 from .gsf import N_CFG as GSF_N_CFG
-from .gsf import gsf_fuse_velocity, gsf_new, gsf_output, gsf_step
+from .gsf import gsf_accumulate, gsf_flush, gsf_fuse_velocity, gsf_new, gsf_output, gsf_step
 from .model import accumulate_transition, propagate, propagate_covariance_inplace
 from .packing import (
     P_COV_PERIOD,
@@ -422,8 +422,12 @@ def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_
         elif w[W_COV_ACC] >= p[P_COV_PERIOD] - 1e-9:
             flush(x, P, w, p, smooth, phi_acc)
         if p[P_GSF_USE] != 0.0:
-            gsf_step(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG], dt, gyro, accel,
-                     p[P_GSF_MIN_DT])
+            if p[P_GSF_MIN_DT] > 0.0:
+                if gsf_accumulate(w, W_GSF, dt, gyro, accel) >= p[P_GSF_MIN_DT]:
+                    gsf_flush(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG])
+            else:
+                gsf_step(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG], dt, gyro, accel,
+                         p[P_GSF_MIN_DT])
     push_history(x, w, hist_t, hist_x, t_us)
 
 
