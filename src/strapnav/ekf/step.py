@@ -193,6 +193,10 @@ def reset_yaw(x: np.ndarray, P: np.ndarray, yaw: float, var: float, bg: np.ndarr
     return d
 
 
+#: the disagreement detector also needs the GPS velocity to disagree with the filter: its
+#: low-passed NIS per dof above this (a GSF that lags a fast spin, seen on DKLA at
+#: 143-153 s, 17 deg off while claiming 2 deg, must not reset a yaw GPS agrees with)
+DISAGREE_MIN_NIS = 1.0
 #: horizontal position variance after a yaw reset, at least [m^2]
 YAW_RESET_POS_VAR = 25.0
 
@@ -306,7 +310,8 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
         return False
     after = p[P_YAW_RESET_AFTER]
     vel_bad = w[W_VEL_BAD_SINCE] >= 0.0 and t_s - w[W_VEL_BAD_SINCE] >= after
-    dis = w[W_YAW_DIS_SINCE] >= 0.0 and t_s - w[W_YAW_DIS_SINCE] >= p[P_YAW_RESET_DISAGREE]
+    dis = (w[W_YAW_DIS_SINCE] >= 0.0 and t_s - w[W_YAW_DIS_SINCE] >= p[P_YAW_RESET_DISAGREE]
+           and w[W_VEL_NIS] > DISAGREE_MIN_NIS)
     if not (vel_bad or dis):
         return False
     if w[W_YAW_RESETS] >= p[P_YAW_RESET_MAX] or t_s - w[W_LAST_YAW_RESET] < p[P_YAW_RESET_SPACING]:
