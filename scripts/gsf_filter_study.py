@@ -124,7 +124,7 @@ def main() -> int:
                       f"{r['max']:>6.2f}{r['resets']:>7d}{100 * r['in3']:>6.1f}%")  # fmt: skip
     if "fault" in args.parts:
         for t_fail, deg in args.fault or [(0.0, 90.0), (60.0, 45.0)]:
-            print(f"\nmagnetometer failure: {deg:g} deg from t = {t_fail:g} s (default heading-only mag fusion)")
+            print(f"\nmagnetometer failure: {deg:g} deg from t = {t_fail:g} s (default fusion: 3-axis in flight)")
             print(f"{'case':<11}{'seed':>5}{'gsf_rdy':>8}{'delay':>7}{'max_before':>11}{'max_after':>10}"
                   f"{'rms_after':>10}{'max_rdy15':>10}{'reinit':>7}  resets [s]")  # fmt: skip
             for sc in scen:

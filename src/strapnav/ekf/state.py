@@ -106,7 +106,9 @@ A_INFLATED = 9  #: GPS covariance widened since the last update (cleared by the 
 #: 3-axis magnetometer: rate-limit clock; 1 once the vehicle has taken off (latched)
 A_LAST_MAG3, A_AIRBORNE = 10, 11
 A_LAST_VIOLENT = 12  #: time of the latest violent IMU step [s]
-N_AUX = 13
+#: 1 while a ready EKF-GSF agrees with the filter's yaw (set by the yaw watch)
+A_YAW_CONFIRMED = 13
+N_AUX = 14
 
 # -------------------------------------------- work (scalars of the step routine)
 W_COV_ACC = 0  #: covariance interval accumulated since the last flush [s]

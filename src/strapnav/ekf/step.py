@@ -62,6 +62,7 @@ from .state import (
     A_LAST_POS_OK,
     A_LAST_VIOLENT,
     A_RESETS,
+    A_YAW_CONFIRMED,
     E_ATT0,
     E_BG0,
     E_N,
@@ -302,6 +303,8 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     d = d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi))
     good = ready and sd < p[P_YAW_RESET_SD]
     far = good and abs(d) > p[P_YAW_RESET_ANGLE]
+    if good:
+        aux[A_YAW_CONFIRMED] = 0.0 if far else 1.0
     if not far:
         w[W_YAW_DIS_SINCE] = -1.0
     elif w[W_YAW_DIS_SINCE] < 0.0:
@@ -468,7 +471,7 @@ def fuse(
     y = aiding.residual(kind, z, zp, m)
     x_before = x[:N_POSVEL].copy()
     nis, acc, S, _ = kalman_update(x, P, y, np.ascontiguousarray(H[:m]), np.ascontiguousarray(R[:m, :m]), gate,
-                                   aiding.holds_tilt(kind))
+                                   aiding.holds_tilt(kind, aux))
     reset = aiding.after(kind, acc, x, P, z, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
     f = int(w[W_FLAGS])
     moved = False

@@ -121,11 +121,11 @@ def measure(
 
 
 @jit
-def holds_tilt(kind: int) -> bool:
-    """Sources whose updates must not move roll and pitch (they are consider states of
-    the update, :func:`strapnav.ekf.update.kalman_update`)."""
+def holds_tilt(kind: int, aux: np.ndarray) -> bool:
+    """Does this update leave roll and pitch alone (consider states of the update,
+    :func:`strapnav.ekf.update.kalman_update`)?"""
     if kind == K_MAG3:
-        return mag.HOLDS_TILT
+        return mag.holds_tilt(aux)
     return False
 
 

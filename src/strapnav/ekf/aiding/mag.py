@@ -85,6 +85,7 @@ from ..state import (
     A_LAST_MAG3,
     A_LAST_VIOLENT,
     A_MAG_OFFSET,
+    A_YAW_CONFIRMED,
     E_MB0,
     E_MF0,
     E_PITCH,
@@ -203,12 +204,16 @@ def heading_model(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return z, h
 
 
-#: 3-axis updates correct yaw, the earth field and the bias, never roll and pitch: tilt is
-#: observed well by GPS velocity and the accelerometers, while a field error (residual
-#: soft iron, motor currents, a compass mounted the wrong way) would otherwise tilt the
-#: attitude with a small sigma -- and a wrong tilt turns later GPS velocity innovations
-#: into yaw errors. Roll and pitch stay in H, so their uncertainty is in S.
-HOLDS_TILT = True
+@jit
+def holds_tilt(aux: np.ndarray) -> bool:
+    """3-axis updates leave roll and pitch alone until the EKF-GSF has confirmed the
+    yaw (``aux[A_YAW_CONFIRMED]``), and whenever it disagrees. Tilt is observed well by
+    GPS velocity and the accelerometers; a compass mounted the wrong way passes the
+    field checks, and its updates would tilt the attitude with a small sigma -- a wrong
+    tilt then turns GPS velocity innovations into yaw errors after the yaw reset. Roll
+    and pitch stay in H, so their uncertainty is in S (a Schmidt update). Once the
+    yaw is confirmed, the field corrects tilt too, as in EKF2 and EKF3."""
+    return aux[A_YAW_CONFIRMED] == 0.0
 
 # ------------------------------------------------------------ mode control
 #: after a violent IMU step (an impact, a tumble) the attitude is too poorly known to
