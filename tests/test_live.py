@@ -63,6 +63,7 @@ def _fuse(msgs, **kw) -> tuple[LiveFusion, dict[str, np.ndarray]]:
         "x": np.array([r.x for r in rows]),
         "sd": np.array([r.sd for r in rows]),
         "flags": np.array([r.flags for r in rows], dtype=np.int64),
+        "gsf": np.array([r.gsf for r in rows]).reshape(len(rows), 2),
     }
 
 
@@ -72,6 +73,7 @@ def _assert_same_as_replay(out: dict[str, np.ndarray], sol) -> None:  # noqa: AN
     np.testing.assert_allclose(out["x"], sol.x, rtol=0, atol=1e-9)
     np.testing.assert_allclose(out["sd"], sol.sd, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(out["flags"], sol.flags)
+    np.testing.assert_allclose(out["gsf"], sol.gsf, rtol=0, atol=1e-9)  # the EKF-GSF columns too
 
 
 def _pack(msg, sysid: int = 1, compid: int = 1, seq: int = 0):  # noqa: ANN001, ANN202

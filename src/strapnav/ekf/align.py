@@ -171,7 +171,10 @@ class Aligner:
         if self.result is not None:
             return self.result
         t_us = int(t_us)
-        if self._gsf_on and self._first_fix_us is not None:
+        # the bank steps on IMU samples after its first fix only: a live re-initialisation
+        # hands the aligner the fixes it already holds before the IMU sample that ends a
+        # gap, and that sample's interval (the whole gap) must not be predicted over
+        if self._gsf_on and self._first_fix_us is not None and t_us > self._first_fix_us:
             gsf_step(self._gsf, self._gsf_cfg, float(dt), np.asarray(gyro_mean, dtype=np.float64),
                      np.asarray(accel_mean, dtype=np.float64), self._gsf_min_dt)
         self._imu.append((t_us, np.array(accel, dtype=np.float64)))
