@@ -173,9 +173,9 @@ def reset_yaw(x: np.ndarray, P: np.ndarray, yaw: float, var: float, bg: np.ndarr
     ``P <- J P J^T + diag(var, bg_var ...)``: those variances are replaced and their
     cross-covariances zeroed. The gyro bias is replaced too because the one learnt while
     the yaw was wrong turns the yaw away again (seen: 2.5 deg/s on a simulated flight
-    with a compass 90 deg off). Nothing else moves: the NED velocity (observed by GPS,
-    not derived from the yaw) is not rotated, and the Euler-angle error state keeps
-    roll and pitch as they are."""
+    with a compass 90 deg off). Roll and pitch stay as they are; the velocity is not
+    rotated here (the yaw watch then sets it to the GPS fix:
+    :func:`reset_horizontal_velocity`)."""
     d = yaw - x[I_YAW]
     d = d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi))
     x[I_YAW] = x[I_YAW] + d
