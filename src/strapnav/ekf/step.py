@@ -107,7 +107,9 @@ from .state import (
     W_HIST_I,
     W_HIST_N,
     W_LAST_YAW_RESET,
+    W_MAG_NIS,
     W_MAG_OFF,
+    W_MAG_T,
     W_VEL_BAD_SINCE,
     W_VEL_NIS,
     W_VEL_T,
@@ -137,6 +139,11 @@ COAST_AFTER_S = 2.0
 SIN_1DEG = math.sin(math.radians(1.0))
 #: time constant of the low-passed GPS-velocity NIS that detects a wrong yaw [s]
 VEL_NIS_TAU_S = 1.0
+#: the magnetometer-innovation detector: GSF and filter apart by the reset angle for this
+#: long while the 3-axis magnetometer's low-passed NIS per dof is over MAG_BAD_NIS [s]
+MAG_DISAGREE_S = 1.0
+#: ... over this (a healthy field gives 0.01-0.15 per dof on the shared logs)
+MAG_BAD_NIS = 1.0
 NO_TIME = -1e18
 
 
@@ -150,6 +157,7 @@ def new_memory(gsf0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, 
     w[W_YAW_DIS_SINCE] = -1.0
     w[W_LAST_YAW_RESET] = NO_TIME
     w[W_GSF_YAW_T] = NO_TIME
+    w[W_MAG_T] = NO_TIME
     w[W_GSF:W_GSF + GSF_SIZE] = gsf_new(GSF_MODELS) if gsf0 is None else np.asarray(gsf0, dtype=np.float64)
     return w, np.zeros(HIST_LEN, dtype=np.int64), np.zeros((HIST_LEN, N_POSVEL))
 
@@ -268,24 +276,40 @@ def gsf_gyro_bias(g: np.ndarray) -> np.ndarray:
 
 
 @jit
+def mag_watch(w: np.ndarray, t_s: float, nis_dof: float) -> None:
+    """Low-pass the 3-axis magnetometer's NIS per dof (accepted or not) for the yaw
+    watch's third detector."""
+    v = nis_dof if math.isfinite(nis_dof) else 0.0
+    dt = t_s - w[W_MAG_T]
+    c = 1.0 if w[W_MAG_T] <= NO_TIME else min(max(dt, 0.0) / VEL_NIS_TAU_S, 1.0)
+    w[W_MAG_T] = t_s
+    w[W_MAG_NIS] += c * (v - w[W_MAG_NIS])
+
+
+@jit
 def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: np.ndarray, t_s: float,
               nis_dof: float, accepted: bool, z: np.ndarray, R: np.ndarray) -> bool:
     """After a GPS velocity: detect a wrong yaw and reset it from the GSF; True on a reset.
 
-    Two detectors:
+    Three detectors:
 
     1. the filter's GPS-velocity NIS per dof, low-passed (``VEL_NIS_TAU_S``; a rejected
        fix counts as twice the threshold), stays above ``P_YAW_RESET_NIS`` for
        ``P_YAW_RESET_AFTER`` seconds;
     2. the GSF and the filter's yaw disagree by more than ``P_YAW_RESET_ANGLE`` for
-       ``P_YAW_RESET_DISAGREE`` seconds (the
-       GPS velocity has pulled the filter only part of the way from a wrong compass, or
-       a gyro bias learnt while the yaw was wrong turns it away again).
+       ``P_YAW_RESET_DISAGREE`` seconds while the GPS velocity disagrees with the
+       filter too (NIS per dof over ``DISAGREE_MIN_NIS``): the GPS velocity has pulled
+       the filter only part of the way from a wrong compass, or a gyro bias learnt
+       while the yaw was wrong turns it away again;
+    3. the GSF and the filter disagree for ``MAG_DISAGREE_S`` while the 3-axis
+       magnetometer's own low-passed NIS per dof is over ``MAG_BAD_NIS``: a heading
+       step in flight, which 3-axis fusion would otherwise absorb within seconds.
 
-    Either, with the GSF ready, its 1-sigma below ``P_YAW_RESET_SD`` and its yaw more
-    than ``P_YAW_RESET_ANGLE`` from the filter's, resets the yaw (:func:`reset_yaw`,
-    variance from the GSF; the gyro bias from the bank's); the magnetometer, which the reset has shown to be wrong, is
-    no longer fused after it."""
+    Any of them, with the GSF ready, its 1-sigma below ``P_YAW_RESET_SD`` and its yaw
+    more than ``P_YAW_RESET_ANGLE`` from the filter's, resets the yaw (:func:`reset_yaw`,
+    variance from the GSF, the gyro bias from the bank's) and the horizontal velocity
+    (:func:`reset_horizontal_velocity`). The magnetometer, which the reset has shown
+    to be wrong, is no longer fused after it."""
     thr = p[P_YAW_RESET_NIS]
     v = nis_dof if math.isfinite(nis_dof) else 0.0
     if not accepted:
@@ -315,6 +339,11 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     vel_bad = w[W_VEL_BAD_SINCE] >= 0.0 and t_s - w[W_VEL_BAD_SINCE] >= after
     dis = (w[W_YAW_DIS_SINCE] >= 0.0 and t_s - w[W_YAW_DIS_SINCE] >= p[P_YAW_RESET_DISAGREE]
            and w[W_VEL_NIS] > DISAGREE_MIN_NIS)
+    # 3. the magnetometer itself: its 3-axis innovations stay large (a heading step, a
+    #    new interference) while the GSF disagrees with the filter's yaw
+    mag_bad = (t_s - w[W_MAG_T] < 1.0 and w[W_MAG_NIS] > MAG_BAD_NIS and w[W_YAW_DIS_SINCE] >= 0.0
+               and t_s - w[W_YAW_DIS_SINCE] >= MAG_DISAGREE_S)
+    dis = dis or mag_bad
     if not (vel_bad or dis):
         return False
     if w[W_YAW_RESETS] >= p[P_YAW_RESET_MAX] or t_s - w[W_LAST_YAW_RESET] < p[P_YAW_RESET_SPACING]:
@@ -484,6 +513,8 @@ def fuse(
     if aux[A_INFLATED] != 0.0:
         f |= FLAG_GPS_INFLATED
         aux[A_INFLATED] = 0.0
+    if kind == K_MAG3:
+        mag_watch(w, t_s, nis / m)
     if kind == K_GPS_VEL and p[P_GSF_USE] != 0.0 and m >= 2:
         gsf_fuse_velocity(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG], t_valid * 1e-6,
                           z[0], z[1], R[0, 0])
