@@ -135,3 +135,19 @@ def test_engine_carries_the_bank_and_matches_kernel() -> None:
     np.testing.assert_array_equal(s2.flags, sol.flags)
     np.testing.assert_allclose(s2.gsf, sol.gsf, atol=1e-6, equal_nan=True)
     np.testing.assert_allclose(s2.x, sol.x, atol=1e-6)
+
+
+def test_heading_step_in_flight_is_reset_within_5_s() -> None:
+    """A 45 deg compass step at 60 s in flight: 3-axis fusion would absorb it within
+    seconds; the magnetometer-innovation detector resets the yaw from the GSF within 5 s
+    and the error stays under 10 deg after the reset."""
+    r = simulate("multirotor", seed=1, duration_s=80.0, imu_rate_hz=100.0,
+                 errors=SimErrors(mag_failure_s=60.0, mag_failure_deg=45.0))
+    sol = replay(r.log, FilterParams(), rate_hz=10.0)
+    t, err, _ = _yaw_err_deg(sol, r.truth)
+    flagged = (sol.flags & FLAG_YAW_RESET) != 0
+    assert sol.yaw_resets == 1 and flagged.sum() == 1
+    t_reset = t[np.argmax(flagged)]
+    assert 60.0 < t_reset <= 65.0
+    assert np.max(np.abs(err[t >= t_reset])) <= 10.0
+    assert np.max(np.abs(err[t < 60.0][-100:])) < 5.0  # fine before the step
