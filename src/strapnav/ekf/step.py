@@ -32,7 +32,7 @@ from .gsf import M_SIZE as GSF_M_SIZE
 from .gsf import M_W as GSF_M_W
 from .gsf import N_CFG as GSF_N_CFG
 from .gsf import gsf_accumulate, gsf_flush, gsf_fuse_velocity, gsf_new, gsf_output, gsf_step
-from .model import accumulate_transition, propagate, propagate_covariance_inplace
+from .model import accumulate_transition, propagate, propagate_covariance_inplace, wrap
 from .packing import (
     P_COV_PERIOD,
     P_GATE_GSF_YAW,
@@ -172,6 +172,16 @@ def gsf_row(w: np.ndarray, p: np.ndarray) -> tuple[float, float]:
 
 
 @jit
+def replace_variance(P: np.ndarray, e: int, var: float) -> None:
+    """Reset Jacobian of one error state set anew: its row and column of P are zeroed
+    and its variance is ``var``."""
+    for j in range(N_ERROR):
+        P[e, j] = 0.0
+        P[j, e] = 0.0
+    P[e, e] = var
+
+
+@jit
 def reset_yaw(x: np.ndarray, P: np.ndarray, yaw: float, var: float, bg: np.ndarray, bg_var: float) -> float:
     """Set the yaw to ``yaw`` (variance ``var``) and the gyro bias to ``bg`` (variance
     ``bg_var`` per axis); returns the yaw change [rad].
@@ -184,21 +194,12 @@ def reset_yaw(x: np.ndarray, P: np.ndarray, yaw: float, var: float, bg: np.ndarr
     with a compass 90 deg off). Roll and pitch stay as they are; the velocity is not
     rotated here (the yaw watch then sets it to the GPS fix:
     :func:`reset_horizontal_velocity`)."""
-    d = yaw - x[I_YAW]
-    d = d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi))
-    x[I_YAW] = x[I_YAW] + d
-    x[I_YAW] = x[I_YAW] - 2.0 * math.pi * math.floor((x[I_YAW] + math.pi) / (2.0 * math.pi))
+    d = wrap(yaw - x[I_YAW])
+    x[I_YAW] = wrap(x[I_YAW] + d)
+    replace_variance(P, E_YAW, var)
     for i in range(3):
         x[I_BG0 + i] = bg[i]
-    for j in range(N_ERROR):
-        P[E_YAW, j] = 0.0
-        P[j, E_YAW] = 0.0
-        for i in range(3):
-            P[E_BG0 + i, j] = 0.0
-            P[j, E_BG0 + i] = 0.0
-    P[E_YAW, E_YAW] = var
-    for i in range(3):
-        P[E_BG0 + i, E_BG0 + i] = bg_var
+        replace_variance(P, E_BG0 + i, bg_var)
     return d
 
 
@@ -219,21 +220,12 @@ def reset_horizontal_velocity(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np
     the widened covariance and pull the new yaw away again."""
     for a in range(2):
         x[I_VN + a] = z[a]
-        e = E_VN + a
-        for j in range(N_ERROR):
-            P[e, j] = 0.0
-            P[j, e] = 0.0
-        P[e, e] = R[a, a]
+        replace_variance(P, E_VN + a, R[a, a])
     # the horizontal position drifted under the wrong yaw too: its correlations with
     # the old yaw are meaningless, and its variance is widened so that the next fixes
     # move the position rather than the new yaw
     for a in range(2):
-        e = E_N + a
-        var = max(P[e, e], YAW_RESET_POS_VAR)
-        for j in range(N_ERROR):
-            P[e, j] = 0.0
-            P[j, e] = 0.0
-        P[e, e] = var
+        replace_variance(P, E_N + a, max(P[E_N + a, E_N + a], YAW_RESET_POS_VAR))
 
 
 @jit
@@ -252,8 +244,7 @@ def gsf_heading(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p:
     if not ready or not sd < p[P_YAW_RESET_SD]:
         return False
     w[W_GSF_YAW_T] = t_s
-    d = yaw - x[I_YAW]
-    d = d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi))
+    d = wrap(yaw - x[I_YAW])
     H = np.zeros((1, N_ERROR))
     H[0, E_YAW] = 1.0
     R = np.zeros((1, 1))
@@ -276,14 +267,19 @@ def gsf_gyro_bias(g: np.ndarray) -> np.ndarray:
 
 
 @jit
+def low_pass_nis(w: np.ndarray, i_val: int, i_t: int, t_s: float, v: float) -> None:
+    """First-order low-pass of an NIS in ``w[i_val]`` over ``VEL_NIS_TAU_S``, the time of
+    its last sample in ``w[i_t]`` (the first sample is taken as it is)."""
+    c = 1.0 if w[i_t] <= NO_TIME else min(max(t_s - w[i_t], 0.0) / VEL_NIS_TAU_S, 1.0)
+    w[i_t] = t_s
+    w[i_val] += c * (v - w[i_val])
+
+
+@jit
 def mag_watch(w: np.ndarray, t_s: float, nis_dof: float) -> None:
     """Low-pass the 3-axis magnetometer's NIS per dof (accepted or not) for the yaw
     watch's third detector."""
-    v = nis_dof if math.isfinite(nis_dof) else 0.0
-    dt = t_s - w[W_MAG_T]
-    c = 1.0 if w[W_MAG_T] <= NO_TIME else min(max(dt, 0.0) / VEL_NIS_TAU_S, 1.0)
-    w[W_MAG_T] = t_s
-    w[W_MAG_NIS] += c * (v - w[W_MAG_NIS])
+    low_pass_nis(w, W_MAG_NIS, W_MAG_T, t_s, nis_dof if math.isfinite(nis_dof) else 0.0)
 
 
 @jit
@@ -314,17 +310,13 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     v = nis_dof if math.isfinite(nis_dof) else 0.0
     if not accepted:
         v = max(v, 2.0 * thr)
-    dt = t_s - w[W_VEL_T]
-    c = 1.0 if w[W_VEL_T] <= NO_TIME else min(max(dt, 0.0) / VEL_NIS_TAU_S, 1.0)
-    w[W_VEL_T] = t_s
-    w[W_VEL_NIS] += c * (v - w[W_VEL_NIS])
+    low_pass_nis(w, W_VEL_NIS, W_VEL_T, t_s, v)
     if w[W_VEL_NIS] <= thr:
         w[W_VEL_BAD_SINCE] = -1.0
     elif w[W_VEL_BAD_SINCE] < 0.0:
         w[W_VEL_BAD_SINCE] = t_s
     yaw, sd, ready = gsf_output(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG])
-    d = yaw - x[I_YAW]
-    d = d - 2.0 * math.pi * math.floor((d + math.pi) / (2.0 * math.pi))
+    d = wrap(yaw - x[I_YAW])
     good = ready and sd < p[P_YAW_RESET_SD]
     far = good and abs(d) > p[P_YAW_RESET_ANGLE]
     if good:
