@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from strapnav.ekf.aiding.mag import AFTER_VIOLENT_S, field_consistent, use_3d
+from strapnav.ekf.aiding.mag import AFTER_VIOLENT_S, due3, field_consistent, use_3d
 from strapnav.ekf.packing import pack
 from strapnav.ekf.state import (
     A_AIRBORNE,
@@ -141,6 +141,13 @@ def test_mode_checks() -> None:
     x[I_VN] = 2.0
     assert not use_3d(x, aux, m_b, 101.0 + AFTER_VIOLENT_S - 0.1, p) and aux[A_AIRBORNE] == 0.0
     assert use_3d(x, aux, m_b, 101.0 + AFTER_VIOLENT_S, p)
+    # the pipeline asks due3 first (measure3 is not reached during the hold): it drops the
+    # latch too, so 3-axis fusion waits for a new takeoff after the hold
+    aux[A_AIRBORNE], aux[A_LAST_VIOLENT] = 1.0, 150.0
+    assert not due3(151.0, aux, p) and aux[A_AIRBORNE] == 0.0
+    x[I_VN] = 0.0
+    assert due3(150.0 + AFTER_VIOLENT_S, aux, p) and not use_3d(x, aux, m_b, 150.0 + AFTER_VIOLENT_S, p)
+    x[I_VN] = 2.0
     p_off = pack(dataclasses.replace(FilterParams(), mag=dataclasses.replace(FilterParams().mag, fusion_3d=False)))
     assert not use_3d(x, aux, m_b, 200.0, p_off)
 

@@ -222,14 +222,24 @@ AFTER_VIOLENT_S = 10.0
 
 
 @jit
+def violent_hold(t_s: float, aux: np.ndarray) -> bool:
+    """True for :data:`AFTER_VIOLENT_S` after a violent IMU step (an impact, a tumble:
+    :func:`strapnav.ekf.step.violent`); it also drops the airborne latch, so 3-axis
+    fusion waits for a new takeoff after the hold."""
+    if t_s - aux[A_LAST_VIOLENT] < AFTER_VIOLENT_S:
+        aux[A_AIRBORNE] = 0.0
+        return True
+    return False
+
+
+@jit
 def airborne(x: np.ndarray, aux: np.ndarray, t_s: float, p: np.ndarray) -> bool:
     """True once the speed has exceeded ``mag.takeoff_speed`` (latched in aux): before
     that, on the ground, only heading is fused (nearby iron, EKF2's rule). A violent
     IMU step (an impact: :func:`strapnav.ekf.step.violent`) drops the latch, and it is
     not taken again for :data:`AFTER_VIOLENT_S`: a crashed vehicle is on the ground,
     among whatever iron it hit, with an attitude the filter knows poorly."""
-    if t_s - aux[A_LAST_VIOLENT] < AFTER_VIOLENT_S:
-        aux[A_AIRBORNE] = 0.0
+    if violent_hold(t_s, aux):
         return False
     if aux[A_AIRBORNE] == 0.0:
         v2 = x[I_VN] ** 2 + x[I_VE] ** 2 + x[I_VD] ** 2
@@ -271,8 +281,8 @@ def use_3d(x: np.ndarray, aux: np.ndarray, m_b: np.ndarray, t_s: float, p: np.nd
 # ------------------------------------------------------------------ heading
 @jit
 def due(t_s: float, aux: np.ndarray, p: np.ndarray) -> bool:
-    return (p[P_USE_MAG] != 0.0 and t_s - aux[A_LAST_MAG] >= p[P_MAG_PERIOD] - 1e-9
-            and t_s - aux[A_LAST_VIOLENT] >= AFTER_VIOLENT_S)
+    held = violent_hold(t_s, aux)  # first: it drops the latch even when rate-limited
+    return p[P_USE_MAG] != 0.0 and t_s - aux[A_LAST_MAG] >= p[P_MAG_PERIOD] - 1e-9 and not held
 
 
 @jit
@@ -320,8 +330,9 @@ def after(
 # ------------------------------------------------------------------- 3-axis
 @jit
 def due3(t_s: float, aux: np.ndarray, p: np.ndarray) -> bool:
+    held = violent_hold(t_s, aux)
     return (p[P_USE_MAG] != 0.0 and p[P_USE_MAG3] != 0.0 and t_s - aux[A_LAST_MAG3] >= p[P_MAG3_PERIOD] - 1e-9
-            and t_s - aux[A_LAST_VIOLENT] >= AFTER_VIOLENT_S)
+            and not held)
 
 
 @jit
