@@ -147,12 +147,10 @@ def _replay_segments(log: SensorLog, params: FilterParams | None, rate_hz: float
         meta_segs.append({"segment": k + 1, "rows": (row, row + len(s)), "main": segs[k] is log})
         reinits.extend(s.meta.get("reinit_s", []))
         row += len(s)
-    il = _concat_innovations([q[4] for q in parts])
     meta = dict(first.meta)
     meta.update({"reinit_s": reinits, "segments": meta_segs, "segment_errors": errors})
-    return Solution(np.concatenate([q[0] for q in parts]), np.concatenate([q[1] for q in parts]),
-                    np.concatenate([q[2] for q in parts]), np.concatenate([q[3] for q in parts]),
-                    first.origin_llh, il, first.init, meta=meta, gsf=np.concatenate([q[5] for q in parts]))
+    t_us, x, sd, flags, il, gsf = _joined(parts)
+    return Solution(t_us, x, sd, flags, first.origin_llh, il, first.init, meta=meta, gsf=gsf)
 
 
 def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, engine: str,
@@ -240,11 +238,9 @@ def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, eng
         except NoUsableData:
             break
     assert first_init is not None
-    il_all = _concat_innovations([q[4] for q in parts])
-    cols = [parts[0][c] if len(parts) == 1 else np.concatenate([q[c] for q in parts]) for c in range(4)]
-    sol = Solution(*cols, first_init.origin.llh, il_all, first_init,
-                   meta={"engine": "kernel", "reinit_s": reinits, "smoothed": smooth},
-                   gsf=parts[0][5] if len(parts) == 1 else np.concatenate([q[5] for q in parts]))
+    t_us, x, sd, flags, il_all, gsf = _joined(parts)
+    sol = Solution(t_us, x, sd, flags, first_init.origin.llh, il_all, first_init,
+                   meta={"engine": "kernel", "reinit_s": reinits, "smoothed": smooth}, gsf=gsf)
     if progress:
         progress(1.0)
     return sol
@@ -280,7 +276,11 @@ def _select_innovations(il: InnovationLog, keep: np.ndarray) -> InnovationLog:
     return InnovationLog(*(getattr(il, f.name)[keep] for f in fields(InnovationLog)))
 
 
-def _concat_innovations(parts: list[InnovationLog]) -> InnovationLog:
+def _joined(parts: list[tuple]) -> tuple:
+    """(t_us, x, sd, flags, innovations, gsf) of the parts end to end; one part as it is
+    (no copies)."""
     if len(parts) == 1:
         return parts[0]
-    return InnovationLog(*(np.concatenate([getattr(q, f.name) for q in parts]) for f in fields(InnovationLog)))
+    t_us, x, sd, flags, gsf = (np.concatenate([q[c] for q in parts]) for c in (0, 1, 2, 3, 5))
+    il = InnovationLog(*(np.concatenate([getattr(q[4], f.name) for q in parts]) for f in fields(InnovationLog)))
+    return t_us, x, sd, flags, il, gsf
