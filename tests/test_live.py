@@ -456,12 +456,15 @@ def test_udp_stream_into_live_equals_replay(flight, udp_noloss) -> None:  # noqa
     _assert_csv_equals_replay(read_solution_csv(udp_noloss["csv"]), flight["replay"])
 
 
-@pytest.mark.parametrize(("name", "transport"), [("PHX_2018-09-17_16-44-06.tlog", "udp"),
+@pytest.mark.parametrize(("name", "transport"), [("PHX_2018-09-17_16-44-06.tlog", "tcp"),
                                                ("UAVLV_vtol.tlog", "tcp")])
 def test_low_rate_real_tlog_streamed_live_equals_replay(name: str, transport: str, tmp_path: Path) -> None:
     """The two low-rate telemetry logs (0.9 and 3.8 Hz IMU; PHX with an autopilot reboot,
     a divergence and fixes without usable stamps), streamed at 200x with no loss: the
-    live CSV is replay's row for row, and the summary counts are replay's."""
+    live CSV is replay's row for row, and the summary counts are replay's. Over TCP:
+    at 200x a 2-core machine under the suite's load cannot parse PHX's 29,000 packets as
+    fast as they come, and UDP would drop some (UDP is covered by the simulated flight
+    at 20x above)."""
     from strapnav.io import open_log
 
     path = shared_log(name)

@@ -4,9 +4,9 @@ its indices (positions in ``p``, not in the state: those are in :mod:`.state`)."
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
 
 from ..params import FilterParams
+from .gates import chi2_ppf
 from .gsf import N_CFG, gsf_config
 
 
@@ -62,11 +62,11 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_POS_WALK] = gp.pos_walk
     p[P_COV_PERIOD] = 1.0 / params.covariance_rate_hz
     p[P_EARTH_RATE] = 1.0 if params.earth_rate else 0.0
-    p[P_GATE_POS3] = chi2.ppf(gp.gate_pos, 3)
-    p[P_GATE_VEL3] = chi2.ppf(gp.gate_vel, 3)
-    p[P_GATE_VEL2] = chi2.ppf(gp.gate_vel, 2)
-    p[P_GATE_MAG] = chi2.ppf(mp.gate, 1)
-    p[P_GATE_BARO] = chi2.ppf(bp.gate, 1)
+    p[P_GATE_POS3] = chi2_ppf(gp.gate_pos, 3)
+    p[P_GATE_VEL3] = chi2_ppf(gp.gate_vel, 3)
+    p[P_GATE_VEL2] = chi2_ppf(gp.gate_vel, 2)
+    p[P_GATE_MAG] = chi2_ppf(mp.gate, 1)
+    p[P_GATE_BARO] = chi2_ppf(bp.gate, 1)
     p[P_MAG_SIGMA] = mp.heading_sigma
     p[P_MAG_TAU] = mp.offset_tau_s
     p[P_MAG_LEARN_SIGMA] = mp.offset_learn_yaw_sigma
@@ -92,7 +92,7 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_RESET_VEL_SIGMA] = params.init.vel_sigma
     p[P_USE_MAG3] = 1.0 if (mp.use and mp.fusion_3d) else 0.0
     p[P_MAG3_SIGMA] = mp.field_sigma
-    p[P_GATE_MAG3] = chi2.ppf(mp.gate_3d, 3)
+    p[P_GATE_MAG3] = chi2_ppf(mp.gate_3d, 3)
     p[P_MAG3_PERIOD] = 1.0 / mp.max_rate_3d_hz
     p[P_MAG_EARTH_WALK] = mp.earth_walk
     p[P_MAG_BIAS_WALK] = mp.bias_walk
@@ -112,7 +112,7 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_YAW_RESET_BG_SIGMA] = params.init.gyro_bias_sigma
     p[P_GSF_YAW_PERIOD] = 1.0 / sp.heading_rate_hz if sp.use and sp.heading_rate_hz > 0 else 0.0
     p[P_GSF_YAW_SCALE] = sp.heading_sigma_scale
-    p[P_GATE_GSF_YAW] = chi2.ppf(mp.gate, 1)
+    p[P_GATE_GSF_YAW] = chi2_ppf(mp.gate, 1)
     p[P_YAW_RESET_DISAGREE] = sp.reset_disagree_s
     p[P_GSF_CFG:P_GSF_CFG + N_CFG] = gsf_cfg(params)
     return p

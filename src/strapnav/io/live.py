@@ -183,6 +183,8 @@ class _TcpClient:
         return data
 
     def write(self, buf: bytes) -> None:
+        if _peer_half_closed(self.port):
+            return  # the peer is leaving: a write would reset the connection
         try:
             self.port.send(buf)
         except (BlockingIOError, InterruptedError):
@@ -192,28 +194,79 @@ class _TcpClient:
         _close_tcp(self.port)
 
 
-def _close_tcp(sock: socket.socket | None, linger_s: float = 1.0) -> None:
-    """Close a TCP connection gracefully: FIN first, then read (and discard) what the
-    peer still sends until its FIN or ``linger_s``; closing with unread data would
-    send a RST, which can make the peer lose packets it has not read yet."""
-    if sock is None:
-        return
+def _unacked_bytes(sock: socket.socket) -> int | None:
+    """Bytes this end has sent that the peer has not acknowledged yet (Linux
+    ``SIOCOUTQ``), or None where that cannot be asked."""
+    try:
+        import fcntl
+        import struct
+        import termios
+
+        buf = fcntl.ioctl(sock.fileno(), termios.TIOCOUTQ, b"\0\0\0\0")  # SIOCOUTQ
+        return int(struct.unpack("i", buf)[0])
+    except (ImportError, OSError, AttributeError, ValueError):
+        return None
+
+
+def _discard_incoming(sock: socket.socket, until: float) -> bool:
+    """Read and drop what the peer sends until ``until`` (monotonic) or its FIN; True
+    on the FIN."""
     import select
 
+    while (left := until - time.monotonic()) > 0:
+        r, _, _ = select.select([sock], [], [], left)
+        if not r:
+            return False
+        try:
+            if not sock.recv(65536):
+                return True
+        except (BlockingIOError, InterruptedError):
+            continue
+    return False
+
+
+def _close_tcp(sock: socket.socket | None, linger_s: float = 1.0, drain_s: float = 20.0) -> None:
+    """Close a TCP connection without losing what was sent.
+
+    A socket closed while the peer still writes answers it with a RST, and a RST makes
+    the peer's kernel drop everything it has received and not yet read. So: wait (up
+    to ``drain_s``, reading what comes in) until the peer has acknowledged all we sent;
+    then FIN, which the peer sees right behind the data and stops writing on (see
+    :func:`_peer_half_closed`); then read until the peer's FIN or ``linger_s``."""
+    if sock is None:
+        return
     with contextlib.suppress(OSError):
+        if linger_s > 0:
+            t_end = time.monotonic() + drain_s
+            while _unacked_bytes(sock) and time.monotonic() < t_end:
+                if _discard_incoming(sock, min(t_end, time.monotonic() + 0.02)):
+                    break  # the peer is gone: nothing more will be acknowledged
         sock.shutdown(socket.SHUT_WR)
-        t_end = time.monotonic() + linger_s
-        while (left := t_end - time.monotonic()) > 0:
-            r, _, _ = select.select([sock], [], [], left)
-            if not r:
-                break
-            try:
-                if not sock.recv(65536):
-                    break
-            except (BlockingIOError, InterruptedError):
-                continue
+        _discard_incoming(sock, time.monotonic() + linger_s)
     with contextlib.suppress(OSError):
         sock.close()
+
+
+def _peer_half_closed(sock: socket.socket | None) -> bool:
+    """True once the TCP peer has shut down its side (its FIN is here, perhaps behind
+    data not read yet). Writing to it then would draw a RST, which would make this
+    end's kernel drop everything received and not yet read (Linux ``POLLRDHUP``;
+    elsewhere never reported)."""
+    import select
+
+    flag = getattr(select, "POLLRDHUP", 0)
+    if sock is None or not flag or not hasattr(select, "poll"):
+        return False
+    try:
+        p = select.poll()
+        p.register(sock, flag)
+        return bool(p.poll(0))
+    except (OSError, ValueError):
+        return False
+
+
+#: UDP datagrams read per wake-up before the parsed messages are handed on
+UDP_BATCH = 64
 
 
 class Link:
@@ -239,7 +292,7 @@ class Link:
             self.conn = self._open()
         except OSError as exc:
             raise InputError(f"{spec}: cannot open link ({exc.strerror or exc})") from None
-        if spec.kind == "udpin":
+        if spec.kind in ("udpin", "udpout"):
             _grow_rcvbuf(self.conn.port)
         d = mavlink_dialect()
         self.dialect = d
@@ -334,6 +387,8 @@ class Link:
                 # straight to the (non-blocking) descriptor: mavserial.write prints to
                 # stdout on errors, and pyserial's write blocks while the far end is full
                 os.write(self.conn.port.fileno(), buf)
+            elif self.spec.kind == "tcpin" and _peer_half_closed(self.conn.port):
+                return  # the client is leaving: a write would reset the connection
             else:
                 self.conn.write(buf)
         except (BlockingIOError, InterruptedError):
@@ -386,6 +441,24 @@ class Link:
             elif fd is None:
                 time.sleep(min(timeout, 0.002))
             return []
+        if self.spec.kind not in ("udpin", "udpout"):
+            return [(t_ns, t_unix, m) for m in self._parse(data)]
+        # UDP: the datagrams already queued too (each parsed on its own), so a burst
+        # costs one wake-up per batch rather than one per packet
+        out = [(t_ns, t_unix, m) for m in self._parse(data, datagram=True)]
+        for _ in range(UDP_BATCH - 1):
+            try:
+                data = self.conn.recv(65536)
+            except OSError:
+                break
+            if not data:
+                break
+            out.extend((t_ns, t_unix, m) for m in self._parse(data, datagram=True))
+        return out
+
+    def _parse(self, data: bytes | str, datagram: bool = False) -> list[Any]:
+        """The messages in ``data``. A datagram holds whole packets, so a frame cut off
+        at its end is counted bad and forgotten rather than swallowing the next one."""
         if isinstance(data, str):
             data = data.encode("latin-1")
         self.bytes_in += len(data)
@@ -394,11 +467,10 @@ class Link:
         except self.dialect.MAVError:
             self.bad_packets += 1  # BAD_DATA messages are counted by LiveFusion
             msgs = []
-        if self.spec.kind in ("udpin", "udpout") and self.mav.buf_index < len(self.mav.buf):
-            # a datagram holds whole packets: a cut-off frame must not swallow the next one
+        if datagram and self.mav.buf_index < len(self.mav.buf):
             self.bad_packets += 1
             reset_parser(self.mav)
-        return [(t_ns, t_unix, m) for m in msgs]
+        return msgs
 
     def close(self) -> None:
         if not self.closed:
