@@ -8,12 +8,33 @@ When that folder is absent the tests that need it skip with a reason, unless
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_LOGS = Path(os.environ.get("STRAPNAV_SHARED_LOGS", ROOT.parent / "shared" / "data" / "logs"))
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Fill the numba cache once, before the xdist workers start (see ``_warm.py``)."""
+    if hasattr(config, "workerinput") or os.environ.get("STRAPNAV_NO_NUMBA") or os.environ.get("STRAPNAV_NO_WARM"):
+        return  # a worker (the controller warmed up), or nothing to compile
+    t0 = time.monotonic()
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")]))
+    procs = [subprocess.Popen([sys.executable, str(ROOT / "tests" / "_warm.py"), part], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for part in ("kernel", "engine")]
+    for p in procs:
+        out, _ = p.communicate()
+        if p.returncode != 0:  # the tests that compile will show the error where it matters
+            print(f"strapnav warm-up {p.args[-1]} failed:\n{out}", file=sys.stderr)
+    dt = time.monotonic() - t0
+    if dt > 20.0:
+        print(f"\nstrapnav: compiled the numba kernels into the cache in {dt:.0f} s", file=sys.stderr)
 
 
 def shared_log(name: str) -> Path:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import json
+import math
 import subprocess
 import sys
 import textwrap
@@ -96,9 +97,35 @@ def dcm_to_quat(c: np.ndarray) -> np.ndarray:
                      (c[1, 0] - c[0, 1]) / (4 * w)])  # fmt: skip
 
 
+def ecef_to_lat_lon_h(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """Geodetic latitude, longitude [rad] and height [m] of an ECEF point, in closed form
+    (Heikkinen 1982, as given by Zhu, IEEE Trans. AES 30(3), 1994): exact to well below
+    a micrometre near the surface. Written out here because the integrator needs it four
+    times per step, and pymap3d's iteration (the reference it is checked against in
+    test_geodetic_closed_form_matches_pymap3d) costs ~0.5 ms a call on a CI machine."""
+    a = A_WGS
+    b = a * (1 - F_WGS)
+    e2 = F_WGS * (2 - F_WGS)
+    ep2 = (a * a - b * b) / (b * b)
+    p = math.hypot(x, y)
+    f = 54.0 * b * b * z * z
+    g = p * p + (1 - e2) * z * z - e2 * (a * a - b * b)
+    c = e2 * e2 * f * p * p / (g * g * g)
+    s = (1 + c + math.sqrt(c * c + 2 * c)) ** (1.0 / 3.0)
+    pp = f / (3 * (s + 1 / s + 1) ** 2 * g * g)
+    q = math.sqrt(1 + 2 * e2 * e2 * pp)
+    r0 = -pp * e2 * p / (1 + q) + math.sqrt(0.5 * a * a * (1 + 1 / q) - pp * (1 - e2) * z * z / (q * (1 + q))
+                                            - 0.5 * pp * p * p)
+    u = math.hypot(p - e2 * r0, z)
+    v = math.sqrt((p - e2 * r0) ** 2 + (1 - e2) * z * z)
+    z0 = b * b * z / (a * v)
+    return math.atan2(z + ep2 * z0, p), math.atan2(y, x), u * (1 - b * b / (a * v))
+
+
 def gravity_ecef(r: np.ndarray) -> np.ndarray:
-    lat, lon, h = pymap3d.ecef2geodetic(*r, deg=False)
-    up = np.array([np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)])
+    lat, lon, h = ecef_to_lat_lon_h(*r)
+    cl = math.cos(lat)
+    up = np.array([cl * math.cos(lon), cl * math.sin(lon), math.sin(lat)])
     return -somigliana(lat, h) * up
 
 
@@ -111,7 +138,8 @@ def strapdown_ecef(r0, v0, c0, t, f_b, w_b):  # noqa: ANN001, ANN201
 
     def deriv(r, v, q, f, w):  # noqa: ANN001, ANN202
         c = quat_to_dcm(q)
-        dv = c @ f - 2 * np.cross(wie, v) + gravity_ecef(r)
+        coriolis = np.array([-OMEGA * v[1], OMEGA * v[0], 0.0])  # wie x v, wie = [0, 0, OMEGA]
+        dv = c @ f - 2 * coriolis + gravity_ecef(r)
         dq = 0.5 * quat_mul(q, np.concatenate([[0.0], w])) - 0.5 * quat_mul(qwie, q)
         return v, dv, dq
 
@@ -131,6 +159,17 @@ def strapdown_ecef(r0, v0, c0, t, f_b, w_b):  # noqa: ANN001, ANN201
         out_v.append(v.copy())
         out_c.append(quat_to_dcm(q))
     return np.array(out_r), np.array(out_v), np.array(out_c)
+
+
+def test_geodetic_closed_form_matches_pymap3d() -> None:
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        lat, lon, h = rng.uniform(-89.9, 89.9), rng.uniform(-180, 180), rng.uniform(-500, 20000)
+        x, y, z = pymap3d.geodetic2ecef(lat, lon, h)
+        got = ecef_to_lat_lon_h(x, y, z)
+        assert np.degrees(got[0]) == pytest.approx(lat, abs=1e-10)
+        assert np.degrees(got[1]) == pytest.approx(lon, abs=1e-10)
+        assert got[2] == pytest.approx(h, abs=1e-5)
 
 
 def truth_c_e_b(tr, i: int) -> np.ndarray:  # noqa: ANN001
