@@ -12,6 +12,8 @@ each takes a few seconds (import and load).
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
+from typing import Any
 
 
 def kernel() -> None:
@@ -35,26 +37,35 @@ def kernel() -> None:
         open_log(path, quiet=True)
 
 
-def engine() -> None:
+def feed(nav: Any, log: Any, after_imu: Callable[[int], None] | None = None) -> None:
+    """Push every sample of ``log`` into the Navigator ``nav`` in the pipeline's merged
+    order; ``after_imu(t_us)`` runs after each IMU sample."""
     from strapnav.ekf.events import averaged_mask
-    from strapnav.params import FilterParams
     from strapnav.pipeline.order import BARO, GPS, IMU, MAG, merged_order
-    from strapnav.pipeline.stream import Navigator
-    from strapnav.sim import simulate
 
-    log = simulate("multirotor", seed=0, duration_s=20.0, imu_rate_hz=50.0).log
-    nav = Navigator(FilterParams(), rate_hz=10.0, year=2025.0)
     sid, ix = merged_order(log)
     avg = averaged_mask(log.imu)
     for s, i in zip(sid.tolist(), ix.tolist(), strict=True):
         if s == IMU:
-            nav.push_imu(int(log.imu.t_us[i]), log.imu.gyro[i], log.imu.accel[i], bool(avg[i]))
+            t = int(log.imu.t_us[i])
+            nav.push_imu(t, log.imu.gyro[i], log.imu.accel[i], bool(avg[i]))
+            if after_imu is not None:
+                after_imu(t)
         elif s == GPS:
             nav.push_gps(log.gps.select(slice(i, i + 1)))
         elif s == MAG:
             nav.push_mag(int(log.mag.t_us[i]), log.mag.field_b[i])
         elif s == BARO:
             nav.push_baro(int(log.baro.t_us[i]), float(log.baro.alt_m[i]))
+
+
+def engine() -> None:
+    from strapnav.params import FilterParams
+    from strapnav.pipeline.stream import Navigator
+    from strapnav.sim import simulate
+
+    nav = Navigator(FilterParams(), rate_hz=10.0, year=2025.0)
+    feed(nav, simulate("multirotor", seed=0, duration_s=20.0, imu_rate_hz=50.0).log)
     if nav.ekf is not None:
         nav.ekf.flush()
     nav.solution()

@@ -19,11 +19,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import chi2
 
-from strapnav.ekf.events import averaged_mask
+from _warm import feed
 from strapnav.ekf.state import ATT, E_ATT, E_VEL, VEL
 from strapnav.frames import wrap_pi
 from strapnav.params import FilterParams
-from strapnav.pipeline.order import BARO, GPS, IMU, MAG, merged_order
 from strapnav.pipeline.stream import Navigator
 from strapnav.sim import SimErrors, simulate
 
@@ -48,30 +47,23 @@ def _run(seed: int) -> tuple[np.ndarray, np.ndarray]:
     r = simulate("multirotor", seed=seed, duration_s=DURATION_S, imu_rate_hz=50.0)
     log, truth = r.log, r.truth
     nav = Navigator(_sim_params(), rate_hz=10.0, year=2025.0)
-    sid, ix = merged_order(log)
-    avg = averaged_mask(log.imu)
     want = (truth.t_us[0] + EPOCHS_S * 1e6).astype(np.int64)
-    out_att, out_vel = [], []
-    j = 0
-    for s, i in zip(sid.tolist(), ix.tolist(), strict=True):
-        if s == IMU:
-            t = int(log.imu.t_us[i])
-            nav.push_imu(t, log.imu.gyro[i], log.imu.accel[i], bool(avg[i]))
-            if j < want.size and t >= want[j] and nav.ekf is not None:
-                k = int(np.searchsorted(truth.t_us, t))
-                ekf = nav.ekf
-                ekf.flush()
-                e_att = wrap_pi(ekf.x[ATT] - truth.euler[k])
-                e_vel = ekf.x[VEL] - truth.vel_ned[k]
-                out_att.append(e_att @ np.linalg.solve(ekf.P[E_ATT, E_ATT], e_att))
-                out_vel.append(e_vel @ np.linalg.solve(ekf.P[E_VEL, E_VEL], e_vel))
-                j += 1
-        elif s == GPS:
-            nav.push_gps(log.gps.select(slice(i, i + 1)))
-        elif s == MAG:
-            nav.push_mag(int(log.mag.t_us[i]), log.mag.field_b[i])
-        elif s == BARO:
-            nav.push_baro(int(log.baro.t_us[i]), float(log.baro.alt_m[i]))
+    out_att: list[float] = []
+    out_vel: list[float] = []
+
+    def at_epoch(t: int) -> None:
+        j = len(out_att)
+        if j < want.size and t >= want[j] and nav.ekf is not None:
+            k = int(np.searchsorted(truth.t_us, t))
+            ekf = nav.ekf
+            ekf.flush()
+            e_att = wrap_pi(ekf.x[ATT] - truth.euler[k])
+            e_vel = ekf.x[VEL] - truth.vel_ned[k]
+            out_att.append(e_att @ np.linalg.solve(ekf.P[E_ATT, E_ATT], e_att))
+            out_vel.append(e_vel @ np.linalg.solve(ekf.P[E_VEL, E_VEL], e_vel))
+
+    feed(nav, log, at_epoch)
+    j = len(out_att)
     assert j == want.size, "the filter must be running at every epoch"
     return np.array(out_att), np.array(out_vel)
 
