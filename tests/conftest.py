@@ -24,8 +24,8 @@ def pytest_configure(config: pytest.Config) -> None:
     if hasattr(config, "workerinput") or os.environ.get("STRAPNAV_NO_NUMBA") or os.environ.get("STRAPNAV_NO_WARM"):
         return  # a worker (the controller warmed up), or nothing to compile
     t0 = time.monotonic()
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")]))
-    procs = [subprocess.Popen([sys.executable, str(ROOT / "tests" / "_warm.py"), part], env=env,
+    # the installed strapnav, as the tests import it
+    procs = [subprocess.Popen([sys.executable, str(ROOT / "tests" / "_warm.py"), part],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
              for part in ("kernel", "engine")]
     for p in procs:

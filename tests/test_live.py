@@ -456,9 +456,8 @@ def test_udp_stream_into_live_equals_replay(flight, udp_noloss) -> None:  # noqa
     _assert_csv_equals_replay(read_solution_csv(udp_noloss["csv"]), flight["replay"])
 
 
-@pytest.mark.parametrize(("name", "transport"), [("PHX_2018-09-17_16-44-06.tlog", "tcp"),
-                                               ("UAVLV_vtol.tlog", "tcp")])
-def test_low_rate_real_tlog_streamed_live_equals_replay(name: str, transport: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize("name", ["PHX_2018-09-17_16-44-06.tlog", "UAVLV_vtol.tlog"])
+def test_low_rate_real_tlog_streamed_live_equals_replay(name: str, tmp_path: Path) -> None:
     """The two low-rate telemetry logs (0.9 and 3.8 Hz IMU; PHX with an autopilot reboot,
     a divergence and fixes without usable stamps), streamed at 200x with no loss: the
     live CSV is replay's row for row, and the summary counts are replay's. Over TCP:
@@ -470,15 +469,13 @@ def test_low_rate_real_tlog_streamed_live_equals_replay(name: str, transport: st
     path = shared_log(name)
     sol = replay(open_log(path, quiet=True))
     csv = tmp_path / "live.csv"
-    port = _free_port() if transport == "udp" else _free_tcp_port()
+    port = _free_tcp_port()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    here, there = (f"udpin:127.0.0.1:{port}", f"udpout:127.0.0.1:{port}") if transport == "udp" else \
-        (f"tcp:127.0.0.1:{port}", f"tcpin:127.0.0.1:{port}")
+    here, there = f"tcp:127.0.0.1:{port}", f"tcpin:127.0.0.1:{port}"
     stream = subprocess.Popen(_cli("stream", str(path), there, "--speed", "200", "--wait-timeout", "40"),
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
-        if transport == "tcp":
-            _wait_line(stream, "streaming", 30)  # the server listens before live connects
+        _wait_line(stream, "streaming", 30)  # the server listens before live connects
         # --no-request: the stand-in would otherwise thin bursts to the requested rates
         live = subprocess.run(_cli("live", here, "-o", str(csv), "--idle-exit", "2", "--heartbeat-timeout", "40",
                                    "--no-request"), capture_output=True, text=True, timeout=120, env=env)

@@ -13,11 +13,12 @@ import pytest
 from strapnav.io import live as L
 
 
-def _pair() -> tuple[socket.socket, L._TcpClient]:
+def _pair() -> tuple[socket.socket, L.Link]:
+    """(the server's end, a ``tcp:`` Link connected to it)."""
     srv = socket.socket()
     srv.bind(("127.0.0.1", 0))
     srv.listen(1)
-    client = L._TcpClient("127.0.0.1", srv.getsockname()[1])
+    client = L.Link(L.parse_connection(f"tcp:127.0.0.1:{srv.getsockname()[1]}"))
     conn, _ = srv.accept()
     srv.close()
     return conn, client
@@ -61,14 +62,15 @@ def test_tcp_sender_close_loses_nothing_while_the_reader_keeps_writing(size: int
     th.start()
     t_end = time.monotonic() + 3.0
     while time.monotonic() < t_end:  # busy for 3 s: writes a heartbeat, reads nothing
-        client.write(b"heartbeat")
+        client.send_raw(b"heartbeat")
         time.sleep(0.25)
+    sock = client.conn.port
     if size < 64 << 10:
-        assert L._peer_half_closed(client.port)  # the FIN is here, behind unread data
-    assert _read_all(client.port) == size
+        assert L._peer_half_closed(sock)  # the FIN is here, behind unread data
+    assert _read_all(sock) == size
     th.join(timeout=30)
     assert not th.is_alive()
-    client.port.close()
+    sock.close()
 
 
 @pytest.mark.parametrize("kind", ["udpin", "udpout"])

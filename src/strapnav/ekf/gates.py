@@ -12,6 +12,7 @@ bisection to full double precision. ``tests/test_gates.py`` checks it against
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 
 def chi2_cdf(x: float, dof: int) -> float:
@@ -37,8 +38,10 @@ def chi2_cdf(x: float, dof: int) -> float:
     return min(1.0, math.erf(math.sqrt(half)) - math.sqrt(2.0 * x / math.pi) * math.exp(-half) * tail)
 
 
+@lru_cache(maxsize=64)
 def chi2_ppf(p: float, dof: int) -> float:
-    """The ``p`` quantile (0 <= p < 1) of a chi-square with ``dof`` degrees of freedom."""
+    """The ``p`` quantile (0 <= p < 1) of a chi-square with ``dof`` degrees of freedom
+    (cached: every replay packs the same few gates, and ``tune`` replays hundreds of times)."""
     if not 0.0 <= p < 1.0:
         raise ValueError(f"p must be in [0, 1), not {p!r}")
     if p == 0.0:

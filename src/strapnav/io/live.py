@@ -183,8 +183,6 @@ class _TcpClient:
         return data
 
     def write(self, buf: bytes) -> None:
-        if _peer_half_closed(self.port):
-            return  # the peer is leaving: a write would reset the connection
         try:
             self.port.send(buf)
         except (BlockingIOError, InterruptedError):
@@ -387,8 +385,8 @@ class Link:
                 # straight to the (non-blocking) descriptor: mavserial.write prints to
                 # stdout on errors, and pyserial's write blocks while the far end is full
                 os.write(self.conn.port.fileno(), buf)
-            elif self.spec.kind == "tcpin" and _peer_half_closed(self.conn.port):
-                return  # the client is leaving: a write would reset the connection
+            elif self.spec.kind in ("tcp", "tcpin") and _peer_half_closed(self.conn.port):
+                return  # the peer is leaving: a write would reset the connection
             else:
                 self.conn.write(buf)
         except (BlockingIOError, InterruptedError):
