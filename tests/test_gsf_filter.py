@@ -10,6 +10,8 @@ import pytest
 
 from strapnav.ekf.state import (
     E_BG,
+    E_PITCH,
+    E_ROLL,
     E_YAW,
     FLAG_NAMES,
     FLAG_YAW_RESET,
@@ -18,7 +20,7 @@ from strapnav.ekf.state import (
     N_ERROR,
     N_NOMINAL,
 )
-from strapnav.ekf.step import reset_yaw
+from strapnav.ekf.step import YAW_RESET_TILT_VAR, reset_yaw
 from strapnav.output import (
     CSV_COLUMNS,
     EXTRA_COLUMNS,
@@ -64,13 +66,36 @@ def test_reset_jacobian_matches_explicit_form() -> None:
     bg = np.array([1e-3, -2e-3, 3e-3])
     x2, P2 = x.copy(), P.copy()
     d = reset_yaw(x2, P2, math.radians(-170.0), 0.01, bg, 1e-6)
-    np.testing.assert_allclose(P2, want, atol=1e-15)
+    np.testing.assert_allclose(P2, want, atol=1e-15)  # tilt variances above the floor: kept
     assert d == pytest.approx(math.radians(20.0))  # the short way round
     assert x2[I_YAW] == pytest.approx(math.radians(-170.0))
     np.testing.assert_array_equal(x2[I_BG0:I_BG0 + 3], bg)
     keep = np.ones(N_NOMINAL, bool)
     keep[[I_YAW, I_BG0, I_BG0 + 1, I_BG0 + 2]] = False
     np.testing.assert_array_equal(x2[keep], x[keep])  # velocity is not rotated
+
+
+def test_reset_widens_a_narrow_tilt_variance_only() -> None:
+    """A tilt variance below YAW_RESET_TILT_VAR is raised to it (a PSD increment of the
+    diagonal: P+ = J P J^T + Q + D, D >= 0); everything else is as without the floor."""
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(N_ERROR, N_ERROR))
+    s = np.ones(N_ERROR)
+    s[[E_ROLL, E_PITCH]] = 1e-3  # roll/pitch sigma ~ 1e-3 rad: far below the floor
+    P = (a * s[:, None]) @ (a * s[:, None]).T + np.diag(s**2)
+    x = np.zeros(N_NOMINAL)
+    J = np.eye(N_ERROR)
+    J[E_YAW, :] = 0.0
+    J[E_BG, :] = 0.0
+    want = J @ P @ J.T
+    want[E_YAW, E_YAW] = 0.01
+    want[E_BG, E_BG] = np.eye(3) * 1e-6
+    assert P[E_ROLL, E_ROLL] < YAW_RESET_TILT_VAR and P[E_PITCH, E_PITCH] < YAW_RESET_TILT_VAR
+    want[E_ROLL, E_ROLL] = want[E_PITCH, E_PITCH] = YAW_RESET_TILT_VAR
+    P2 = P.copy()
+    reset_yaw(x, P2, 0.3, 0.01, np.zeros(3), 1e-6)
+    np.testing.assert_allclose(P2, want, atol=1e-15)
+    assert np.linalg.eigvalsh(P2).min() > 0.0
 
 
 def test_no_magnetometer_aligns_from_gsf_in_flight() -> None:
@@ -151,3 +176,21 @@ def test_heading_step_in_flight_is_reset_within_5_s() -> None:
     assert 60.0 < t_reset <= 65.0
     assert np.max(np.abs(err[t >= t_reset])) <= 10.0
     assert np.max(np.abs(err[t < 60.0][-100:])) < 5.0  # fine before the step
+
+
+def test_fixed_wing_compass_step_in_a_bank_is_reset() -> None:
+    """A 45 deg compass step at 60 s while the fixed wing banks (body z near the field,
+    so the step first shows as a few hundredths of a gauss): 3-axis fusion absorbs it
+    slowly. The magnetometer detector's angle is two combined sigmas (at least 5 deg),
+    not the full reset angle, so the yaw is reset while it is still within 10 deg
+    (before: a reset ~80 s later, after errors up to 19 deg)."""
+    r = simulate("fixedwing", seed=1, duration_s=90.0, imu_rate_hz=50.0,
+                 errors=SimErrors(mag_failure_s=60.0, mag_failure_deg=45.0))
+    sol = replay(r.log, FilterParams(), rate_hz=10.0)
+    t, err, _ = _yaw_err_deg(sol, r.truth)
+    flagged = (sol.flags & FLAG_YAW_RESET) != 0
+    assert sol.yaw_resets == 1
+    t_reset = t[np.argmax(flagged)]
+    assert 60.0 < t_reset <= 85.0
+    assert np.max(np.abs(err[t >= 60.0])) <= 10.0
+    assert np.max(np.abs(err[t >= t_reset])) <= 5.0

@@ -107,6 +107,7 @@ from .state import (
     W_HIST_I,
     W_HIST_N,
     W_LAST_YAW_RESET,
+    W_MAG_DIS_SINCE,
     W_MAG_NIS,
     W_MAG_OFF,
     W_MAG_T,
@@ -144,6 +145,10 @@ VEL_NIS_TAU_S = 1.0
 MAG_DISAGREE_S = 1.0
 #: ... over this (a healthy field gives 0.01-0.15 per dof on the shared logs)
 MAG_BAD_NIS = 1.0
+#: ... and the GSF yaw is this many combined 1-sigmas (GSF and filter) from the filter's,
+#: at least MAG_FAR_MIN [rad]
+MAG_FAR_K = 2.0
+MAG_FAR_MIN = math.radians(5.0)
 NO_TIME = -1e18
 
 
@@ -155,6 +160,7 @@ def new_memory(gsf0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, 
     w[W_VEL_T] = NO_TIME
     w[W_VEL_BAD_SINCE] = -1.0
     w[W_YAW_DIS_SINCE] = -1.0
+    w[W_MAG_DIS_SINCE] = -1.0
     w[W_LAST_YAW_RESET] = NO_TIME
     w[W_GSF_YAW_T] = NO_TIME
     w[W_MAG_T] = NO_TIME
@@ -181,6 +187,10 @@ def replace_variance(P: np.ndarray, e: int, var: float) -> None:
     P[e, e] = var
 
 
+#: roll and pitch variance after a yaw reset, at least [rad^2] (the levelling sigma, 2.9 deg)
+YAW_RESET_TILT_VAR = 0.05**2
+
+
 @jit
 def reset_yaw(x: np.ndarray, P: np.ndarray, yaw: float, var: float, bg: np.ndarray, bg_var: float) -> float:
     """Set the yaw to ``yaw`` (variance ``var``) and the gyro bias to ``bg`` (variance
@@ -197,6 +207,11 @@ def reset_yaw(x: np.ndarray, P: np.ndarray, yaw: float, var: float, bg: np.ndarr
     d = wrap(yaw - x[I_YAW])
     x[I_YAW] = wrap(x[I_YAW] + d)
     replace_variance(P, E_YAW, var)
+    # the tilt was corrupted too while the yaw was wrong (accelerations resolved in the
+    # wrong directions): its variance is widened, a PSD increment of the diagonal, so that
+    # the next GPS velocities correct the tilt rather than turn the new yaw away again
+    for e in (E_ROLL, E_PITCH):
+        P[e, e] = max(P[e, e], YAW_RESET_TILT_VAR)
     for i in range(3):
         x[I_BG0 + i] = bg[i]
         replace_variance(P, E_BG0 + i, bg_var)
@@ -325,7 +340,16 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
         w[W_YAW_DIS_SINCE] = -1.0
     elif w[W_YAW_DIS_SINCE] < 0.0:
         w[W_YAW_DIS_SINCE] = t_s
-    if p[P_YAW_RESET] == 0.0 or not far:
+    # the magnetometer detector's angle: apart by MAG_FAR_K combined sigmas (at least
+    # MAG_FAR_MIN, at most the reset angle), so that a compass error the 3-axis states
+    # absorb part of is caught before the yaw is a full reset angle off
+    lim = min(p[P_YAW_RESET_ANGLE], max(MAG_FAR_MIN, MAG_FAR_K * math.sqrt(sd * sd + P[E_YAW, E_YAW])))
+    far_mag = good and abs(d) > lim
+    if not far_mag:
+        w[W_MAG_DIS_SINCE] = -1.0
+    elif w[W_MAG_DIS_SINCE] < 0.0:
+        w[W_MAG_DIS_SINCE] = t_s
+    if p[P_YAW_RESET] == 0.0 or not (far or far_mag):
         return False
     after = p[P_YAW_RESET_AFTER]
     vel_bad = w[W_VEL_BAD_SINCE] >= 0.0 and t_s - w[W_VEL_BAD_SINCE] >= after
@@ -333,8 +357,8 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
            and w[W_VEL_NIS] > DISAGREE_MIN_NIS)
     # 3. the magnetometer itself: its 3-axis innovations stay large (a heading step, a
     #    new interference) while the GSF disagrees with the filter's yaw
-    mag_bad = (t_s - w[W_MAG_T] < 1.0 and w[W_MAG_NIS] > MAG_BAD_NIS and w[W_YAW_DIS_SINCE] >= 0.0
-               and t_s - w[W_YAW_DIS_SINCE] >= MAG_DISAGREE_S)
+    mag_bad = (t_s - w[W_MAG_T] < 1.0 and w[W_MAG_NIS] > MAG_BAD_NIS and w[W_MAG_DIS_SINCE] >= 0.0
+               and t_s - w[W_MAG_DIS_SINCE] >= MAG_DISAGREE_S)
     dis = dis or mag_bad
     if not (vel_bad or dis):
         return False
@@ -348,6 +372,7 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     w[W_MAG_OFF] = 1.0
     w[W_VEL_BAD_SINCE] = -1.0
     w[W_YAW_DIS_SINCE] = -1.0
+    w[W_MAG_DIS_SINCE] = -1.0
     w[W_VEL_NIS] = 0.0
     return True
 
