@@ -125,8 +125,17 @@ class MagParams:
     earth_walk: float = 1e-4
     #: random walk of the body bias (hard iron) states [gauss/sqrt(s)]
     bias_walk: float = 1e-5
-    #: initial 1-sigma of each earth-field component about the World Magnetic Model [gauss]
+    #: initial 1-sigma of each earth-field component [gauss]: about the World Magnetic
+    #: Model, or, with ``earth_from_measurement``, on top of the part the unknown bias
+    #: puts into the measured field
     earth_sigma: float = 0.02
+    #: take the initial earth-field strength and inclination from the levelled
+    #: magnetometer at the alignment (the declination still from the WMM or
+    #: ``declination``) when they contradict the WMM's beyond ``earth_gate``; false:
+    #: always the WMM's
+    earth_from_measurement: bool = True
+    #: chi-square gate probability (2 dof) of that test
+    earth_gate: float = 0.999
     #: initial 1-sigma of each bias component, as a fraction of the field intensity
     bias_sigma_frac: float = 0.05
     #: the field is "disturbed" (heading-only fusion) when the bias-corrected field norm

@@ -42,6 +42,7 @@ from ..frames import level_from_specific_force
 from ..params import FilterParams
 from .aiding.mag import magnetic_heading
 from .events import Origin
+from .gates import chi2_ppf
 from .gsf import gsf_fuse_velocity, gsf_new, gsf_output, gsf_step
 from .model import C_nv_b, euler_rate, wrap
 from .packing import gsf_cfg
@@ -63,7 +64,9 @@ from .state import (
     E_MAG_EARTH,
     E_POS,
     E_POS0,
+    E_TILT,
     E_VEL,
+    E_YAW,
     GSF_MODELS,
     MAG_EARTH,
     N_AUX,
@@ -101,6 +104,16 @@ class _Fix:
     sigma_v: float
 
 
+def levelled_field(m_b: np.ndarray, roll: float, pitch: float, declination: float) -> np.ndarray:
+    """NED earth field [gauss] with the strength and inclination of body field ``m_b``
+    levelled at ``roll``/``pitch`` and the given declination [rad]."""
+    from ..geomag import field_ned
+
+    m_l = C_nv_b(roll, pitch, 0.0) @ np.asarray(m_b, dtype=np.float64)
+    h = math.hypot(m_l[0], m_l[1])
+    return np.array(field_ned(float(np.linalg.norm(m_l)), math.atan2(m_l[2], h), declination))
+
+
 class Aligner:
     """Feed samples in time order; ``result`` is set once the filter can start."""
 
@@ -129,6 +142,8 @@ class Aligner:
         self._declination_set = False
         #: WMM (intensity [gauss], inclination [rad]) at the origin, when known
         self._wmm: tuple[float, float] | None = None
+        #: NIS (2 dof) of the magnetometer sample's field against the WMM's at the alignment
+        self.earth_field_nis = math.nan
         # EKF-GSF bank: runs from the first good fix on (both paths see the same samples
         # from there), on the same settings as the filter's
         self._gsf_on = bool(params.gsf.use)
@@ -255,20 +270,111 @@ class Aligner:
         self._wmm = (intensity, inclination)
         self._declination_set = True
 
-    def _earth_field(self) -> np.ndarray:
-        """Initial NED earth field [gauss] of the 3-axis magnetometer states: the WMM's
-        intensity and inclination at the origin with the declination in use; without
-        the WMM (declination not automatic), those of the latest levelled sample."""
+    def _earth_field(self) -> tuple[np.ndarray, bool]:
+        """Initial NED earth field [gauss] of the 3-axis magnetometer states, and whether
+        it was taken from the measurement.
+
+        The WMM's strength and inclination at the origin, with the declination in use,
+        unless the magnetometer sample contradicts them: with
+        ``mag.earth_from_measurement``, when the levelled sample's field
+        (:func:`levelled_field`) differs from the WMM's by more than the chi-square
+        gate ``mag.earth_gate`` (2 dof: strength along the horizontal, and vertical)
+        allows for the bias prior, the tilt's and ``mag.earth_sigma``, the sample's
+        strength and inclination are taken instead (PX4 EKF2 always sets its
+        earth-field states from the measurement). The WMM then does not describe the
+        field this sensor sees: scale errors, a local anomaly (ERLE copter: 0.31 gauss
+        measured, 0.46 WMM). Without the WMM the sample's are taken."""
         from ..geomag import field_ned
 
-        if self._wmm is not None:
-            return np.array(field_ned(self._wmm[0], self._wmm[1], self.params.mag.declination))
+        mp = self.params.mag
         if self._mag is None:
-            return np.zeros(3)
-        m_l = C_nv_b(self._att[0], self._att[1], 0.0) @ self._mag[1]
-        intensity = float(np.linalg.norm(m_l))
-        return np.array(field_ned(intensity, math.atan2(m_l[2], math.hypot(m_l[0], m_l[1])),
-                                  self.params.mag.declination))
+            if self._wmm is None:
+                return np.zeros(3), False
+            return np.array(field_ned(self._wmm[0], self._wmm[1], mp.declination)), False
+        m_meas = levelled_field(self._mag[1], self._att[0], self._att[1], mp.declination)
+        if self._wmm is None:
+            return m_meas, True
+        m_wmm = np.array(field_ned(self._wmm[0], self._wmm[1], mp.declination))
+        if not mp.earth_from_measurement:
+            return m_wmm, False
+        jac = self._field_jacobians(field=True, yaw=False)
+        ip = self.params.init
+        s_b = mp.bias_sigma_frac * max(float(np.linalg.norm(m_wmm)), 0.25)
+        cov = (s_b**2 * jac[:3, :3] @ jac[:3, :3].T + ip.tilt_sigma**2 * jac[:3, 3:] @ jac[:3, 3:].T
+               + mp.earth_sigma**2 * np.eye(3))
+        u = np.array([math.cos(mp.declination), math.sin(mp.declination), 0.0])
+        basis = np.column_stack([u, [0.0, 0.0, 1.0]])  # both fields lie in this plane
+        r = basis.T @ (m_meas - m_wmm)
+        nis = float(r @ np.linalg.solve(basis.T @ cov @ basis, r))
+        self.earth_field_nis = nis
+        if nis > chi2_ppf(mp.earth_gate, 2):
+            return m_meas, True
+        return m_wmm, False
+
+    def _field_jacobians(self, field: bool, yaw: bool) -> np.ndarray:
+        """(4, 5) derivatives of the sample's levelled field (rows 0-2, NED) and heading
+        (row 3) by the body field (columns 0-2) and roll/pitch (3-4), central
+        differences of :func:`levelled_field` and :func:`magnetic_heading`."""
+        assert self._mag is not None
+        m_b = self._mag[1]
+        roll, pitch = float(self._att[0]), float(self._att[1])
+        decl = self.params.mag.declination
+
+        def f(mb: np.ndarray, r: float, p: float) -> np.ndarray:
+            out = np.zeros(4)
+            if field:
+                out[:3] = levelled_field(mb, r, p, decl)
+            if yaw:
+                x = np.zeros(N_NOMINAL)
+                x[ATT] = [r, p, 0.0]
+                out[3] = magnetic_heading(x, mb)
+            return out
+
+        d = 1e-7
+        jac = np.zeros((4, 5))
+        for k in range(5):
+            e = np.zeros(5)
+            e[k] = d
+            diff = f(m_b + e[:3], roll + e[3], pitch + e[4]) - f(m_b - e[:3], roll - e[3], pitch - e[4])
+            diff[3] = wrap(diff[3])
+            jac[:, k] = diff / (2 * d)
+        return jac
+
+    def _mag_covariance(self, P: np.ndarray, field_measured: bool, yaw_measured: bool) -> None:
+        """Cross-covariances of an alignment that used the magnetometer sample.
+
+        The earth field taken from the sample (``field_measured``) and the heading taken
+        from it (``yaw_measured``) hold the sample's bias ``b`` and the aligned tilt's
+        error ``e_t``: ``e_m = A b + J e_t``, ``e_yaw = G b + K e_t``, with ``A, G`` the
+        derivatives by the body field and ``J, K`` by roll/pitch (central differences of
+        the very functions used), while the bias state's error is ``-b``. These are
+        linear maps of independent errors, so ``P`` stays positive definite: e.g.
+        ``P_mm = A P_bb A^T + J P_tt J^T + earth_sigma^2 I``, ``P_mb = -A P_bb``,
+        ``P_mt = J P_tt``, ``P_yb = -G P_bb``; the yaw variance stays at least its
+        prior (``init.yaw_sigma_mag``)."""
+        if self._mag is None or not (field_measured or yaw_measured):
+            return
+        jac = self._field_jacobians(field_measured, yaw_measured)
+        rows = ([E_MAG_EARTH.start + i for i in range(3)] if field_measured else []) + ([E_YAW] if yaw_measured else [])
+        sel = ([0, 1, 2] if field_measured else []) + ([3] if yaw_measured else [])
+        L = jac[sel]  # errors of the rows = L_b b + L_t e_t
+        l_b, l_t = L[:, :3], L[:, 3:]
+        bias = [E_MAG_BIAS.start + i for i in range(3)]
+        tilt = [E_TILT.start, E_TILT.start + 1]
+        p_bb = P[np.ix_(bias, bias)].copy()
+        p_tt = P[np.ix_(tilt, tilt)].copy()
+        block = l_b @ p_bb @ l_b.T + l_t @ p_tt @ l_t.T
+        prior = np.diag(P)[rows].copy()  # earth_sigma^2 (noise, declination), yaw prior
+        for i, r in enumerate(rows):
+            if r == E_YAW:
+                block[i, i] = max(block[i, i], prior[i])  # the heading prior is the floor
+            else:
+                block[i, i] += prior[i]
+        P[np.ix_(rows, rows)] = block
+        P[np.ix_(rows, bias)] = -l_b @ p_bb
+        P[np.ix_(bias, rows)] = P[np.ix_(rows, bias)].T
+        P[np.ix_(rows, tilt)] = l_t @ p_tt
+        P[np.ix_(tilt, rows)] = P[np.ix_(rows, tilt)].T
 
     def _try_heading(self, t_us: int) -> InitialState | None:
         self._declination()
@@ -318,7 +424,7 @@ class Aligner:
         x[VEL] = vel
         x[ATT] = [self._att[0], self._att[1], wrap(yaw0 + self._att[2])]
         x[BG] = self._bg
-        x[MAG_EARTH] = self._earth_field()  # the bias (MAG_BIAS) starts at 0
+        x[MAG_EARTH], field_measured = self._earth_field()  # the bias (MAG_BIAS) starts at 0
         P = np.zeros((N_ERROR, N_ERROR))
         sig = np.zeros(N_ERROR)
         sig[E_POS] = [fix.sigma_h, fix.sigma_h, fix.sigma_v]
@@ -333,6 +439,7 @@ class Aligner:
         sig[E_MAG_EARTH] = mp.earth_sigma
         sig[E_MAG_BIAS] = mp.bias_sigma_frac * max(float(np.linalg.norm(x[MAG_EARTH])), 0.25)
         np.fill_diagonal(P, sig**2)
+        self._mag_covariance(P, field_measured, source == "magnetometer")
         # the fix = position + GPS error state: the position inherits the error state's
         # variance with a negative cross-covariance (x = fix, error state = 0)
         for i in range(3):

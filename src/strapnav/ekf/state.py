@@ -72,6 +72,7 @@ I_MF0, I_MB0 = I_MFN, I_MBX
 E_POS = slice(E_N, E_D + 1)
 E_VEL = slice(E_VN, E_VD + 1)
 E_ATT = slice(E_ROLL, E_YAW + 1)
+E_TILT = slice(E_ROLL, E_PITCH + 1)  #: roll and pitch
 E_BA = slice(E_BAX, E_BAZ + 1)
 E_BG = slice(E_BGX, E_BGZ + 1)
 E_GPS_BIAS = slice(E_GBN, E_GBD + 1)
