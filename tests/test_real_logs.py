@@ -432,6 +432,30 @@ def test_copter_gate(name: str, channel: str) -> None:
     assert value <= THRESHOLDS[channel], f"{name} {channel}: RMS {value:.3f} > {THRESHOLDS[channel]}"
 
 
+@pytest.mark.parametrize(("name", "max_yaw"), [("PHX_2018-09-17_16-44-06.tlog", 60.0),
+                                              ("PXRS_esc_status_log.ulg", 30.0)])
+def test_no_gsf_yaw_reset_on_sparse_imu(name: str, max_yaw: float) -> None:
+    """Below 20 Hz (PHX 0.9 Hz, PXRS 8.6 Hz) the GSF's resets are off: with them the
+    yaw ended 110 and 150 deg from the autopilot's (RMS), without them 48 and 18 deg
+    (loosely bounded, as all attitude on these logs; the limits keep them from flipping)."""
+    from strapnav.compare import compare, comparison_window
+
+    log, sol = replayed(name, whole=True)
+    assert sol.yaw_resets == 0
+    w = comparison_window(sol, log)
+    yaw = compare(sol, log, skip_s=w.skip_s, until_s=w.until_s).stats()["yaw_deg"][0]
+    assert yaw <= max_yaw, f"{name}: yaw RMS {yaw:.1f} deg"
+
+
+def test_erle_copter_yaw_within_3_deg_of_the_dcm() -> None:
+    """Issue 9's gate for ERLE (yaw vs ATT <= 3 deg RMS). Its magnetometer sees 0.31
+    gauss where the WMM has 0.46, so the earth field starts from the sample's strength
+    and inclination (mag.earth_from_measurement); from the WMM's the RMS was 3.85 deg."""
+    value, n = gate_value("ERLE_pxf_copter_5-12-2014_218.BIN", "yaw_deg")
+    assert n > 100
+    assert value <= 3.0, f"ERLE yaw RMS {value:.2f} deg"
+
+
 def test_after_a_crash_sigma_and_flags_tell_the_truth() -> None:
     """DKLA tumbles at 239.1 s (|gyro| > 10 rad/s, |accel| ~108 m/s^2) and lies on the
     ground after it. The solution must not run away from GPS while claiming metres:

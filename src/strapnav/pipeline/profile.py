@@ -7,7 +7,11 @@ live link both have before the filter starts, so both derive the same parameters
 (the live session holds its first samples until then):
 
 * below :data:`LOW_RATE_HZ` the between-sample motion terms are raised to the robust
-  1-sigma of the sample-to-sample changes of specific force and body rate;
+  1-sigma of the sample-to-sample changes of specific force and body rate, and the
+  emergency yaw reset from the EKF-GSF is off (``gsf.reset``): the bank's velocity
+  prediction from such samples misses the manoeuvres between them, and its resets
+  turned PHX's (0.9 Hz) yaw 110 deg and PXRS's (8.6 Hz) 150 deg from the autopilot's,
+  against 48 and 18 deg without them;
 * below ``imu.min_strapdown_rate_hz`` the filter runs in sparse mode (no specific-force
   integration, a level prior; velocity a random walk that covers manoeuvring).
 """
@@ -54,6 +58,7 @@ def apply_profile(params: FilterParams, t_us: np.ndarray, gyro: np.ndarray, acce
         sg = float(1.4826 * np.median(np.abs(dg - np.median(dg, axis=0))))
         params.imu.accel_motion = max(params.imu.accel_motion, sa)
         params.imu.gyro_motion = max(params.imu.gyro_motion, sg)
+        params.gsf.reset = False
     if rate < params.imu.min_strapdown_rate_hz:
         params.imu.sparse = True
         # velocity between fixes: a random walk that covers manoeuvring (~3 m/s^2)
