@@ -9,12 +9,16 @@ import numpy as np
 import pytest
 
 from strapnav.ekf.state import (
+    E_BAX,
+    E_BAY,
     E_BG,
     E_PITCH,
     E_ROLL,
     E_YAW,
     FLAG_NAMES,
     FLAG_YAW_RESET,
+    I_BAX,
+    I_BAY,
     I_BG0,
     I_YAW,
     N_ERROR,
@@ -50,7 +54,8 @@ def fault_run():
 
 
 def test_reset_jacobian_matches_explicit_form() -> None:
-    """P+ = J P J^T + diag(var_yaw, var_bg) with J = I minus the yaw and gyro-bias rows."""
+    """P+ = J P J^T + diag(var_yaw, var_bg, var_ba) with J = I minus the yaw, gyro-bias
+    and horizontal accelerometer-bias rows."""
     rng = np.random.default_rng(3)
     a = rng.normal(size=(N_ERROR, N_ERROR))
     P = a @ a.T + np.eye(N_ERROR)
@@ -59,19 +64,22 @@ def test_reset_jacobian_matches_explicit_form() -> None:
     J = np.eye(N_ERROR)
     J[E_YAW, :] = 0.0
     J[E_BG, :] = 0.0
+    J[[E_BAX, E_BAY], :] = 0.0
     Q = np.zeros((N_ERROR, N_ERROR))
     Q[E_YAW, E_YAW] = 0.01
     Q[E_BG, E_BG] = np.eye(3) * 1e-6
+    Q[E_BAX, E_BAX] = Q[E_BAY, E_BAY] = 0.04
     want = J @ P @ J.T + Q
     bg = np.array([1e-3, -2e-3, 3e-3])
     x2, P2 = x.copy(), P.copy()
-    d = reset_yaw(x2, P2, math.radians(-170.0), 0.01, bg, 1e-6)
+    d = reset_yaw(x2, P2, math.radians(-170.0), 0.01, bg, 1e-6, 0.04)
     np.testing.assert_allclose(P2, want, atol=1e-15)  # tilt variances above the floor: kept
     assert d == pytest.approx(math.radians(20.0))  # the short way round
     assert x2[I_YAW] == pytest.approx(math.radians(-170.0))
     np.testing.assert_array_equal(x2[I_BG0:I_BG0 + 3], bg)
+    assert x2[I_BAX] == x2[I_BAY] == 0.0
     keep = np.ones(N_NOMINAL, bool)
-    keep[[I_YAW, I_BG0, I_BG0 + 1, I_BG0 + 2]] = False
+    keep[[I_YAW, I_BG0, I_BG0 + 1, I_BG0 + 2, I_BAX, I_BAY]] = False
     np.testing.assert_array_equal(x2[keep], x[keep])  # velocity is not rotated
 
 
@@ -87,13 +95,15 @@ def test_reset_widens_a_narrow_tilt_variance_only() -> None:
     J = np.eye(N_ERROR)
     J[E_YAW, :] = 0.0
     J[E_BG, :] = 0.0
+    J[[E_BAX, E_BAY], :] = 0.0
     want = J @ P @ J.T
     want[E_YAW, E_YAW] = 0.01
     want[E_BG, E_BG] = np.eye(3) * 1e-6
+    want[E_BAX, E_BAX] = want[E_BAY, E_BAY] = 0.04
     assert P[E_ROLL, E_ROLL] < YAW_RESET_TILT_VAR and P[E_PITCH, E_PITCH] < YAW_RESET_TILT_VAR
     want[E_ROLL, E_ROLL] = want[E_PITCH, E_PITCH] = YAW_RESET_TILT_VAR
     P2 = P.copy()
-    reset_yaw(x, P2, 0.3, 0.01, np.zeros(3), 1e-6)
+    reset_yaw(x, P2, 0.3, 0.01, np.zeros(3), 1e-6, 0.04)
     np.testing.assert_allclose(P2, want, atol=1e-15)
     assert np.linalg.eigvalsh(P2).min() > 0.0
 
@@ -156,6 +166,10 @@ def test_engine_carries_the_bank_and_matches_kernel() -> None:
                  errors=SimErrors(mag_failure_s=0.0, mag_failure_deg=90.0))
     sol = replay(r.log, FilterParams(), rate_hz=10.0)
     assert sol.yaw_resets == 1
+    # the issue's bound after the reset (measured 8.2 deg; 11.3 before the tilt and
+    # accelerometer-bias parts of the reset)
+    t, err, _ = _yaw_err_deg(sol, r.truth)
+    assert np.max(np.abs(err[t >= t[np.argmax((sol.flags & FLAG_YAW_RESET) != 0)]])) <= 10.0
     s2 = replay(r.log, FilterParams(), rate_hz=10.0, engine="filterpy")
     np.testing.assert_array_equal(s2.flags, sol.flags)
     np.testing.assert_allclose(s2.gsf, sol.gsf, atol=1e-6, equal_nan=True)

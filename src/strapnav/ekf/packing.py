@@ -45,8 +45,9 @@ P_YAW_RESET_BG_SIGMA = 55  #: gyro-bias 1-sigma after a yaw reset (init.gyro_bia
 #: sigma scale on the GSF 1-sigma, chi-square gate
 P_GSF_YAW_PERIOD, P_GSF_YAW_SCALE, P_GATE_GSF_YAW = 56, 57, 58
 P_YAW_RESET_DISAGREE = 59  #: seconds of GSF disagreement that reset the yaw
+P_YAW_RESET_BA_SIGMA = 60  #: horizontal accelerometer-bias 1-sigma after a yaw reset (init.accel_bias_sigma) [m/s^2]
 #: the GSF tuning array (:func:`strapnav.ekf.gsf.gsf_config`, N_CFG entries) from here
-P_GSF_CFG = 60
+P_GSF_CFG = 61
 N_P = P_GSF_CFG + N_CFG
 
 def pack(params: FilterParams) -> np.ndarray:
@@ -110,6 +111,7 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_YAW_RESET_MAX] = sp.max_resets
     p[P_YAW_RESET_SPACING] = sp.reset_spacing_s
     p[P_YAW_RESET_BG_SIGMA] = params.init.gyro_bias_sigma
+    p[P_YAW_RESET_BA_SIGMA] = params.init.accel_bias_sigma
     p[P_GSF_YAW_PERIOD] = 1.0 / sp.heading_rate_hz if sp.use and sp.heading_rate_hz > 0 else 0.0
     p[P_GSF_YAW_SCALE] = sp.heading_sigma_scale
     p[P_GATE_GSF_YAW] = chi2_ppf(mp.gate, 1)

@@ -49,6 +49,7 @@ from .packing import (
     P_YAW_RESET,
     P_YAW_RESET_AFTER,
     P_YAW_RESET_ANGLE,
+    P_YAW_RESET_BA_SIGMA,
     P_YAW_RESET_BG_SIGMA,
     P_YAW_RESET_DISAGREE,
     P_YAW_RESET_MAX,
@@ -64,6 +65,8 @@ from .state import (
     A_RESETS,
     A_YAW_CONFIRMED,
     E_ATT0,
+    E_BAX,
+    E_BAY,
     E_BG0,
     E_N,
     E_PITCH,
@@ -82,6 +85,8 @@ from .state import (
     FLAG_YAW_RESET,
     GSF_MODELS,
     GSF_SIZE,
+    I_BAX,
+    I_BAY,
     I_BG0,
     I_PITCH,
     I_VD,
@@ -192,18 +197,21 @@ YAW_RESET_TILT_VAR = 0.05**2
 
 
 @jit
-def reset_yaw(x: np.ndarray, P: np.ndarray, yaw: float, var: float, bg: np.ndarray, bg_var: float) -> float:
-    """Set the yaw to ``yaw`` (variance ``var``) and the gyro bias to ``bg`` (variance
-    ``bg_var`` per axis); returns the yaw change [rad].
+def reset_yaw(x: np.ndarray, P: np.ndarray, yaw: float, var: float, bg: np.ndarray, bg_var: float,
+              ba_var: float) -> float:
+    """Set the yaw to ``yaw`` (variance ``var``), the gyro bias to ``bg`` (variance
+    ``bg_var`` per axis) and the horizontal accelerometer bias (body x, y) to 0
+    (variance ``ba_var``); returns the yaw change [rad].
 
-    Reset Jacobian: the new yaw and gyro bias do not depend on the old state, so ``J``
-    is the identity with the yaw and gyro-bias rows zeroed, and
-    ``P <- J P J^T + diag(var, bg_var ...)``: those variances are replaced and their
-    cross-covariances zeroed. The gyro bias is replaced too because the one learnt while
-    the yaw was wrong turns the yaw away again (seen: 2.5 deg/s on a simulated flight
-    with a compass 90 deg off). Roll and pitch stay as they are; the velocity is not
-    rotated here (the yaw watch then sets it to the GPS fix:
-    :func:`reset_horizontal_velocity`)."""
+    Reset Jacobian: the new yaw and biases do not depend on the old state, so ``J`` is
+    the identity with those rows zeroed, and ``P <- J P J^T + diag(var, bg_var ...,
+    ba_var ...)``: those variances are replaced and their cross-covariances zeroed.
+    The biases are replaced because the ones learnt while the yaw was wrong turn the
+    yaw away again (gyro: 2.5 deg/s on a simulated flight with a compass 90 deg off;
+    accelerometer: the wrongly resolved accelerations). Roll and pitch keep their
+    values; their variances are raised to at least ``YAW_RESET_TILT_VAR`` (a PSD
+    increment). The velocity is not rotated here (the yaw watch then sets it to the
+    GPS fix: :func:`reset_horizontal_velocity`)."""
     d = wrap(yaw - x[I_YAW])
     x[I_YAW] = wrap(x[I_YAW] + d)
     replace_variance(P, E_YAW, var)
@@ -212,6 +220,12 @@ def reset_yaw(x: np.ndarray, P: np.ndarray, yaw: float, var: float, bg: np.ndarr
     # the next GPS velocities correct the tilt rather than turn the new yaw away again
     for e in (E_ROLL, E_PITCH):
         P[e, e] = max(P[e, e], YAW_RESET_TILT_VAR)
+    # the horizontal accelerometer bias learnt under the wrong yaw absorbed the wrongly
+    # resolved accelerations (fixed wing seed 3: 0.15 m/s^2 against 0.005): it restarts
+    # at 0 with its initial variance ``ba_var``, the same reset Jacobian
+    for e, i in ((E_BAX, I_BAX), (E_BAY, I_BAY)):
+        x[i] = 0.0
+        replace_variance(P, e, ba_var)
     for i in range(3):
         x[I_BG0 + i] = bg[i]
         replace_variance(P, E_BG0 + i, bg_var)
@@ -365,7 +379,7 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     if w[W_YAW_RESETS] >= p[P_YAW_RESET_MAX] or t_s - w[W_LAST_YAW_RESET] < p[P_YAW_RESET_SPACING]:
         return False
     g = w[W_GSF:W_GSF + GSF_SIZE]
-    reset_yaw(x, P, yaw, sd * sd, gsf_gyro_bias(g), p[P_YAW_RESET_BG_SIGMA] ** 2)
+    reset_yaw(x, P, yaw, sd * sd, gsf_gyro_bias(g), p[P_YAW_RESET_BG_SIGMA] ** 2, p[P_YAW_RESET_BA_SIGMA] ** 2)
     reset_horizontal_velocity(x, P, z, R)
     w[W_YAW_RESETS] += 1.0
     w[W_LAST_YAW_RESET] = t_s
