@@ -9,8 +9,8 @@ The filter is given the simulator's own noise values (IMU white noise and bias w
 the magnetometer's field noise), as a consistency test must: the defaults are sized
 for real vehicles (accelerometer noise 4x, magnetometer 25x the simulator's) and give
 mean NEES 0.61 (attitude) and 1.70 (velocity) here, below the band, i.e. conservative.
-With the simulator's values the grand means were 3.89 and 2.64 (band 2.02-4.16); per
-seed, attitude NEES ranges 0.7-13.6 (the hard iron is estimated, the magnetometer's
+With the simulator's values the grand means were 3.96 and 2.65 (band 2.02-4.16); per
+seed, attitude NEES ranges 0.8-13.6 (the hard iron is estimated, the magnetometer's
 field noise is taken as the only magnetometer error), so the per-epoch run mean of the
 attitude is above the band's top at about a quarter of the epochs."""
 
