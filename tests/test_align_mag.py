@@ -99,10 +99,15 @@ def test_start_covariance_matches_a_monte_carlo_of_the_nonlinear_functions(measu
            E_MAG_BIAS.start, E_MAG_BIAS.start + 1, E_MAG_BIAS.start + 2, E_TILT.start, E_TILT.start + 1]
     model = P[np.ix_(idx, idx)].copy()
     # the model adds priors the Monte-Carlo does not draw: earth_sigma^2 on the field
-    # (declination, noise) and a yaw variance of at least init.yaw_sigma_mag^2
-    model[0:3, 0:3] -= np.eye(3) * p.mag.earth_sigma**2 if measured else model[0:3, 0:3]
+    # (declination, noise) and a yaw variance of at least init.yaw_sigma_mag^2 (the yaw
+    # variance itself is therefore not compared)
     model[3, 3] = mc[3, 3]
-    if not measured:
+    if measured:
+        model[0:3, 0:3] -= np.eye(3) * p.mag.earth_sigma**2
+    else:
+        # the WMM field holds no part of the sample: no cross-covariance with anything
+        # (model rows 0-2 must be zero off the field block; the block is the WMM prior)
+        model[0:3, 0:3] = 0.0
         mc[0:3, :] = 0.0
         mc[:, 0:3] = 0.0
     scale = np.sqrt(np.outer(np.diag(mc) + 1e-30, np.diag(mc) + 1e-30))

@@ -53,6 +53,20 @@ def fault_run():
     return r, replay(r.log, FilterParams(), rate_hz=10.0)
 
 
+def _reset_explicit(P: np.ndarray, var: float, bg_var: float, ba_var: float) -> np.ndarray:
+    """J P J^T + diag(var_yaw, var_bg, var_ba), J = I minus the yaw, gyro-bias and
+    horizontal accelerometer-bias rows."""
+    J = np.eye(N_ERROR)
+    J[E_YAW, :] = 0.0
+    J[E_BG, :] = 0.0
+    J[[E_BAX, E_BAY], :] = 0.0
+    Q = np.zeros((N_ERROR, N_ERROR))
+    Q[E_YAW, E_YAW] = var
+    Q[E_BG, E_BG] = np.eye(3) * bg_var
+    Q[E_BAX, E_BAX] = Q[E_BAY, E_BAY] = ba_var
+    return J @ P @ J.T + Q
+
+
 def test_reset_jacobian_matches_explicit_form() -> None:
     """P+ = J P J^T + diag(var_yaw, var_bg, var_ba) with J = I minus the yaw, gyro-bias
     and horizontal accelerometer-bias rows."""
@@ -61,15 +75,7 @@ def test_reset_jacobian_matches_explicit_form() -> None:
     P = a @ a.T + np.eye(N_ERROR)
     x = rng.normal(size=N_NOMINAL)
     x[I_YAW] = math.radians(170.0)
-    J = np.eye(N_ERROR)
-    J[E_YAW, :] = 0.0
-    J[E_BG, :] = 0.0
-    J[[E_BAX, E_BAY], :] = 0.0
-    Q = np.zeros((N_ERROR, N_ERROR))
-    Q[E_YAW, E_YAW] = 0.01
-    Q[E_BG, E_BG] = np.eye(3) * 1e-6
-    Q[E_BAX, E_BAX] = Q[E_BAY, E_BAY] = 0.04
-    want = J @ P @ J.T + Q
+    want = _reset_explicit(P, 0.01, 1e-6, 0.04)
     bg = np.array([1e-3, -2e-3, 3e-3])
     x2, P2 = x.copy(), P.copy()
     d = reset_yaw(x2, P2, math.radians(-170.0), 0.01, bg, 1e-6, 0.04)
@@ -92,14 +98,7 @@ def test_reset_widens_a_narrow_tilt_variance_only() -> None:
     s[[E_ROLL, E_PITCH]] = 1e-3  # roll/pitch sigma ~ 1e-3 rad: far below the floor
     P = (a * s[:, None]) @ (a * s[:, None]).T + np.diag(s**2)
     x = np.zeros(N_NOMINAL)
-    J = np.eye(N_ERROR)
-    J[E_YAW, :] = 0.0
-    J[E_BG, :] = 0.0
-    J[[E_BAX, E_BAY], :] = 0.0
-    want = J @ P @ J.T
-    want[E_YAW, E_YAW] = 0.01
-    want[E_BG, E_BG] = np.eye(3) * 1e-6
-    want[E_BAX, E_BAX] = want[E_BAY, E_BAY] = 0.04
+    want = _reset_explicit(P, 0.01, 1e-6, 0.04)
     assert P[E_ROLL, E_ROLL] < YAW_RESET_TILT_VAR and P[E_PITCH, E_PITCH] < YAW_RESET_TILT_VAR
     want[E_ROLL, E_ROLL] = want[E_PITCH, E_PITCH] = YAW_RESET_TILT_VAR
     P2 = P.copy()

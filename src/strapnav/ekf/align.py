@@ -114,6 +114,19 @@ def levelled_field(m_b: np.ndarray, roll: float, pitch: float, declination: floa
     return np.array(field_ned(float(np.linalg.norm(m_l)), math.atan2(m_l[2], h), declination))
 
 
+def mag_bias_sigma(params: FilterParams, field_n: np.ndarray) -> float:
+    """Initial 1-sigma of each body-bias (hard iron) component [gauss]: ``mag.bias_sigma_frac``
+    of the field's intensity (at least 0.25 gauss)."""
+    return params.mag.bias_sigma_frac * max(float(np.linalg.norm(field_n)), 0.25)
+
+
+def propagated_cov(L: np.ndarray, p_bb: np.ndarray, p_tt: np.ndarray) -> np.ndarray:
+    """Covariance of ``L_b b + L_t e_t`` (``L = [L_b | L_t]``, columns body field x/y/z
+    then roll/pitch) for independent bias ``b`` and tilt error ``e_t``."""
+    l_b, l_t = L[:, :3], L[:, 3:]
+    return l_b @ p_bb @ l_b.T + l_t @ p_tt @ l_t.T
+
+
 class Aligner:
     """Feed samples in time order; ``result`` is set once the filter can start."""
 
@@ -270,7 +283,7 @@ class Aligner:
         self._wmm = (intensity, inclination)
         self._declination_set = True
 
-    def _earth_field(self) -> tuple[np.ndarray, bool]:
+    def _earth_field(self, jac: np.ndarray | None) -> tuple[np.ndarray, bool]:
         """Initial NED earth field [gauss] of the 3-axis magnetometer states, and whether
         it was taken from the measurement.
 
@@ -283,11 +296,12 @@ class Aligner:
         strength and inclination are taken instead (PX4 EKF2 always sets its
         earth-field states from the measurement). The WMM then does not describe the
         field this sensor sees: scale errors, a local anomaly (ERLE copter: 0.31 gauss
-        measured, 0.46 WMM). Without the WMM the sample's are taken."""
+        measured, 0.46 WMM). Without the WMM the sample's are taken. ``jac``:
+        :meth:`_field_jacobians` of the sample (None without one)."""
         from ..geomag import field_ned
 
         mp = self.params.mag
-        if self._mag is None:
+        if self._mag is None or jac is None:
             if self._wmm is None:
                 return np.zeros(3), False
             return np.array(field_ned(self._wmm[0], self._wmm[1], mp.declination)), False
@@ -297,11 +311,8 @@ class Aligner:
         m_wmm = np.array(field_ned(self._wmm[0], self._wmm[1], mp.declination))
         if not mp.earth_from_measurement:
             return m_wmm, False
-        jac = self._field_jacobians(field=True, yaw=False)
-        ip = self.params.init
-        s_b = mp.bias_sigma_frac * max(float(np.linalg.norm(m_wmm)), 0.25)
-        cov = (s_b**2 * jac[:3, :3] @ jac[:3, :3].T + ip.tilt_sigma**2 * jac[:3, 3:] @ jac[:3, 3:].T
-               + mp.earth_sigma**2 * np.eye(3))
+        s_b, s_t = mag_bias_sigma(self.params, m_wmm), self.params.init.tilt_sigma
+        cov = propagated_cov(jac[:3], s_b**2 * np.eye(3), s_t**2 * np.eye(2)) + mp.earth_sigma**2 * np.eye(3)
         u = np.array([math.cos(mp.declination), math.sin(mp.declination), 0.0])
         basis = np.column_stack([u, [0.0, 0.0, 1.0]])  # both fields lie in this plane
         r = basis.T @ (m_meas - m_wmm)
@@ -311,7 +322,7 @@ class Aligner:
             return m_meas, True
         return m_wmm, False
 
-    def _field_jacobians(self, field: bool, yaw: bool) -> np.ndarray:
+    def _field_jacobians(self) -> np.ndarray:
         """(4, 5) derivatives of the sample's levelled field (rows 0-2, NED) and heading
         (row 3) by the body field (columns 0-2) and roll/pitch (3-4), central
         differences of :func:`levelled_field` and :func:`magnetic_heading`."""
@@ -321,14 +332,9 @@ class Aligner:
         decl = self.params.mag.declination
 
         def f(mb: np.ndarray, r: float, p: float) -> np.ndarray:
-            out = np.zeros(4)
-            if field:
-                out[:3] = levelled_field(mb, r, p, decl)
-            if yaw:
-                x = np.zeros(N_NOMINAL)
-                x[ATT] = [r, p, 0.0]
-                out[3] = magnetic_heading(x, mb)
-            return out
+            x = np.zeros(N_NOMINAL)
+            x[ATT] = [r, p, 0.0]
+            return np.append(levelled_field(mb, r, p, decl), magnetic_heading(x, mb))
 
         d = 1e-7
         jac = np.zeros((4, 5))
@@ -340,7 +346,8 @@ class Aligner:
             jac[:, k] = diff / (2 * d)
         return jac
 
-    def _mag_covariance(self, P: np.ndarray, field_measured: bool, yaw_measured: bool) -> None:
+    def _mag_covariance(self, P: np.ndarray, jac: np.ndarray | None, field_measured: bool,
+                        yaw_measured: bool) -> None:
         """Cross-covariances of an alignment that used the magnetometer sample.
 
         The earth field taken from the sample (``field_measured``) and the heading taken
@@ -351,19 +358,17 @@ class Aligner:
         linear maps of independent errors, so ``P`` stays positive definite: e.g.
         ``P_mm = A P_bb A^T + J P_tt J^T + earth_sigma^2 I``, ``P_mb = -A P_bb``,
         ``P_mt = J P_tt``, ``P_yb = -G P_bb``; the yaw variance stays at least its
-        prior (``init.yaw_sigma_mag``)."""
-        if self._mag is None or not (field_measured or yaw_measured):
+        prior (``init.yaw_sigma_mag``). ``jac``: :meth:`_field_jacobians`."""
+        if jac is None or not (field_measured or yaw_measured):
             return
-        jac = self._field_jacobians(field_measured, yaw_measured)
         rows = ([E_MAG_EARTH.start + i for i in range(3)] if field_measured else []) + ([E_YAW] if yaw_measured else [])
         sel = ([0, 1, 2] if field_measured else []) + ([3] if yaw_measured else [])
         L = jac[sel]  # errors of the rows = L_b b + L_t e_t
-        l_b, l_t = L[:, :3], L[:, 3:]
         bias = [E_MAG_BIAS.start + i for i in range(3)]
         tilt = [E_TILT.start, E_TILT.start + 1]
         p_bb = P[np.ix_(bias, bias)].copy()
         p_tt = P[np.ix_(tilt, tilt)].copy()
-        block = l_b @ p_bb @ l_b.T + l_t @ p_tt @ l_t.T
+        block = propagated_cov(L, p_bb, p_tt)
         prior = np.diag(P)[rows].copy()  # earth_sigma^2 (noise, declination), yaw prior
         for i, r in enumerate(rows):
             if r == E_YAW:
@@ -371,9 +376,9 @@ class Aligner:
             else:
                 block[i, i] += prior[i]
         P[np.ix_(rows, rows)] = block
-        P[np.ix_(rows, bias)] = -l_b @ p_bb
+        P[np.ix_(rows, bias)] = -L[:, :3] @ p_bb
         P[np.ix_(bias, rows)] = P[np.ix_(rows, bias)].T
-        P[np.ix_(rows, tilt)] = l_t @ p_tt
+        P[np.ix_(rows, tilt)] = L[:, 3:] @ p_tt
         P[np.ix_(tilt, rows)] = P[np.ix_(rows, tilt)].T
 
     def _try_heading(self, t_us: int) -> InitialState | None:
@@ -424,7 +429,8 @@ class Aligner:
         x[VEL] = vel
         x[ATT] = [self._att[0], self._att[1], wrap(yaw0 + self._att[2])]
         x[BG] = self._bg
-        x[MAG_EARTH], field_measured = self._earth_field()  # the bias (MAG_BIAS) starts at 0
+        jac = self._field_jacobians() if self._mag is not None else None
+        x[MAG_EARTH], field_measured = self._earth_field(jac)  # the bias (MAG_BIAS) starts at 0
         P = np.zeros((N_ERROR, N_ERROR))
         sig = np.zeros(N_ERROR)
         sig[E_POS] = [fix.sigma_h, fix.sigma_h, fix.sigma_v]
@@ -437,9 +443,9 @@ class Aligner:
         sig[E_BARO_BIAS] = fix.sigma_v  # replaced at the first baro sample
         mp = self.params.mag
         sig[E_MAG_EARTH] = mp.earth_sigma
-        sig[E_MAG_BIAS] = mp.bias_sigma_frac * max(float(np.linalg.norm(x[MAG_EARTH])), 0.25)
+        sig[E_MAG_BIAS] = mag_bias_sigma(self.params, x[MAG_EARTH])
         np.fill_diagonal(P, sig**2)
-        self._mag_covariance(P, field_measured, source == "magnetometer")
+        self._mag_covariance(P, jac, field_measured, source == "magnetometer")
         # the fix = position + GPS error state: the position inherits the error state's
         # variance with a negative cross-covariance (x = fix, error state = 0)
         for i in range(3):

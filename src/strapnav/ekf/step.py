@@ -305,6 +305,21 @@ def low_pass_nis(w: np.ndarray, i_val: int, i_t: int, t_s: float, v: float) -> N
 
 
 @jit
+def track_since(w: np.ndarray, i: int, on: bool, t_s: float) -> None:
+    """``w[i]``: since when the condition ``on`` has held [s] (-1 while it does not)."""
+    if not on:
+        w[i] = -1.0
+    elif w[i] < 0.0:
+        w[i] = t_s
+
+
+@jit
+def held_for(w: np.ndarray, i: int, t_s: float, duration: float) -> bool:
+    """The condition tracked in ``w[i]`` (:func:`track_since`) has held ``duration`` [s]."""
+    return w[i] >= 0.0 and t_s - w[i] >= duration
+
+
+@jit
 def mag_watch(w: np.ndarray, t_s: float, nis_dof: float) -> None:
     """Low-pass the 3-axis magnetometer's NIS per dof (accepted or not) for the yaw
     watch's third detector."""
@@ -329,9 +344,12 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     3. the GSF and the filter disagree for ``MAG_DISAGREE_S`` while the 3-axis
        magnetometer's own low-passed NIS per dof is over ``MAG_BAD_NIS``: a heading
        step in flight, which 3-axis fusion would otherwise absorb within seconds.
+       "Disagree" here is ``MAG_FAR_K`` combined 1-sigmas (GSF and filter), at least
+       ``MAG_FAR_MIN`` and at most ``P_YAW_RESET_ANGLE``: 3-axis fusion absorbs part of
+       a compass error, so the yaw may never be a full reset angle off.
 
-    Any of them, with the GSF ready, its 1-sigma below ``P_YAW_RESET_SD`` and its yaw
-    more than ``P_YAW_RESET_ANGLE`` from the filter's, resets the yaw (:func:`reset_yaw`,
+    Any of them, with the GSF ready, its 1-sigma below ``P_YAW_RESET_SD`` and its yaw at
+    least detector 3's angle from the filter's, resets the yaw (:func:`reset_yaw`,
     variance from the GSF, the gyro bias from the bank's) and the horizontal velocity
     (:func:`reset_horizontal_velocity`). The magnetometer, which the reset has shown
     to be wrong, is no longer fused after it."""
@@ -340,41 +358,27 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     if not accepted:
         v = max(v, 2.0 * thr)
     low_pass_nis(w, W_VEL_NIS, W_VEL_T, t_s, v)
-    if w[W_VEL_NIS] <= thr:
-        w[W_VEL_BAD_SINCE] = -1.0
-    elif w[W_VEL_BAD_SINCE] < 0.0:
-        w[W_VEL_BAD_SINCE] = t_s
+    track_since(w, W_VEL_BAD_SINCE, w[W_VEL_NIS] > thr, t_s)
     yaw, sd, ready = gsf_output(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG])
     d = wrap(yaw - x[I_YAW])
     good = ready and sd < p[P_YAW_RESET_SD]
     far = good and abs(d) > p[P_YAW_RESET_ANGLE]
     if good:
         aux[A_YAW_CONFIRMED] = 0.0 if far else 1.0
-    if not far:
-        w[W_YAW_DIS_SINCE] = -1.0
-    elif w[W_YAW_DIS_SINCE] < 0.0:
-        w[W_YAW_DIS_SINCE] = t_s
-    # the magnetometer detector's angle: apart by MAG_FAR_K combined sigmas (at least
-    # MAG_FAR_MIN, at most the reset angle), so that a compass error the 3-axis states
-    # absorb part of is caught before the yaw is a full reset angle off
+    track_since(w, W_YAW_DIS_SINCE, far, t_s)
+    # detector 3's angle (at most the reset angle, so ``far`` implies ``far_mag``)
     lim = min(p[P_YAW_RESET_ANGLE], max(MAG_FAR_MIN, MAG_FAR_K * math.sqrt(sd * sd + P[E_YAW, E_YAW])))
     far_mag = good and abs(d) > lim
-    if not far_mag:
-        w[W_MAG_DIS_SINCE] = -1.0
-    elif w[W_MAG_DIS_SINCE] < 0.0:
-        w[W_MAG_DIS_SINCE] = t_s
-    if p[P_YAW_RESET] == 0.0 or not (far or far_mag):
+    track_since(w, W_MAG_DIS_SINCE, far_mag, t_s)
+    if p[P_YAW_RESET] == 0.0 or not far_mag:
         return False
-    after = p[P_YAW_RESET_AFTER]
-    vel_bad = w[W_VEL_BAD_SINCE] >= 0.0 and t_s - w[W_VEL_BAD_SINCE] >= after
-    dis = (w[W_YAW_DIS_SINCE] >= 0.0 and t_s - w[W_YAW_DIS_SINCE] >= p[P_YAW_RESET_DISAGREE]
-           and w[W_VEL_NIS] > DISAGREE_MIN_NIS)
+    vel_bad = held_for(w, W_VEL_BAD_SINCE, t_s, p[P_YAW_RESET_AFTER])
+    dis = held_for(w, W_YAW_DIS_SINCE, t_s, p[P_YAW_RESET_DISAGREE]) and w[W_VEL_NIS] > DISAGREE_MIN_NIS
     # 3. the magnetometer itself: its 3-axis innovations stay large (a heading step, a
     #    new interference) while the GSF disagrees with the filter's yaw
-    mag_bad = (t_s - w[W_MAG_T] < 1.0 and w[W_MAG_NIS] > MAG_BAD_NIS and w[W_MAG_DIS_SINCE] >= 0.0
-               and t_s - w[W_MAG_DIS_SINCE] >= MAG_DISAGREE_S)
-    dis = dis or mag_bad
-    if not (vel_bad or dis):
+    mag_bad = t_s - w[W_MAG_T] < 1.0 and w[W_MAG_NIS] > MAG_BAD_NIS and held_for(w, W_MAG_DIS_SINCE, t_s,
+                                                                                  MAG_DISAGREE_S)
+    if not (vel_bad or dis or mag_bad):
         return False
     if w[W_YAW_RESETS] >= p[P_YAW_RESET_MAX] or t_s - w[W_LAST_YAW_RESET] < p[P_YAW_RESET_SPACING]:
         return False
