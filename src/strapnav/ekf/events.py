@@ -128,10 +128,13 @@ class Events:
             return cls.empty()
         return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in _EVENT_FIELDS))
 
+    def order(self) -> np.ndarray:
+        """The indices that put the rows in :data:`EVENT_ORDER`."""
+        return np.lexsort(tuple(getattr(self, f) for f in reversed(EVENT_ORDER)))
+
     def sorted(self) -> Events:
         """In :data:`EVENT_ORDER`."""
-        order = np.lexsort(tuple(getattr(self, f) for f in reversed(EVENT_ORDER)))
-        return self.select(order)
+        return self.select(self.order())
 
     def select(self, mask: np.ndarray) -> Events:
         if mask.dtype == np.bool_ and mask.all():

@@ -113,19 +113,24 @@ def kalman_update(
     # M H^T = P H^T - K (S - R), so entry (i, j) is P_ij - sum_a K_ia (P H^T)_ja + G_ia K_ja
     # with G = P H^T - K S: zero for the exact gain P H^T S^-1, so G carries what
     # rounding in K leaves (what the Joseph form guards against).
+    # (the sums run over a in the same order as written above; the loops are arranged
+    # so that the innermost one runs along a row of P, with K and P H^T transposed)
     G = np.empty((n, m))
+    Kt = np.empty((m, n))
+    PHtt = np.empty((m, n))
     for i in range(n):
         for a in range(m):
             v = PHt[i, a]
             for b in range(m):
                 v -= K[i, b] * S[b, a]
             G[i, a] = v
+            Kt[a, i] = K[i, a]
+            PHtt[a, i] = PHt[i, a]
     for i in range(n):
-        for j in range(i, n):
-            v = P[i, j]
-            for a in range(m):
-                v -= K[i, a] * PHt[j, a] + G[i, a] * K[j, a]
-            P[i, j] = v
+        for a in range(m):
+            kia, gia = K[i, a], G[i, a]
+            for j in range(i, n):
+                P[i, j] -= kia * PHtt[a, j] + gia * Kt[a, j]
     for i in range(n):
         for j in range(i):
             P[i, j] = P[j, i]

@@ -35,11 +35,13 @@ from ..errors import NoUsableData
 from ..params import FilterParams
 from ..sensors import SensorLog
 from .epochs import output_mask
-from .order import GPS, IMU, MAG, merged_order
+from .order import BARO, GPS, IMU, MAG, merged_order
 from .profile import log_specific
 from .solution import Solution
 
 ProgressFn = Callable[[float], None]
+#: merged samples handed to the aligner per batch (converted to Python ints together)
+ALIGN_CHUNK = 4096
 
 
 def align_log(log: SensorLog, params: FilterParams, origin_llh: np.ndarray | None = None,
@@ -66,33 +68,45 @@ def align_log(log: SensorLog, params: FilterParams, origin_llh: np.ndarray | Non
     # Offline, wait as long as it takes for a heading (a vehicle may sit on the ground
     # for minutes); only if the whole log never gives one, start right after levelling
     # with the fallback heading, rather than not at all.
+    # Before start_us the aligner only takes magnetometer samples (IMU samples are
+    # skipped, and no good fix is that early): they are handed over without walking the
+    # whole merged order, which the alignment usually leaves soon after start_us.
+    imu_t = log.imu.t_us
+    t_merged = np.empty(len(sid), dtype=np.int64)
+    for k, stream in ((GPS, log.gps), (MAG, log.mag), (BARO, log.baro), (IMU, log.imu)):
+        if stream is not None and len(stream):
+            sel = sid == k
+            t_merged[sel] = stream.t_us[ix[sel]]
+    begin = int(np.searchsorted(t_merged, start_us, side="left"))
     for max_wait in (float("inf"), 0.0):
         al = Aligner(params, origin_llh, max_wait_s=max_wait, year=log_year(log))
-        for s, i in zip(sid.tolist(), ix.tolist(), strict=True):
-            if s == IMU:
-                t = int(log.imu.t_us[i])
-                if t < start_us:
-                    continue
-                res = al.add_imu(t, float(dt[i]), gm[i], am[i], log.imu.gyro[i], log.imu.accel[i])
-                if res is not None:
-                    return res, i
-            elif s == GPS:
-                if good[i]:
-                    al.add_gps(int(gps.t_us[i]), llh[i], vel[i], int(vdim[i]), float(sh[i]), float(sv[i]),
-                              float(ss[i]))
-            elif s == MAG and use_mag:
-                assert log.mag is not None
+        if use_mag:
+            assert log.mag is not None
+            for i in ix[:begin][sid[:begin] == MAG].tolist():
                 al.add_mag(int(log.mag.t_us[i]), log.mag.field_b[i])
+        for c0 in range(begin, len(sid), ALIGN_CHUNK):
+            for s, i in zip(sid[c0:c0 + ALIGN_CHUNK].tolist(), ix[c0:c0 + ALIGN_CHUNK].tolist(), strict=True):
+                if s == IMU:
+                    res = al.add_imu(int(imu_t[i]), float(dt[i]), gm[i], am[i], log.imu.gyro[i], log.imu.accel[i])
+                    if res is not None:
+                        return res, i
+                elif s == GPS:
+                    if good[i]:
+                        al.add_gps(int(gps.t_us[i]), llh[i], vel[i], int(vdim[i]), float(sh[i]), float(sv[i]),
+                                  float(ss[i]))
+                elif s == MAG and use_mag:
+                    assert log.mag is not None
+                    al.add_mag(int(log.mag.t_us[i]), log.mag.field_b[i])
     raise NoUsableData(
         f"{log.meta.get('path', 'log')}: the filter could not be initialised "
         "(not enough IMU data around the GPS fixes)"
     )
 
 
-def build_events(log: SensorLog, params: FilterParams, init: InitialState) -> Events:
-    """Every aiding source's events after the alignment point, in processing order."""
-    ev = aiding.log_events(log, init.origin, params)
-    return ev.select(ev.t_arr > init.t_us)
+def build_events(log: SensorLog, params: FilterParams, init: InitialState, until_us: int | None = None) -> Events:
+    """Every aiding source's events after the alignment point (and available by
+    ``until_us``), in processing order."""
+    return aiding.log_events(log, init.origin, params, after_us=init.t_us, until_us=until_us)
 
 
 def replay(
@@ -185,8 +199,7 @@ def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, eng
         t = log.imu.t_us[k0:]
         dt, gm, am = dt_all[k0:].copy(), gm_all[k0:], am_all[k0:]
         dt[0] = 0.0
-        ev = build_events(log, params, init)
-        ev = ev.select(ev.t_arr <= t[-1])
+        ev = build_events(log, params, init, until_us=int(t[-1]))
         ev_k = np.searchsorted(t, ev.t_arr, side="left").astype(np.int64)
         # the sources' rate limits, applied ahead of the loop on the same step times
         keep = due_mask(t[ev_k], ev.kind, init.aux0, p)

@@ -60,9 +60,21 @@ SOURCES: tuple[Source, ...] = (
 assert sorted(k for s in SOURCES for k in s.kinds) == list(range(len(KIND_NAMES)))
 
 
-def log_events(log: SensorLog, origin: Origin, params: FilterParams) -> Events:
-    """Every source's events of a whole log, in processing order."""
-    return Events.concat([s.events(log, origin, params) for s in SOURCES]).sorted()
+def log_events(log: SensorLog, origin: Origin, params: FilterParams, after_us: int | None = None,
+               until_us: int | None = None) -> Events:
+    """Every source's events of a whole log, in processing order; with ``after_us`` /
+    ``until_us`` only those available (``t_arr``) after / at or before them."""
+    ev = Events.concat([s.events(log, origin, params) for s in SOURCES])
+    order = ev.order()
+    if after_us is not None or until_us is not None:
+        t = ev.t_arr[order]
+        keep = np.ones(t.shape[0], dtype=np.bool_)
+        if after_us is not None:
+            keep &= t > after_us
+        if until_us is not None:
+            keep &= t <= until_us
+        order = order[keep]
+    return ev.select(order)
 
 
 # ------------------------------------------------------------- dispatchers
