@@ -191,12 +191,13 @@ def test_heading_step_in_flight_is_reset_within_5_s() -> None:
     assert np.max(np.abs(err[t < 60.0][-100:])) < 5.0  # fine before the step
 
 
-def test_fixed_wing_compass_step_in_a_bank_is_reset() -> None:
+def test_fixed_wing_compass_step_in_a_bank_is_reset_within_5_s() -> None:
     """A 45 deg compass step at 60 s while the fixed wing banks (body z near the field,
-    so the step first shows as a few hundredths of a gauss): 3-axis fusion absorbs it
-    slowly. The magnetometer detector's angle is two combined sigmas (at least 5 deg),
-    not the full reset angle, so the yaw is reset while it is still within 10 deg
-    (before: a reset ~80 s later, after errors up to 19 deg)."""
+    so the step first shows as a few hundredths of a gauss). 3-axis fusion takes it for
+    a new body bias, and the yaw is only 1-4 deg off for the next 15 s, so the GSF
+    cannot disagree yet; the step in the magnetometer's NIS (detector 4) resets the yaw
+    within 5 s (before it: a reset 19.4 s after the step; before the magnetometer
+    detector's angle was two combined sigmas, ~80 s, after errors up to 19 deg)."""
     r = simulate("fixedwing", seed=1, duration_s=90.0, imu_rate_hz=50.0,
                  errors=SimErrors(mag_failure_s=60.0, mag_failure_deg=45.0))
     sol = replay(r.log, FilterParams(), rate_hz=10.0)
@@ -204,6 +205,6 @@ def test_fixed_wing_compass_step_in_a_bank_is_reset() -> None:
     flagged = (sol.flags & FLAG_YAW_RESET) != 0
     assert sol.yaw_resets == 1
     t_reset = t[np.argmax(flagged)]
-    assert 60.0 < t_reset <= 85.0
+    assert 60.0 < t_reset <= 65.0
     assert np.max(np.abs(err[t >= 60.0])) <= 10.0
     assert np.max(np.abs(err[t >= t_reset])) <= 5.0

@@ -114,6 +114,7 @@ from .state import (
     W_LAST_YAW_RESET,
     W_MAG_DIS_SINCE,
     W_MAG_NIS,
+    W_MAG_NIS_BASE,
     W_MAG_OFF,
     W_MAG_T,
     W_VEL_BAD_SINCE,
@@ -154,6 +155,17 @@ MAG_BAD_NIS = 1.0
 #: at least MAG_FAR_MIN [rad]
 MAG_FAR_K = 2.0
 MAG_FAR_MIN = math.radians(5.0)
+#: the magnetometer-step detector: the 3-axis NIS per dof, low-passed over ~1 s, over
+#: MAG_STEP_NIS and MAG_STEP_RATIO times its usual level. The level follows the NIS down
+#: over MAG_BASE_DOWN_S and up over MAG_BASE_UP_S, so a sudden rise stays well above it
+#: for seconds. A compass turned by 30-45 deg in flight takes the ratio to 31-290 within
+#: 5 s on the simulated flights (5 seeds each of multirotor and fixed wing); flights
+#: without a fault stay at 0-1, a 30-deg disturbance ramped over 1 s at <= 11, and the
+#: shared real logs at <= 20 (DKLA) before their crashes
+MAG_STEP_NIS = 0.3
+MAG_STEP_RATIO = 25.0
+MAG_BASE_DOWN_S = 10.0
+MAG_BASE_UP_S = 120.0
 NO_TIME = -1e18
 
 
@@ -322,8 +334,13 @@ def held_for(w: np.ndarray, i: int, t_s: float, duration: float) -> bool:
 @jit
 def mag_watch(w: np.ndarray, t_s: float, nis_dof: float) -> None:
     """Low-pass the 3-axis magnetometer's NIS per dof (accepted or not) for the yaw
-    watch's third detector."""
-    low_pass_nis(w, W_MAG_NIS, W_MAG_T, t_s, nis_dof if math.isfinite(nis_dof) else 0.0)
+    watch's third and fourth detectors: over ~1 s, and its usual level (down over
+    ``MAG_BASE_DOWN_S``, up over ``MAG_BASE_UP_S``)."""
+    v = nis_dof if math.isfinite(nis_dof) else 0.0
+    tau = MAG_BASE_DOWN_S if v < w[W_MAG_NIS_BASE] else MAG_BASE_UP_S
+    c = 1.0 if w[W_MAG_T] <= NO_TIME else min(max(t_s - w[W_MAG_T], 0.0) / tau, 1.0)
+    w[W_MAG_NIS_BASE] += c * (v - w[W_MAG_NIS_BASE])
+    low_pass_nis(w, W_MAG_NIS, W_MAG_T, t_s, v)
 
 
 @jit
@@ -331,7 +348,7 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
               nis_dof: float, accepted: bool, z: np.ndarray, R: np.ndarray) -> bool:
     """After a GPS velocity: detect a wrong yaw and reset it from the GSF; True on a reset.
 
-    Three detectors:
+    Four detectors:
 
     1. the filter's GPS-velocity NIS per dof, low-passed (``VEL_NIS_TAU_S``; a rejected
        fix counts as twice the threshold), stays above ``P_YAW_RESET_NIS`` for
@@ -347,9 +364,14 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
        "Disagree" here is ``MAG_FAR_K`` combined 1-sigmas (GSF and filter), at least
        ``MAG_FAR_MIN`` and at most ``P_YAW_RESET_ANGLE``: 3-axis fusion absorbs part of
        a compass error, so the yaw may never be a full reset angle off.
+    4. a step in the magnetometer's innovations (``MAG_STEP_NIS``, ``MAG_STEP_RATIO``):
+       a compass that turns in straight flight looks to 3-axis fusion like a new body
+       bias, which it absorbs while the yaw is still only a few degrees off, so the GSF
+       cannot disagree yet; the step itself is the evidence.
 
-    Any of them, with the GSF ready, its 1-sigma below ``P_YAW_RESET_SD`` and its yaw at
-    least detector 3's angle from the filter's, resets the yaw (:func:`reset_yaw`,
+    Detectors 1-3, with the GSF ready, its 1-sigma below ``P_YAW_RESET_SD`` and its yaw
+    at least detector 3's angle from the filter's, and detector 4 with the GSF ready and
+    its 1-sigma below ``P_YAW_RESET_SD`` (at any angle), reset the yaw (:func:`reset_yaw`,
     variance from the GSF, the gyro bias from the bank's) and the horizontal velocity
     (:func:`reset_horizontal_velocity`). The magnetometer, which the reset has shown
     to be wrong, is no longer fused after it."""
@@ -370,15 +392,18 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     lim = min(p[P_YAW_RESET_ANGLE], max(MAG_FAR_MIN, MAG_FAR_K * math.sqrt(sd * sd + P[E_YAW, E_YAW])))
     far_mag = good and abs(d) > lim
     track_since(w, W_MAG_DIS_SINCE, far_mag, t_s)
-    if p[P_YAW_RESET] == 0.0 or not far_mag:
+    # 4. a step in the magnetometer's innovations, whatever the GSF says
+    mag_on = t_s - w[W_MAG_T] < 1.0
+    mag_step = (good and mag_on and w[W_MAG_NIS] > MAG_STEP_NIS
+                and w[W_MAG_NIS] > MAG_STEP_RATIO * w[W_MAG_NIS_BASE])
+    if p[P_YAW_RESET] == 0.0 or not (far_mag or mag_step):
         return False
     vel_bad = held_for(w, W_VEL_BAD_SINCE, t_s, p[P_YAW_RESET_AFTER])
     dis = held_for(w, W_YAW_DIS_SINCE, t_s, p[P_YAW_RESET_DISAGREE]) and w[W_VEL_NIS] > DISAGREE_MIN_NIS
     # 3. the magnetometer itself: its 3-axis innovations stay large (a heading step, a
     #    new interference) while the GSF disagrees with the filter's yaw
-    mag_bad = t_s - w[W_MAG_T] < 1.0 and w[W_MAG_NIS] > MAG_BAD_NIS and held_for(w, W_MAG_DIS_SINCE, t_s,
-                                                                                  MAG_DISAGREE_S)
-    if not (vel_bad or dis or mag_bad):
+    mag_bad = mag_on and w[W_MAG_NIS] > MAG_BAD_NIS and held_for(w, W_MAG_DIS_SINCE, t_s, MAG_DISAGREE_S)
+    if not (mag_step or ((vel_bad or dis or mag_bad) and far_mag)):
         return False
     if w[W_YAW_RESETS] >= p[P_YAW_RESET_MAX] or t_s - w[W_LAST_YAW_RESET] < p[P_YAW_RESET_SPACING]:
         return False
