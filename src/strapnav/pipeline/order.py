@@ -21,6 +21,12 @@ GPS, MAG, BARO, IMU = (STREAM_ORDER[k] for k in ("GPS", "MAG", "BARO", "IMU"))
 def merged_order(log: SensorLog) -> tuple[np.ndarray, np.ndarray]:
     """(stream id, index) of every sample of a log in time order (ids: :data:`GPS`,
     :data:`MAG`, :data:`BARO`, :data:`IMU`)."""
+    sid, ix, _ = merged_samples(log)
+    return sid, ix
+
+
+def merged_samples(log: SensorLog) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`merged_order` and each sample's stamp [us]."""
     ids, idx, ts = [], [], []
     for sid, s in ((GPS, log.gps), (MAG, log.mag), (BARO, log.baro), (IMU, log.imu)):
         if s is None or len(s) == 0:
@@ -32,4 +38,4 @@ def merged_order(log: SensorLog) -> tuple[np.ndarray, np.ndarray]:
     ix = np.concatenate(idx)
     t = np.concatenate(ts)
     order = np.lexsort((sid, t))
-    return sid[order], ix[order]
+    return sid[order], ix[order], t[order]

@@ -35,7 +35,7 @@ from ..errors import NoUsableData
 from ..params import FilterParams
 from ..sensors import SensorLog
 from .epochs import output_mask
-from .order import BARO, GPS, IMU, MAG, merged_order
+from .order import GPS, IMU, MAG, merged_samples
 from .profile import log_specific
 from .solution import Solution
 
@@ -60,7 +60,7 @@ def align_log(log: SensorLog, params: FilterParams, origin_llh: np.ndarray | Non
     llh = gps.llh
     dt, gm, am = increments if increments is not None else imu_increments(log.imu)
     use_mag = params.mag.use and log.mag is not None and len(log.mag) > 0
-    sid, ix = merged_order(log)
+    sid, ix, t_merged = merged_samples(log)
     # skip ahead to a little before the first good fix (levelling needs a window; the
     # aligner keeps only the last window of IMU samples, so this changes nothing)
     t_first = int(gps.t_us[np.argmax(good)])
@@ -68,33 +68,28 @@ def align_log(log: SensorLog, params: FilterParams, origin_llh: np.ndarray | Non
     # Offline, wait as long as it takes for a heading (a vehicle may sit on the ground
     # for minutes); only if the whole log never gives one, start right after levelling
     # with the fallback heading, rather than not at all.
-    # Before start_us the aligner only takes magnetometer samples (IMU samples are
-    # skipped, and no good fix is that early): they are handed over without walking the
-    # whole merged order, which the alignment usually leaves soon after start_us.
-    imu_t = log.imu.t_us
-    t_merged = np.empty(len(sid), dtype=np.int64)
-    for k, stream in ((GPS, log.gps), (MAG, log.mag), (BARO, log.baro), (IMU, log.imu)):
-        if stream is not None and len(stream):
-            sel = sid == k
-            t_merged[sel] = stream.t_us[ix[sel]]
-    begin = int(np.searchsorted(t_merged, start_us, side="left"))
+    # What the aligner takes, picked out ahead of the (Python) loop: IMU samples from
+    # start_us on, good fixes and (if used) every magnetometer sample. The loop usually
+    # ends soon after start_us, so it walks these in batches rather than turning the
+    # whole log's order into Python ints.
+    take = ((sid == IMU) & (t_merged >= start_us)) | ((sid == MAG) & use_mag)
+    is_gps = sid == GPS
+    take[is_gps] = good[ix[is_gps]]
+    rows = np.flatnonzero(take)
     for max_wait in (float("inf"), 0.0):
         al = Aligner(params, origin_llh, max_wait_s=max_wait, year=log_year(log))
-        if use_mag:
-            assert log.mag is not None
-            for i in ix[:begin][sid[:begin] == MAG].tolist():
-                al.add_mag(int(log.mag.t_us[i]), log.mag.field_b[i])
-        for c0 in range(begin, len(sid), ALIGN_CHUNK):
-            for s, i in zip(sid[c0:c0 + ALIGN_CHUNK].tolist(), ix[c0:c0 + ALIGN_CHUNK].tolist(), strict=True):
+        for c0 in range(0, len(rows), ALIGN_CHUNK):
+            batch = rows[c0:c0 + ALIGN_CHUNK]
+            for s, i in zip(sid[batch].tolist(), ix[batch].tolist(), strict=True):
                 if s == IMU:
-                    res = al.add_imu(int(imu_t[i]), float(dt[i]), gm[i], am[i], log.imu.gyro[i], log.imu.accel[i])
+                    res = al.add_imu(int(log.imu.t_us[i]), float(dt[i]), gm[i], am[i], log.imu.gyro[i],
+                                     log.imu.accel[i])
                     if res is not None:
                         return res, i
                 elif s == GPS:
-                    if good[i]:
-                        al.add_gps(int(gps.t_us[i]), llh[i], vel[i], int(vdim[i]), float(sh[i]), float(sv[i]),
-                                  float(ss[i]))
-                elif s == MAG and use_mag:
+                    al.add_gps(int(gps.t_us[i]), llh[i], vel[i], int(vdim[i]), float(sh[i]), float(sv[i]),
+                               float(ss[i]))
+                else:
                     assert log.mag is not None
                     al.add_mag(int(log.mag.t_us[i]), log.mag.field_b[i])
     raise NoUsableData(
