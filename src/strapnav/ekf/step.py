@@ -158,8 +158,9 @@ MAG_FAR_MIN = math.radians(5.0)
 #: the magnetometer-step detector: the 3-axis NIS per dof, low-passed over ~1 s, over
 #: MAG_STEP_NIS and MAG_STEP_RATIO times its usual level. The level follows the NIS down
 #: over MAG_BASE_DOWN_S and up over MAG_BASE_UP_S, so a sudden rise stays well above it
-#: for seconds. A compass turned by 30-45 deg in flight takes the ratio to 31-290 within
-#: 5 s on the simulated flights (5 seeds each of multirotor and fixed wing); flights
+#: for seconds. Within 5 s of a compass turned in flight the ratio reaches at least 31
+#: (30 deg) and 42 (45 deg) on the simulated flights (5 seeds each of multirotor and
+#: fixed wing); flights
 #: without a fault stay at 0-1, a 30-deg disturbance ramped over 1 s at <= 11, and the
 #: shared real logs at <= 20 (DKLA) before their crashes
 MAG_STEP_NIS = 0.3
@@ -308,10 +309,17 @@ def gsf_gyro_bias(g: np.ndarray) -> np.ndarray:
 
 
 @jit
+def low_pass_gain(t_last: float, t_s: float, tau: float) -> float:
+    """Gain of a first-order low-pass over ``tau`` for a sample at ``t_s`` after one at
+    ``t_last`` (1 for the first sample, ``t_last`` = NO_TIME)."""
+    return 1.0 if t_last <= NO_TIME else min(max(t_s - t_last, 0.0) / tau, 1.0)
+
+
+@jit
 def low_pass_nis(w: np.ndarray, i_val: int, i_t: int, t_s: float, v: float) -> None:
     """First-order low-pass of an NIS in ``w[i_val]`` over ``VEL_NIS_TAU_S``, the time of
     its last sample in ``w[i_t]`` (the first sample is taken as it is)."""
-    c = 1.0 if w[i_t] <= NO_TIME else min(max(t_s - w[i_t], 0.0) / VEL_NIS_TAU_S, 1.0)
+    c = low_pass_gain(w[i_t], t_s, VEL_NIS_TAU_S)
     w[i_t] = t_s
     w[i_val] += c * (v - w[i_val])
 
@@ -338,8 +346,7 @@ def mag_watch(w: np.ndarray, t_s: float, nis_dof: float) -> None:
     ``MAG_BASE_DOWN_S``, up over ``MAG_BASE_UP_S``)."""
     v = nis_dof if math.isfinite(nis_dof) else 0.0
     tau = MAG_BASE_DOWN_S if v < w[W_MAG_NIS_BASE] else MAG_BASE_UP_S
-    c = 1.0 if w[W_MAG_T] <= NO_TIME else min(max(t_s - w[W_MAG_T], 0.0) / tau, 1.0)
-    w[W_MAG_NIS_BASE] += c * (v - w[W_MAG_NIS_BASE])
+    w[W_MAG_NIS_BASE] += low_pass_gain(w[W_MAG_T], t_s, tau) * (v - w[W_MAG_NIS_BASE])
     low_pass_nis(w, W_MAG_NIS, W_MAG_T, t_s, v)
 
 
@@ -403,7 +410,7 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     # 3. the magnetometer itself: its 3-axis innovations stay large (a heading step, a
     #    new interference) while the GSF disagrees with the filter's yaw
     mag_bad = mag_on and w[W_MAG_NIS] > MAG_BAD_NIS and held_for(w, W_MAG_DIS_SINCE, t_s, MAG_DISAGREE_S)
-    if not (mag_step or ((vel_bad or dis or mag_bad) and far_mag)):
+    if not (mag_step or vel_bad or dis or mag_bad):  # (1-3 count only with far_mag, checked above)
         return False
     if w[W_YAW_RESETS] >= p[P_YAW_RESET_MAX] or t_s - w[W_LAST_YAW_RESET] < p[P_YAW_RESET_SPACING]:
         return False
