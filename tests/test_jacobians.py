@@ -253,6 +253,20 @@ def test_sparsity_pattern_covers_every_nonzero() -> None:
         assert not np.any(a[~mask])
 
 
+def test_sparsity_pattern_has_no_structural_zero() -> None:
+    """Every declared entry of A is non-zero at a generic state (the covariance step does
+    no multiplication by a term the Jacobian never has), and none is declared twice."""
+    from strapnav.ekf.model import A_COLS, A_ROWS
+
+    pairs = list(zip(A_ROWS.tolist(), A_COLS.tolist(), strict=True))
+    assert len(set(pairs)) == len(pairs)
+    assert pairs == sorted(pairs)  # row-major: each row's products are summed in column order
+    rng = np.random.default_rng(6)
+    x = random_state(rng, fast=True)
+    a = error_jacobian_full(x, rng.normal(0, 1, 3), rng.normal(0, 5, 3), PARAMS)
+    assert np.all(a[A_ROWS, A_COLS] != 0.0)
+
+
 def test_sparse_covariance_step_equals_dense_phi_p_phi_t() -> None:
     """The in-place covariance step (A's non-zero rows only) is (I + A dt) P (I + A dt)^T + Q
     formed densely, for full, random covariances."""

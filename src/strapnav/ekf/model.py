@@ -53,7 +53,6 @@ from .state import (
     E_MF0,
     E_N,
     E_PITCH,
-    E_POS0,
     E_ROLL,
     E_VD,
     E_VE,
@@ -444,15 +443,27 @@ def process_noise(x: np.ndarray, dt_cov: float, dt_imu: float, p: np.ndarray) ->
 
 
 def _a_pattern() -> tuple[np.ndarray, np.ndarray]:
-    """Where :func:`error_jacobian_full` can be non-zero (rows, columns)."""
-    blocks = [(range(E_POS0, E_POS0 + 3), range(E_POS0, E_VEL0 + 3)),  # position: transport, velocity
-              # velocity: gravity gradient, transport, attitude, accel bias
-              (range(E_VEL0, E_VEL0 + 3), range(E_POS0, E_BA0 + 3)),
-              # attitude: Euler kinematics, gyro bias
-              (range(E_ATT0, E_ATT0 + 3), (E_ROLL, E_PITCH, E_BGX, E_BGY, E_BGZ))]
-    pairs = [(i, k) for rows, cols in blocks for i in rows for k in cols]
+    """Where :func:`error_jacobian_full` can be non-zero (rows, columns): exactly the
+    entries :func:`error_jacobian` writes, so the covariance step multiplies by no
+    structural zero."""
+    pairs = [
+        # position: velocity, transport terms
+        (E_N, E_VN), (E_E, E_VE), (E_D, E_VD), (E_N, E_N), (E_N, E_D), (E_E, E_N), (E_E, E_E), (E_E, E_D),
+        # velocity: transport terms, gravity gradient
+        (E_VN, E_VN), (E_VN, E_VE), (E_VN, E_VD), (E_VE, E_VN), (E_VE, E_VE), (E_VE, E_VD),
+        (E_VD, E_VN), (E_VD, E_VE), (E_VD, E_D),
+        # velocity: specific-force rotation (roll, pitch; yaw moves the horizontal only)
+        (E_VN, E_ROLL), (E_VE, E_ROLL), (E_VD, E_ROLL), (E_VN, E_PITCH), (E_VE, E_PITCH), (E_VD, E_PITCH),
+        (E_VN, E_YAW), (E_VE, E_YAW),
+    ]
+    pairs += [(E_VEL0 + i, E_BA0 + k) for i in range(3) for k in range(3)]  # velocity: accel bias
+    # attitude: Euler kinematics (roll, pitch), gyro bias (S^-1: its (pitch, x) and (yaw, x) are 0)
+    pairs += [(E_ROLL, E_ROLL), (E_ROLL, E_PITCH), (E_PITCH, E_ROLL), (E_YAW, E_ROLL), (E_YAW, E_PITCH),
+              (E_ROLL, E_BGX), (E_ROLL, E_BGY), (E_ROLL, E_BGZ), (E_PITCH, E_BGY), (E_PITCH, E_BGZ),
+              (E_YAW, E_BGY), (E_YAW, E_BGZ)]
     pairs += [(i, i) for i in range(E_GB0, E_GB0 + 3)]  # GPS error decay
-    r, c = zip(*pairs, strict=True)
+    # row-major order: the covariance step sums each row's products in column order
+    r, c = zip(*sorted(pairs), strict=True)
     return np.array(r, dtype=np.int64), np.array(c, dtype=np.int64)
 
 
@@ -515,8 +526,8 @@ def propagate_covariance_inplace(
     """P <- Phi P Phi^T + Q in place, with the first-order transition Phi = I + A dt over
     ``dt_cov``.
 
-    A is sparse (72 of 361 entries, in 12 of its 19 rows: the bias and baro states are
-    random walks), so Phi P Phi^T = P + AP dt + (AP dt)^T + A P A^T dt^2 is formed over
+    A is sparse (49 of 625 entries, in 12 of its 25 rows: the bias, baro and magnetometer
+    states are random walks), so Phi P Phi^T = P + AP dt + (AP dt)^T + A P A^T dt^2 is formed over
     its non-zeros and its non-zero rows only (AP is formed first, so P can then be
     updated in place).
     """
