@@ -173,6 +173,12 @@ class InitParams:
     #: accelerometer and gyro bias 1-sigma [m/s^2], [rad/s]
     accel_bias_sigma: float = 0.2
     gyro_bias_sigma: float = 0.01
+    #: after a rest of T seconds (over two levelling windows) the gyro bias is the mean
+    #: gyro over it, less its last window, and its 1-sigma is sqrt(imu.gyro_noise^2 / T +
+    #: this^2) [rad/s], at most gyro_bias_sigma: what the white noise leaves of the mean,
+    #: plus this floor for what rest does not show (turn-on drift, temperature,
+    #: g-sensitivity once flying). A shorter rest keeps gyro_bias_sigma.
+    gyro_bias_sigma_static: float = 0.001
     #: window for levelling [s]
     level_window_s: float = 1.0
     #: in-motion yaw alignment: accumulated horizontal velocity change needed [m/s]

@@ -6,8 +6,11 @@ the filter identically.
 1. The origin of the NED frame is the first good GPS fix (eq. 2.23's P_e,ref) unless
    the user gives one.
 2. Roll and pitch come from accelerometer levelling over ``init.level_window_s``
-   (:func:`strapnav.frames.level_from_specific_force`); when the window is static the
-   mean gyro is taken as the initial gyro bias.
+   (:func:`strapnav.frames.level_from_specific_force`); when the window is static (the
+   accelerometer and gyro steady, and the GPS velocity, where there is one, near zero and
+   not changing: ``STILL_*``) the mean gyro over the whole static spell is taken as the
+   initial gyro bias, with a 1-sigma from the spell's length
+   (``init.gyro_bias_sigma_static``).
 3. Heading: from the magnetometer (tilt-compensated) when there is one and it is
    enabled. Otherwise from the EKF-GSF yaw estimator (:mod:`strapnav.ekf.gsf`), a
    bank that runs on the IMU increments and GPS velocities from the first good fix on:
@@ -79,6 +82,21 @@ from .state import (
 ALIGN_HORIZON_S = 30.0
 COURSE_SPEED = 6.0
 COURSE_AFTER_S = 10.0
+#: a levelling window counts as static only if the GPS agrees: every fix with a velocity
+#: over the window (and ``STILL_MARGIN_S`` before it) slower than ``STILL_SPEED`` [m/s]
+#: horizontally, and the velocities' least-squares slope under ``STILL_ACCEL`` [m/s^2]
+#: (its noise is 0.08 m/s^2 per axis for 8 fixes of 0.1 m/s). The accelerometer's norm
+#: alone misses a smooth straight acceleration: in a take-off run at 2.5 m/s^2 the norm
+#: grows by 0.3 m/s^2 while the levelled pitch is 14 deg off.
+STILL_SPEED = 0.5
+STILL_ACCEL = 0.3
+#: ... and the gyro steady: the rate averaged over each of ``STILL_BLOCKS`` stretches of
+#: the window under ``STILL_RATE`` [rad/s] (a test on every sample fails about once a
+#: second on the white noise alone at 0.002 rad/s/sqrt(Hz) and 200 Hz, which keeps
+#: cutting a static spell short)
+STILL_RATE = 0.05
+STILL_BLOCKS = 20
+STILL_MARGIN_S = 0.5
 
 
 @dataclass
@@ -147,11 +165,21 @@ class Aligner:
         self._att = np.zeros(3)  # roll, pitch, relative yaw
         self._bg = np.zeros(3)
         self._static = False
+        #: gyro sum and sample count over the current static spell (its mean: the gyro bias)
+        #: gyro sum, sample count and first stamp of the samples that have left the window
+        #: during the current static spell (None: no spell): the gyro bias is their mean,
+        #: which leaves out the last window, where a start of motion may hide
+        self._still: tuple[np.ndarray, int, int] | None = None
+        #: (bias, 1-sigma, stamp) of the best-measured spell over two windows long
+        self._bg_spell: tuple[np.ndarray, float, int] | None = None
+        self._bg_sigma = float(params.init.gyro_bias_sigma)  # 1-sigma of self._bg
         self._u = np.zeros(3)  # integrated rotated specific force
         self._last_t: int | None = None
         self._vel_hist: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
         self._pairs: deque[tuple[int, float, float, float, float]] = deque()
         self._fast_since: int | None = None
+        #: (stamp, velocity) of the recent fixes with a horizontal velocity, for _window_static
+        self._recent_vel: deque[tuple[int, np.ndarray]] = deque()
         self._declination_set = False
         #: WMM (intensity [gauss], inclination [rad]) at the origin, when known
         self._wmm: tuple[float, float] | None = None
@@ -181,6 +209,11 @@ class Aligner:
             self._first_fix_us = int(t_us)
         self._fix = _Fix(int(t_us), np.array(llh, dtype=np.float64), np.array(vel, dtype=np.float64),
                          int(vel_dim), float(sigma_h), float(sigma_v))
+        if vel_dim >= 2:
+            self._recent_vel.append((int(t_us), self._fix.vel.copy()))
+            keep = int((self.params.init.level_window_s + STILL_MARGIN_S) * 1e6)
+            while self._recent_vel and self._recent_vel[0][0] < int(t_us) - keep:
+                self._recent_vel.popleft()
         if self._levelled and vel_dim >= 2:
             self._motion_pair(int(t_us), self._fix.vel.copy())
         fast = vel_dim >= 2 and float(np.hypot(vel[0], vel[1])) > COURSE_SPEED
@@ -209,18 +242,22 @@ class Aligner:
         self._gyro.append(np.array(gyro, dtype=np.float64))
         win = int(self.params.init.level_window_s * 1e6)
         while self._imu and self._imu[0][0] < t_us - win:
-            self._imu.popleft()
-            self._gyro.popleft()
+            t_old, _ = self._imu.popleft()
+            g_old = self._gyro.popleft()
+            if self._still is not None:
+                s_g, n_g, t_g = self._still
+                self._still = (s_g + g_old, n_g + 1, t_g if n_g else t_old)
         full = self._imu[-1][0] - self._imu[0][0] >= 0.8 * win
         if not self._levelled:
             if self._fix is None or not full:
                 return None
-            self._level(t_us)
+            self._level(t_us, self._window_static())
             return self._try_heading(t_us)
         if full and self._window_static():
-            self._level(t_us)  # at rest again: restart from a fresh levelling
+            self._level(t_us, True)  # at rest again: restart from a fresh levelling
             return self._try_heading(t_us)
         # integrate roll, pitch, relative yaw and the rotated specific force
+        self._still = None
         if dt > 0:
             w = np.asarray(gyro_mean) - self._bg
             r0 = euler_rate(self._att[0], self._att[1], w)
@@ -237,21 +274,69 @@ class Aligner:
         acc = np.array([a for _, a in self._imu])
         gyr = np.array(self._gyro)
         norms = np.linalg.norm(acc, axis=1)
-        return bool(np.std(norms) < 0.5 and np.max(np.linalg.norm(gyr, axis=1)) < 0.1)
+        n = gyr.shape[0] // STILL_BLOCKS * STILL_BLOCKS
+        blocks = gyr[gyr.shape[0] - n:].reshape(STILL_BLOCKS, -1, 3).mean(axis=1) if n else gyr
+        if not (np.std(norms) < 0.5 and np.max(np.linalg.norm(blocks, axis=1)) < STILL_RATE):
+            return False
+        t0 = self._imu[0][0] - int(STILL_MARGIN_S * 1e6)
+        recent = [(t, v) for t, v in self._recent_vel if t >= t0]
+        if not recent:
+            return True  # no GPS velocity to say otherwise
+        vel = np.array([v[:2] for _, v in recent])
+        if np.hypot(vel[:, 0], vel[:, 1]).max() >= STILL_SPEED:
+            return False
+        if len(recent) < 3:
+            return True
+        # horizontal acceleration: least-squares slope of the velocities over the fixes
+        t = np.array([t for t, _ in recent], dtype=np.float64) * 1e-6
+        dt = t - t.mean()
+        slope = dt @ (vel - vel.mean(axis=0)) / (dt @ dt)
+        return bool(np.hypot(slope[0], slope[1]) < STILL_ACCEL)
 
-    def _level(self, t_us: int) -> None:
+    def _level(self, t_us: int, static: bool) -> None:
         acc = np.array([a for _, a in self._imu])
         gyr = np.array(self._gyro)
         f = acc.mean(axis=0)
         rp = level_from_specific_force(f)
         self._att = np.array([rp[0], rp[1], 0.0])
-        self._static = self._window_static()
-        self._bg = gyr.mean(axis=0) if self._static else np.zeros(3)
+        self._static = static
+        ip = self.params.init
+        if not static:
+            self._still = None
+            self._bg = np.zeros(3)
+            self._bg_sigma = float(ip.gyro_bias_sigma)
+        else:
+            if self._still is None:
+                self._still = (np.zeros(3), 0, 0)
+            s_g, n_g, t_g = self._still
+            kept = None
+            if self._bg_spell is not None:  # an earlier spell's, aged by the bias walk
+                bg, sd, t_m = self._bg_spell
+                kept = (bg, math.sqrt(sd**2 + self.params.imu.gyro_bias_walk**2 * max(t_us - t_m, 0) * 1e-6))
+            if n_g >= gyr.shape[0]:  # the spell is over two windows long: its mean so far
+                sd = self._bias_sigma((self._imu[0][0] - t_g) * 1e-6)
+                if kept is None or sd <= kept[1]:
+                    self._bg_spell = (s_g / n_g, sd, t_us)
+                    kept = (s_g / n_g, sd)
+            if kept is None:  # one window's mean, with the 1-sigma of a start in motion
+                kept = (gyr.mean(axis=0), float(ip.gyro_bias_sigma))
+            # a short spell (often one that a slow start of motion let through) does not
+            # replace what a longer one measured
+            self._bg, self._bg_sigma = kept[0], float(kept[1])
         self._levelled = True
         self._last_t = t_us
         self._u = np.zeros(3)
         self._vel_hist.clear()
         self._pairs.clear()
+
+    def _bias_sigma(self, spell_s: float) -> float:
+        """1-sigma of a gyro bias measured as the mean over ``spell_s`` seconds of rest: what
+        the white noise leaves of the mean (2 mrad/s for 1 s in the simulator, enough to
+        drift a yaw without a magnetometer by 5 deg a minute) and the floor
+        ``init.gyro_bias_sigma_static``, at most ``init.gyro_bias_sigma``."""
+        ip = self.params.init
+        return min(ip.gyro_bias_sigma, math.sqrt(self.params.imu.gyro_noise**2 / max(spell_s, 1e-3)
+                                                 + ip.gyro_bias_sigma_static**2))
 
     def _motion_pair(self, t_us: int, vel: np.ndarray) -> None:
         self._vel_hist.append((t_us, self._u.copy(), vel))
@@ -437,7 +522,7 @@ class Aligner:
         sig[E_VEL] = ip.vel_sigma
         sig[E_ATT] = [ip.tilt_sigma, ip.tilt_sigma, yaw_sigma]
         sig[E_BA] = ip.accel_bias_sigma
-        sig[E_BG] = ip.gyro_bias_sigma
+        sig[E_BG] = self._bg_sigma
         gp = self.params.gps
         sig[E_GPS_BIAS] = [gp.bias_sigma_h, gp.bias_sigma_h, gp.bias_sigma_v]
         sig[E_BARO_BIAS] = fix.sigma_v  # replaced at the first baro sample
