@@ -208,3 +208,9 @@ def test_fixed_wing_compass_step_in_a_bank_is_reset_within_5_s() -> None:
     assert 60.0 < t_reset <= 65.0
     assert np.max(np.abs(err[t >= 60.0])) <= 10.0
     assert np.max(np.abs(err[t >= t_reset])) <= 5.0
+    # gsf.reset_on_mag_step = false turns detector 4 off: the other detectors are later
+    off = FilterParams()
+    off.gsf.reset_on_mag_step = False
+    sol = replay(r.log, off, rate_hz=10.0)
+    flagged = (sol.flags & FLAG_YAW_RESET) != 0
+    assert not flagged[t <= 65.0].any()

@@ -207,6 +207,9 @@ class GsfParams:
     reset_nis: float = 3.0
     #: ... or the GSF and the filter's yaw have disagreed by ``reset_angle`` for this long [s]
     reset_disagree_s: float = 10.0
+    #: ... or the 3-axis magnetometer's NIS jumps (a compass that turned; whatever the
+    #: GSF's angle): false leaves a noisy but healthy compass that trips it fused
+    reset_on_mag_step: bool = True
     #: at most this many resets per alignment, at least ``reset_spacing_s`` apart
     max_resets: int = 3
     reset_spacing_s: float = 5.0

@@ -46,8 +46,9 @@ P_YAW_RESET_BG_SIGMA = 55  #: gyro-bias 1-sigma after a yaw reset (init.gyro_bia
 P_GSF_YAW_PERIOD, P_GSF_YAW_SCALE, P_GATE_GSF_YAW = 56, 57, 58
 P_YAW_RESET_DISAGREE = 59  #: seconds of GSF disagreement that reset the yaw
 P_YAW_RESET_BA_SIGMA = 60  #: horizontal accelerometer-bias 1-sigma after a yaw reset (init.accel_bias_sigma) [m/s^2]
+P_MAG_STEP_RESET = 61  #: 1: a step in the 3-axis magnetometer innovations resets the yaw (gsf.reset_on_mag_step)
 #: the GSF tuning array (:func:`strapnav.ekf.gsf.gsf_config`, N_CFG entries) from here
-P_GSF_CFG = 61
+P_GSF_CFG = 62
 N_P = P_GSF_CFG + N_CFG
 
 def pack(params: FilterParams) -> np.ndarray:
@@ -116,5 +117,6 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_GSF_YAW_SCALE] = sp.heading_sigma_scale
     p[P_GATE_GSF_YAW] = chi2_ppf(mp.gate, 1)
     p[P_YAW_RESET_DISAGREE] = sp.reset_disagree_s
+    p[P_MAG_STEP_RESET] = float(sp.reset_on_mag_step)
     p[P_GSF_CFG:P_GSF_CFG + N_CFG] = gsf_cfg(params)
     return p

@@ -42,6 +42,7 @@ from .packing import (
     P_GSF_USE,
     P_GSF_YAW_PERIOD,
     P_GSF_YAW_SCALE,
+    P_MAG_STEP_RESET,
     P_MAX_GAP,
     P_SPARSE,
     P_VIOLENT_ACCEL,
@@ -401,7 +402,7 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     track_since(w, W_MAG_DIS_SINCE, far_mag, t_s)
     # 4. a step in the magnetometer's innovations, whatever the GSF says
     mag_on = t_s - w[W_MAG_T] < 1.0
-    mag_step = (good and mag_on and w[W_MAG_NIS] > MAG_STEP_NIS
+    mag_step = (p[P_MAG_STEP_RESET] != 0.0 and good and mag_on and w[W_MAG_NIS] > MAG_STEP_NIS
                 and w[W_MAG_NIS] > MAG_STEP_RATIO * w[W_MAG_NIS_BASE])
     if p[P_YAW_RESET] == 0.0 or not (far_mag or mag_step):
         return False
