@@ -145,6 +145,56 @@ def propagated_cov(L: np.ndarray, p_bb: np.ndarray, p_tt: np.ndarray) -> np.ndar
     return l_b @ p_bb @ l_b.T + l_t @ p_tt @ l_t.T
 
 
+class _ImuWindow:
+    """The levelling window's IMU samples (stamp, raw specific force, raw rate) in
+    arrays, oldest first: the rest test and the levelling read views of them, where a
+    deque of per-sample arrays had to be copied into an array at every sample."""
+
+    def __init__(self, capacity: int = 1024) -> None:
+        self.t_us = np.zeros(capacity, dtype=np.int64)
+        self._acc = np.zeros((capacity, 3))
+        self._gyr = np.zeros((capacity, 3))
+        self._i0 = self._i1 = 0
+
+    def __len__(self) -> int:
+        return self._i1 - self._i0
+
+    def append(self, t_us: int, accel: np.ndarray, gyro: np.ndarray) -> None:
+        if self._i1 == self.t_us.shape[0]:  # full to the end: compact, or grow
+            n = len(self)
+            cap = self.t_us.shape[0] * (2 if 2 * n > self.t_us.shape[0] else 1)
+            t, a, g = self.t_us[self._i0:self._i1], self._acc[self._i0:self._i1], self._gyr[self._i0:self._i1]
+            self.t_us, self._acc, self._gyr = np.zeros(cap, dtype=np.int64), np.zeros((cap, 3)), np.zeros((cap, 3))
+            self.t_us[:n], self._acc[:n], self._gyr[:n] = t, a, g
+            self._i0, self._i1 = 0, n
+        self.t_us[self._i1] = t_us
+        self._acc[self._i1] = accel
+        self._gyr[self._i1] = gyro
+        self._i1 += 1
+
+    def pop_front(self) -> tuple[int, np.ndarray]:
+        """Drop the oldest sample; its stamp and rate."""
+        i = self._i0
+        self._i0 += 1
+        return int(self.t_us[i]), self._gyr[i].copy()
+
+    @property
+    def first_us(self) -> int:
+        return int(self.t_us[self._i0])
+
+    @property
+    def last_us(self) -> int:
+        return int(self.t_us[self._i1 - 1])
+
+    @property
+    def accel(self) -> np.ndarray:
+        return self._acc[self._i0:self._i1]
+
+    @property
+    def gyro(self) -> np.ndarray:
+        return self._gyr[self._i0:self._i1]
+
+
 class Aligner:
     """Feed samples in time order; ``result`` is set once the filter can start."""
 
@@ -155,8 +205,7 @@ class Aligner:
         self.origin = Origin(np.asarray(origin_llh, dtype=np.float64)) if origin_llh is not None else None
         self.max_wait_us = max_wait_s * 1e6
         self.result: InitialState | None = None
-        self._imu: deque[tuple[int, np.ndarray]] = deque()
-        self._gyro: deque[np.ndarray] = deque()
+        self._win = _ImuWindow()
         self._fix: _Fix | None = None
         self._first_fix_us: int | None = None
         self._mag: tuple[int, np.ndarray] | None = None
@@ -238,16 +287,14 @@ class Aligner:
         if self._gsf_on and self._first_fix_us is not None and t_us > self._first_fix_us:
             gsf_step(self._gsf, self._gsf_cfg, float(dt), np.asarray(gyro_mean, dtype=np.float64),
                      np.asarray(accel_mean, dtype=np.float64), self._gsf_min_dt)
-        self._imu.append((t_us, np.array(accel, dtype=np.float64)))
-        self._gyro.append(np.array(gyro, dtype=np.float64))
+        self._win.append(t_us, accel, gyro)
         win = int(self.params.init.level_window_s * 1e6)
-        while self._imu and self._imu[0][0] < t_us - win:
-            t_old, _ = self._imu.popleft()
-            g_old = self._gyro.popleft()
+        while len(self._win) and self._win.first_us < t_us - win:
+            t_old, g_old = self._win.pop_front()
             if self._still is not None:
                 s_g, n_g, t_g = self._still
                 self._still = (s_g + g_old, n_g + 1, t_g if n_g else t_old)
-        full = self._imu[-1][0] - self._imu[0][0] >= 0.8 * win
+        full = self._win.last_us - self._win.first_us >= 0.8 * win
         if not self._levelled:
             if self._fix is None or not full:
                 return None
@@ -271,14 +318,13 @@ class Aligner:
 
     # -------------------------------------------------------------- helpers
     def _window_static(self) -> bool:
-        acc = np.array([a for _, a in self._imu])
-        gyr = np.array(self._gyro)
+        acc, gyr = self._win.accel, self._win.gyro
         norms = np.linalg.norm(acc, axis=1)
         n = gyr.shape[0] // STILL_BLOCKS * STILL_BLOCKS
         blocks = gyr[gyr.shape[0] - n:].reshape(STILL_BLOCKS, -1, 3).mean(axis=1) if n else gyr
         if not (np.std(norms) < 0.5 and np.max(np.linalg.norm(blocks, axis=1)) < STILL_RATE):
             return False
-        t0 = self._imu[0][0] - int(STILL_MARGIN_S * 1e6)
+        t0 = self._win.first_us - int(STILL_MARGIN_S * 1e6)
         recent = [(t, v) for t, v in self._recent_vel if t >= t0]
         if not recent:
             return True  # no GPS velocity to say otherwise
@@ -294,8 +340,7 @@ class Aligner:
         return bool(np.hypot(slope[0], slope[1]) < STILL_ACCEL)
 
     def _level(self, t_us: int, static: bool) -> None:
-        acc = np.array([a for _, a in self._imu])
-        gyr = np.array(self._gyro)
+        acc, gyr = self._win.accel, self._win.gyro
         f = acc.mean(axis=0)
         rp = level_from_specific_force(f)
         self._att = np.array([rp[0], rp[1], 0.0])
@@ -314,7 +359,7 @@ class Aligner:
                 bg, sd, t_m = self._bg_spell
                 kept = (bg, math.sqrt(sd**2 + self.params.imu.gyro_bias_walk**2 * max(t_us - t_m, 0) * 1e-6))
             if n_g >= gyr.shape[0]:  # the spell is over two windows long: its mean so far
-                sd = self._bias_sigma((self._imu[0][0] - t_g) * 1e-6)
+                sd = self._bias_sigma((self._win.first_us - t_g) * 1e-6)
                 if kept is None or sd <= kept[1]:
                     self._bg_spell = (s_g / n_g, sd, t_us)
                     kept = (s_g / n_g, sd)
