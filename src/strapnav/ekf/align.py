@@ -8,9 +8,10 @@ the filter identically.
 2. Roll and pitch come from accelerometer levelling over ``init.level_window_s``
    (:func:`strapnav.frames.level_from_specific_force`); when the window is static (the
    accelerometer and gyro steady, and the GPS velocity, where there is one, near zero and
-   not changing: ``STILL_*``) the mean gyro over the whole static spell is taken as the
-   initial gyro bias, with a 1-sigma from the spell's length
-   (``init.gyro_bias_sigma_static``).
+   not changing: ``STILL_*``) the mean gyro over the static spell (less its last window,
+   where a start of motion may hide) is taken as the initial gyro bias, with a 1-sigma
+   from the spell's length (``init.gyro_bias_sigma_static``); the best-measured spell
+   is kept, so a short one at a slow start of motion does not replace it.
 3. Heading: from the magnetometer (tilt-compensated) when there is one and it is
    enabled. Otherwise from the EKF-GSF yaw estimator (:mod:`strapnav.ekf.gsf`), a
    bank that runs on the IMU increments and GPS velocities from the first good fix on:
@@ -93,9 +94,11 @@ STILL_ACCEL = 0.3
 #: ... and the gyro steady: the rate averaged over each of ``STILL_BLOCKS`` stretches of
 #: the window under ``STILL_RATE`` [rad/s] (a test on every sample fails about once a
 #: second on the white noise alone at 0.002 rad/s/sqrt(Hz) and 200 Hz, which keeps
-#: cutting a static spell short)
+#: cutting a static spell short); with fewer samples than blocks, every sample's rate
+#: under ``STILL_RATE_SAMPLE``
 STILL_RATE = 0.05
 STILL_BLOCKS = 20
+STILL_RATE_SAMPLE = 0.1
 STILL_MARGIN_S = 0.5
 
 
@@ -214,7 +217,6 @@ class Aligner:
         self._att = np.zeros(3)  # roll, pitch, relative yaw
         self._bg = np.zeros(3)
         self._static = False
-        #: gyro sum and sample count over the current static spell (its mean: the gyro bias)
         #: gyro sum, sample count and first stamp of the samples that have left the window
         #: during the current static spell (None: no spell): the gyro bias is their mean,
         #: which leaves out the last window, where a start of motion may hide
@@ -321,8 +323,11 @@ class Aligner:
         acc, gyr = self._win.accel, self._win.gyro
         norms = np.linalg.norm(acc, axis=1)
         n = gyr.shape[0] // STILL_BLOCKS * STILL_BLOCKS
-        blocks = gyr[gyr.shape[0] - n:].reshape(STILL_BLOCKS, -1, 3).mean(axis=1) if n else gyr
-        if not (np.std(norms) < 0.5 and np.max(np.linalg.norm(blocks, axis=1)) < STILL_RATE):
+        if n:
+            blocks, rate_max = gyr[gyr.shape[0] - n:].reshape(STILL_BLOCKS, -1, 3).mean(axis=1), STILL_RATE
+        else:  # under STILL_BLOCKS samples a window (a low-rate log): every sample
+            blocks, rate_max = gyr, STILL_RATE_SAMPLE
+        if not (np.std(norms) < 0.5 and np.max(np.linalg.norm(blocks, axis=1)) < rate_max):
             return False
         t0 = self._win.first_us - int(STILL_MARGIN_S * 1e6)
         recent = [(t, v) for t, v in self._recent_vel if t >= t0]
@@ -377,7 +382,7 @@ class Aligner:
     def _bias_sigma(self, spell_s: float) -> float:
         """1-sigma of a gyro bias measured as the mean over ``spell_s`` seconds of rest: what
         the white noise leaves of the mean (2 mrad/s for 1 s in the simulator, enough to
-        drift a yaw without a magnetometer by 5 deg a minute) and the floor
+        drift a yaw without a magnetometer by 7 deg a minute) and the floor
         ``init.gyro_bias_sigma_static``, at most ``init.gyro_bias_sigma``."""
         ip = self.params.init
         return min(ip.gyro_bias_sigma, math.sqrt(self.params.imu.gyro_noise**2 / max(spell_s, 1e-3)
