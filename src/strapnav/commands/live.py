@@ -50,11 +50,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..io.live import signing_key
+    from ..io.live import parse_connection, signing_key
     from ..paths import refuse_overwrite
-    from ..pipeline.live import LiveConfig, LiveSession
     from .replay import load_params, params_path, parse_origin
 
+    # a bad CONNECTION or --forward fails here, before the filter's imports (about 1 s)
+    parse_connection(args.connection, args.baud)
+    if args.forward:
+        parse_connection(args.forward)
     refuse_overwrite([("--params", args.params and params_path(args.params)),
                       ("CONNECTION", args.connection if Path(args.connection).exists() else None)],
                      [("-o", args.output)])
@@ -67,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
         v = getattr(args, name)
         if v is not None and not (1 <= v <= 255):
             raise InputError(f"--{name.replace('_', '-')} must be within 1..255, got {v}")
+    from ..pipeline.live import LiveConfig, LiveSession
+
     cfg = LiveConfig(
         connection=args.connection, baud=args.baud, output=args.output, duration_s=args.duration,
         sysid=args.sysid, imu=args.imu, gps=args.gps, rate_hz=args.rate, params=params,
