@@ -161,9 +161,9 @@ MAG_FAR_MIN = math.radians(5.0)
 #: over MAG_BASE_DOWN_S and up over MAG_BASE_UP_S, so a sudden rise stays well above it
 #: for seconds. Within 5 s of a compass turned in flight the ratio reaches at least 31
 #: (30 deg) and 42 (45 deg) on the simulated flights (5 seeds each of multirotor and
-#: fixed wing); flights
-#: without a fault stay at 0-1, a 30-deg disturbance ramped over 1 s at <= 11, and the
-#: shared real logs at <= 20 (DKLA) before their crashes
+#: fixed wing); flights without a fault stay at 0-1, a 30-deg disturbance ramped over
+#: 1 s at <= 11, and the shared real logs at <= 20 (DKLA) before their crashes.
+#: ``gsf.reset_on_mag_step = false`` (P_MAG_STEP_RESET) turns this detector off.
 MAG_STEP_NIS = 0.3
 MAG_STEP_RATIO = 25.0
 MAG_BASE_DOWN_S = 10.0
