@@ -45,7 +45,9 @@ def _new_figure(width_in: float, height_in: float) -> Figure:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width_in, height_in), dpi=_DPI, layout="constrained")
+    # fixed margins (the gridspecs below), not layout="constrained": that engine measures
+    # every text's extent before the real draw and took 40 % of a solution plot's time
+    fig = Figure(figsize=(width_in, height_in), dpi=_DPI)
     FigureCanvasAgg(fig)
     return fig
 
@@ -209,7 +211,7 @@ def plot_solution(
     eul_deg = np.rad2deg(ed)
 
     fig = _new_figure(15.0, 15.0)
-    gs = fig.add_gridspec(4, 3)
+    gs = fig.add_gridspec(4, 3, left=0.055, right=0.99, bottom=0.04, top=0.942, wspace=0.2, hspace=0.3)
     ax_track = fig.add_subplot(gs[0:2, 0])
     ax_alt = fig.add_subplot(gs[0, 1:])
     ax_vel = fig.add_subplot(gs[1, 1:], sharex=ax_alt)
@@ -371,8 +373,13 @@ def plot_compare(
         if k not in used:
             panels.append((k, "", [k]))
 
-    fig = _new_figure(12.0, 3.2 * len(panels) + 0.8)
-    axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
+    height_in = 3.2 * len(panels) + 0.8
+    fig = _new_figure(12.0, height_in)
+    # margins in inches: 0.75 above (the title), 0.55 below (the time axis), 0.5 between
+    gap = 0.5 / ((height_in - 1.3 - 0.5 * (len(panels) - 1)) / len(panels))
+    axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False,
+                        gridspec_kw={"left": 0.075, "right": 0.985, "top": 1 - 0.75 / height_in,
+                                     "bottom": 0.55 / height_in, "hspace": gap})[:, 0]
     k_str = _stride(n)
     td = t[::k_str]
     in_win = np.ones(n, dtype=bool) if window is None else (t >= window[0]) & (t <= window[1])
