@@ -162,3 +162,25 @@ def test_world_magnetic_model_field() -> None:
     n, e, d = field_ned(f, inc, dec)
     assert math.hypot(n, e, d) == pytest.approx(f, rel=1e-12)
     assert math.degrees(math.atan2(e, n)) == pytest.approx(math.degrees(dec), abs=1e-9)
+
+
+def test_streamed_sample_events_equal_the_log_path() -> None:
+    """``events_at`` (one streamed sample, built directly) gives ``events_from``'s rows
+    for that sample: both sources, or none for a non-finite or zero field."""
+    from strapnav.ekf.aiding import mag as mag_source
+
+    rng = np.random.default_rng(5)
+    samples = [rng.normal(0, 0.3, 3) for _ in range(20)]
+    samples += [np.array([np.nan, 0.1, 0.2]), np.array([0.2, np.inf, 0.1]), np.zeros(3), np.array([1e-4, 0, 0])]
+    n_empty = 0
+    for k, m in enumerate(samples):
+        t = 1_000_000 + 20_000 * k
+        got = mag_source.events_at(t, m)
+        ref = mag_source.events_from(np.array([t], np.int64), m.reshape(1, 3))
+        n_empty += len(ref) == 0
+        assert len(got) == len(ref) in (0, 2)
+        for f in ("kind", "t_us", "z", "r", "dim", "t_arr"):
+            a, b = getattr(got, f), getattr(ref, f)
+            assert a.dtype == b.dtype and a.shape == b.shape, f
+            np.testing.assert_array_equal(a, b, err_msg=f)
+    assert n_empty == 4

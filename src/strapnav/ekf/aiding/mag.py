@@ -116,8 +116,16 @@ def events(mag: MagSamples | None) -> Events:
 
 
 def events_at(t_us: int, field_b: np.ndarray) -> Events:
-    """The events of one streamed sample (empty if unusable)."""
-    return events_from(np.array([t_us], np.int64), np.asarray(field_b, np.float64).reshape(1, 3))
+    """The events of one streamed sample (empty if unusable): :func:`events_from`'s rows
+    for one sample, built directly (its array passes cost 90 us a sample, a quarter of
+    a streamed IMU step at 50 Hz magnetometer rate)."""
+    m = np.asarray(field_b, np.float64).reshape(3)
+    if not (math.isfinite(m[0]) and math.isfinite(m[1]) and math.isfinite(m[2])
+            and math.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]) > 1e-3):
+        return Events.empty()
+    t = np.full(2, t_us, np.int64)
+    return Events(np.array([K_MAG, K_MAG3], np.int64), t, np.stack([m, m]), np.zeros((2, 3)),
+                  np.array([1, 3], np.int64), t.copy())
 
 
 def events_from(t_us: np.ndarray, field_b: np.ndarray) -> Events:
