@@ -164,11 +164,12 @@ def test_csv_position_consistent_with_gps_and_pymap3d(demo_run, demo_log) -> Non
     assert np.ptp(c["east_m"]) > 50.0  # the demo flies > 100 m
 
 
-def test_output_plot_and_rate(tmp_path: Path, demo_log) -> None:  # noqa: ANN001
+def test_output_plot_and_rate(tmp_path: Path, demo_log, capsys: pytest.CaptureFixture,  # noqa: ANN001
+                              monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "sub" / "out.csv"
     png = tmp_path / "p.png"
-    res = run_cli("replay", str(DEMO), "-o", str(out), "--plot", str(png), "--rate", "10", "-q",
-                  cwd=tmp_path)
+    monkeypatch.chdir(tmp_path)
+    res = run_main(capsys, "replay", str(DEMO), "-o", str(out), "--plot", str(png), "--rate", "10", "-q")
     assert res.returncode == 0, res.stderr
     assert res.stderr.strip() == ""  # --quiet
     assert out.is_file() and str(out) in res.stdout
@@ -183,8 +184,8 @@ def test_output_plot_and_rate(tmp_path: Path, demo_log) -> None:  # noqa: ANN001
     assert t[-1] == pytest.approx(demo_log.imu.t_us[-1] * 1e-6, abs=0.2)
 
 
-def test_info_demo() -> None:
-    res = run_cli("info", str(DEMO))
+def test_info_demo(capsys: pytest.CaptureFixture) -> None:
+    res = run_main(capsys, "info", str(DEMO))
     assert res.returncode == 0, res.stderr
     assert "tlog" in res.stdout
     assert "IMU" in res.stdout and "GPS" in res.stdout

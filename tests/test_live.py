@@ -366,25 +366,53 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "strapnav.cli", *args]
 
 
+def _live_here(*args: str) -> subprocess.CompletedProcess:
+    """``strapnav live ARGS`` run by ``strapnav.cli.main`` in this process, in the main
+    thread (so SIGINT/SIGTERM are handled as in the command), with its stdout and stderr
+    captured. It saves the 3 s of CPU a new interpreter spends importing filterpy, scipy
+    and the compiled kernels; the tests of the process itself (SIGINT, the one-line
+    errors, link loss, the serial device) still start ``strapnav live`` as a process. An
+    exception escaping ``main`` is reported as the traceback a user would see."""
+    import contextlib
+    import io
+
+    from strapnav.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(["live", *args])
+        except SystemExit as exc:  # argparse
+            code = exc.code if isinstance(exc.code, int) else 2
+        except Exception as exc:  # noqa: BLE001 - what a user would see as a traceback
+            code = 1
+            err.write(f"Traceback (in-process): {type(exc).__name__}: {exc}\n")
+    return subprocess.CompletedProcess(["strapnav", "live", *args], code, out.getvalue(), err.getvalue())
+
+
 def _pair(tlog: Path, csv: Path, drop: float = 0.0, speed: float = 20.0, live_extra: tuple[str, ...] = (),
           stream_extra: tuple[str, ...] = ()) -> tuple[subprocess.CompletedProcess, subprocess.CompletedProcess]:
+    """``strapnav stream`` (a process: the vehicle) into ``strapnav live`` (this process)
+    over UDP. The stream waits for live's first heartbeat (``--wait-timeout``)."""
     port = _free_port()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    live = subprocess.Popen(
-        _cli("live", f"udpin:127.0.0.1:{port}", "-o", str(csv), "--idle-exit", "1.5",
-             "--heartbeat-timeout", "25", *live_extra),
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    try:
-        st = subprocess.run(
+    # the stream's output goes to files: nobody reads a pipe while live runs here
+    with open(csv.with_suffix(".stream.out"), "w+") as so, open(csv.with_suffix(".stream.err"), "w+") as se:
+        st = subprocess.Popen(
             _cli("stream", str(tlog), f"udpout:127.0.0.1:{port}", "--speed", str(speed), "--drop", str(drop),
                  "--seed", "11", "--wait-timeout", "25", *stream_extra),
-            capture_output=True, text=True, timeout=60, env=env)
-        out, err = live.communicate(timeout=30)
-    finally:
-        if live.poll() is None:
-            live.kill()
-            live.communicate()
-    return subprocess.CompletedProcess(live.args, live.returncode, out, err), st
+            stdout=so, stderr=se, text=True, env=env)
+        try:
+            live = _live_here(f"udpin:127.0.0.1:{port}", "-o", str(csv), "--idle-exit", "1.5",
+                              "--heartbeat-timeout", "25", *live_extra)
+            st.wait(timeout=60)
+        finally:
+            if st.poll() is None:
+                st.kill()
+                st.wait()
+        so.seek(0)
+        se.seek(0)
+        return live, subprocess.CompletedProcess(st.args, st.returncode, so.read(), se.read())
 
 
 def _pos_error(csv: dict[str, np.ndarray], truth) -> np.ndarray:  # noqa: ANN001
@@ -477,8 +505,7 @@ def test_low_rate_real_tlog_streamed_live_equals_replay(name: str, tmp_path: Pat
     try:
         _wait_line(stream, "streaming", 30)  # the server listens before live connects
         # --no-request: the stand-in would otherwise thin bursts to the requested rates
-        live = subprocess.run(_cli("live", here, "-o", str(csv), "--idle-exit", "2", "--heartbeat-timeout", "40",
-                                   "--no-request"), capture_output=True, text=True, timeout=120, env=env)
+        live = _live_here(here, "-o", str(csv), "--idle-exit", "2", "--heartbeat-timeout", "40", "--no-request")
         stream.communicate(timeout=60)
     finally:
         if stream.poll() is None:

@@ -257,13 +257,15 @@ def _free_port() -> int:
 
 
 @pytest.mark.parametrize("opts", [("--duration", "1"), ("--idle-exit", "1")])
-def test_case4_live_with_nobody_sending(tmp_path: Path, opts: tuple[str, str]) -> None:
+def test_case4_live_with_nobody_sending(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                       opts: tuple[str, str]) -> None:
     """Nothing arrives: one line saying so, exit 2, no CSV; ``--idle-exit`` counts from
-    the start (it waited for a first packet, i.e. for --heartbeat-timeout, 30 s)."""
+    the start (it waited for a first packet, i.e. for --heartbeat-timeout, 30 s). (In
+    this process: the one-line errors of a ``live`` process are tests/test_live.py's.)"""
     port = _free_port()
     csv = tmp_path / "live.csv"
     t0 = time.monotonic()
-    res = _cli("live", f"udpin:127.0.0.1:{port}", "-o", str(csv), *opts, "-q", timeout=25)
+    res = _main(capsys, "live", f"udpin:127.0.0.1:{port}", "-o", str(csv), *opts, "-q")
     assert time.monotonic() - t0 < 20
     _one_line_error(res, "no MAVLink messages received on", f"127.0.0.1:{port}")
     assert not csv.exists()
