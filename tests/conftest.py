@@ -37,6 +37,17 @@ def pytest_configure(config: pytest.Config) -> None:
         print(f"\nstrapnav: compiled the numba kernels into the cache in {dt:.0f} s", file=sys.stderr)
 
 
+#: Modules that hold the suite's longest tests (10-25 s each on a 2-core machine, most of
+#: it CPU), run first so that no worker is left with one of them at the end while the
+#: other has nothing to do. Order within a module, and of every other module, is kept.
+RUN_FIRST = ("test_tune.py", "test_nees.py", "test_live.py", "test_batch.py", "test_tune_gps.py")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(RUN_FIRST)}
+    items.sort(key=lambda it: rank.get(it.path.name, len(RUN_FIRST)))  # stable
+
+
 def shared_log(name: str) -> Path:
     """Path of a shared log, skipping (or failing under CI) when it is not there."""
     path = SHARED_LOGS / name
