@@ -285,3 +285,43 @@ def test_sparse_covariance_step_equals_dense_phi_p_phi_t() -> None:
         propagate_covariance_inplace(P, x, g, f, dt, 0.005, PARAMS)
         np.testing.assert_allclose(P, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
         assert np.array_equal(P, P.T)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_inflation_scales_by_the_root_of_nis_over_gate(seed: int) -> None:
+    """``inflate_to_innovation`` multiplies P's position and velocity rows and columns by
+    k = sqrt(NIS / gate), with the rejected fix's NIS y' S^-1 y computed here by numpy's
+    solver; where those rows alone make S, the fix's NIS is then at the gate. A fix inside
+    the gate leaves P as it was."""
+    from strapnav.ekf.aiding.gps import inflate_to_innovation
+    from strapnav.ekf.packing import P_GATE_POS3
+    from strapnav.ekf.state import E_POS0, E_VEL0, N_ERROR
+
+    rng = np.random.default_rng(300 + seed)
+    x = random_state(rng)
+    ref = np.array([x[I_LAT] + 1e-4, x[I_LON] - 1e-4, 100.0])
+    ref_e, c_ref = geodetic_to_ecef(ref), C_n_e(ref[0], ref[1])
+    a = rng.normal(size=(N_ERROR, N_ERROR))
+    P0 = a @ a.T * 1e-2 + np.eye(N_ERROR)
+    p = pack(FilterParams())
+    gate = p[P_GATE_POS3]
+    zp, H = position_model(x, ref_e, c_ref)
+    r = np.array([0.02, 0.03, 0.05])
+
+    def nis(P: np.ndarray, z: np.ndarray) -> float:
+        S = H[:3] @ P @ H[:3].T + np.diag(r)
+        y = z - zp
+        return float(y @ np.linalg.solve(S, y))
+
+    far = zp + np.array([40.0, -25.0, 30.0])
+    k = np.ones(N_ERROR)
+    k[E_POS0:E_VEL0 + 3] = np.sqrt(nis(P0, far) / gate)
+    assert k[E_POS0] > 2.0
+    P = P0.copy()
+    assert inflate_to_innovation(x, P, np.r_[far, 0.0, 0.0, 0.0], r, p, ref_e, c_ref)
+    np.testing.assert_allclose(P, P0 * np.outer(k, k), rtol=1e-12, atol=0)
+    assert gate < nis(P, far) < nis(P0, far) / 2.0  # closer (the GPS-bias block is not scaled)
+    near = zp + 0.1
+    P = P0.copy()
+    assert not inflate_to_innovation(x, P, np.r_[near, 0.0, 0.0, 0.0], r, p, ref_e, c_ref)
+    np.testing.assert_array_equal(P, P0)

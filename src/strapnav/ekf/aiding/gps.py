@@ -59,6 +59,7 @@ from ..state import (
     M_MAX,
     N_ERROR,
 )
+from ..update import _inv_small
 
 
 # ------------------------------------------------------------------ events and R
@@ -236,9 +237,10 @@ def inflate_to_innovation(x: np.ndarray, P: np.ndarray, z_in: np.ndarray, r_in: 
                           ref_e: np.ndarray, c_ref: np.ndarray) -> bool:
     """Every fix rejected for ``gps.inflate_after_s``: the filter is further from GPS than
     its covariance allows. Scale the position and velocity rows and columns of P (a
-    congruence, so P stays positive definite) until this fix's NIS is at the gate: the
-    sigma then says how far off the solution may be, and the next consistent fix is
-    fused rather than rejected."""
+    congruence, so P stays positive definite) by sqrt(NIS / gate), which puts this
+    fix's NIS at the gate where those rows make S (the fix's noise and the GPS-bias
+    block are not scaled, so it stays somewhat above): the sigma then says how far off
+    the solution may be, and the next consistent fix is fused rather than rejected."""
     zp, H = position_model(x, ref_e, c_ref)
     S = np.zeros((3, 3))
     for a in range(3):
@@ -252,7 +254,13 @@ def inflate_to_innovation(x: np.ndarray, P: np.ndarray, z_in: np.ndarray, r_in: 
             S[a, b] = v
         S[a, a] += r_in[a]
     y = z_in[:3] - zp
-    nis = y @ np.linalg.solve(S, y)
+    # y' S^-1 y with the closed-form 3x3 inverse: np.linalg.solve here compiled LAPACK's
+    # binding and its error messages, 7 s of a fresh checkout's first run
+    Si = _inv_small(S)
+    nis = 0.0
+    for a in range(3):
+        for b in range(3):
+            nis += y[a] * Si[a, b] * y[b]
     gate = p[P_GATE_POS3]
     if not (nis > gate):
         return False
