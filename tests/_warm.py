@@ -5,7 +5,8 @@ would compile the same kernels (about 2 minutes on a 2-core CI machine) while it
 timing-sensitive neighbours (live links, the fuzzer's streams) wait on a busy CPU. The
 conftest runs ``python tests/_warm.py kernel`` and ``... engine`` side by side once, in
 the controller, before any worker starts: the compiled replay kernel on one core, the
-step functions the filterpy engine calls one by one on the other. With a warm cache
+step functions the filterpy engine calls one by one (and the DataFlash scanners) on the
+other. With a warm cache
 each takes a few seconds (import and load).
 """
 
@@ -17,11 +18,6 @@ from typing import Any
 
 
 def kernel() -> None:
-    import tempfile
-    from pathlib import Path
-
-    from strapnav.io import open_log
-    from strapnav.io.dataflash_writer import write_dataflash
     from strapnav.params import FilterParams
     from strapnav.pipeline import replay
     from strapnav.sim import simulate
@@ -31,10 +27,6 @@ def kernel() -> None:
     replay(log, FilterParams(), rate_hz=1.0, smooth=True)
     # no magnetometer: the aligner's EKF-GSF, called from Python
     replay(simulate("multirotor", seed=0, duration_s=20.0, imu_rate_hz=50.0, with_mag=False).log)
-    with tempfile.TemporaryDirectory() as d:  # the DataFlash reader's compiled scanners
-        path = Path(d) / "warm.bin"
-        write_dataflash(path, log.imu, log.gps, log.mag, log.baro)
-        open_log(path, quiet=True)
 
 
 def feed(nav: Any, log: Any, after_imu: Callable[[int], None] | None = None) -> None:
@@ -60,15 +52,26 @@ def feed(nav: Any, log: Any, after_imu: Callable[[int], None] | None = None) -> 
 
 
 def engine() -> None:
+    import tempfile
+    from pathlib import Path
+
+    from strapnav.io import open_log
+    from strapnav.io.dataflash_writer import write_dataflash
     from strapnav.params import FilterParams
     from strapnav.pipeline.stream import Navigator
     from strapnav.sim import simulate
 
+    log = simulate("multirotor", seed=0, duration_s=20.0, imu_rate_hz=50.0).log
     nav = Navigator(FilterParams(), rate_hz=10.0, year=2025.0)
-    feed(nav, simulate("multirotor", seed=0, duration_s=20.0, imu_rate_hz=50.0).log)
+    feed(nav, log)
     if nav.ekf is not None:
         nav.ekf.flush()
     nav.solution()
+    # the DataFlash reader's compiled scanners (here: the kernel's side compiles longer)
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "warm.bin"
+        write_dataflash(path, log.imu, log.gps, log.mag, log.baro)
+        open_log(path, quiet=True)
 
 
 if __name__ == "__main__":
