@@ -53,6 +53,34 @@ def fault_run():
     return r, replay(r.log, FilterParams(), rate_hz=10.0)
 
 
+def test_reset_takes_the_banks_rest_measured_gyro_bias(fault_run) -> None:  # noqa: ANN001
+    """The vehicle rested before take-off, so the GSF bank's gyro bias is a rest mean:
+    the reset takes it with ``gsf.reset_gyro_bias_sigma`` (3 mrad/s), not the power-on
+    ``init.gyro_bias_sigma`` (10 mrad/s), and the truth is inside 3 sigma. With the
+    power-on sigma (the behaviour before) the yaw after the reset is worse."""
+    r, sol = fault_run
+    p = FilterParams()
+    assert p.gsf.reset_gyro_bias_sigma < p.init.gyro_bias_sigma / 3
+    k = int(np.argmax((sol.flags & FLAG_YAW_RESET) != 0))
+    assert sol.yaw_resets >= 1 and k > 0
+    sd_bg = sol.sd[k, E_BG]
+    assert np.all(sd_bg <= p.gsf.reset_gyro_bias_sigma * 1.01), sd_bg
+    assert np.all(sd_bg > 0.5 * p.gsf.reset_gyro_bias_sigma), sd_bg
+    j = int(np.searchsorted(r.truth.t_us, sol.t_us[k]))
+    err = sol.x[k, I_BG0:I_BG0 + 3] - r.truth.gyro_bias[j]
+    assert np.all(np.abs(err) < 3 * sd_bg), (err, sd_bg)
+    # the power-on sigma after the reset: a larger yaw error over the rest of the flight
+    wide = FilterParams()
+    wide.gsf.reset_gyro_bias_sigma = wide.init.gyro_bias_sigma
+    sol_w = replay(r.log, wide, rate_hz=10.0)
+    assert sol_w.sd[int(np.argmax((sol_w.flags & FLAG_YAW_RESET) != 0)), E_BG][2] > 0.9 * wide.init.gyro_bias_sigma
+    t, e, _ = _yaw_err_deg(sol, r.truth)
+    t_w, e_w, _ = _yaw_err_deg(sol_w, r.truth)
+    t_r = t[k]
+    rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
+    assert rms(e[t > t_r]) < rms(e_w[t_w > t_r])
+
+
 def _reset_explicit(P: np.ndarray, var: float, bg_var: float, ba_var: float) -> np.ndarray:
     """J P J^T + diag(var_yaw, var_bg, var_ba), J = I minus the yaw, gyro-bias and
     horizontal accelerometer-bias rows."""

@@ -210,6 +210,12 @@ class GsfParams:
     #: ... or the 3-axis magnetometer's NIS jumps (a compass that turned; whatever the
     #: GSF's angle): false leaves a noisy but healthy compass that trips it fused
     reset_on_mag_step: bool = True
+    #: a reset sets the gyro bias to the GSF bank's. Its 1-sigma is this [rad/s] when the
+    #: bank measured that bias at rest (the gyro's mean over at least
+    #: ``strapnav.ekf.step.RESET_REST_SAMPLES`` still samples, about 5 s), else
+    #: ``init.gyro_bias_sigma`` (an unknown bias), which let the yaw drift off again
+    #: after a reset
+    reset_gyro_bias_sigma: float = 0.003
     #: at most this many resets per alignment, at least ``reset_spacing_s`` apart
     max_resets: int = 3
     reset_spacing_s: float = 5.0

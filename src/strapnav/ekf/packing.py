@@ -47,8 +47,11 @@ P_GSF_YAW_PERIOD, P_GSF_YAW_SCALE, P_GATE_GSF_YAW = 56, 57, 58
 P_YAW_RESET_DISAGREE = 59  #: seconds of GSF disagreement that reset the yaw
 P_YAW_RESET_BA_SIGMA = 60  #: horizontal accelerometer-bias 1-sigma after a yaw reset (init.accel_bias_sigma) [m/s^2]
 P_MAG_STEP_RESET = 61  #: 1: a step in the 3-axis magnetometer innovations resets the yaw (gsf.reset_on_mag_step)
+#: gyro-bias 1-sigma after a yaw reset when the GSF bank measured its bias at rest
+#: (gsf.reset_gyro_bias_sigma) [rad/s]
+P_YAW_RESET_BG_SIGMA_REST = 62
 #: the GSF tuning array (:func:`strapnav.ekf.gsf.gsf_config`, N_CFG entries) from here
-P_GSF_CFG = 62
+P_GSF_CFG = 63
 N_P = P_GSF_CFG + N_CFG
 
 def pack(params: FilterParams) -> np.ndarray:
@@ -112,6 +115,7 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_YAW_RESET_MAX] = sp.max_resets
     p[P_YAW_RESET_SPACING] = sp.reset_spacing_s
     p[P_YAW_RESET_BG_SIGMA] = params.init.gyro_bias_sigma
+    p[P_YAW_RESET_BG_SIGMA_REST] = params.gsf.reset_gyro_bias_sigma
     p[P_YAW_RESET_BA_SIGMA] = params.init.accel_bias_sigma
     p[P_GSF_YAW_PERIOD] = 1.0 / sp.heading_rate_hz if sp.use and sp.heading_rate_hz > 0 else 0.0
     p[P_GSF_YAW_SCALE] = sp.heading_sigma_scale

@@ -26,6 +26,7 @@ import numpy as np
 
 from . import aiding
 from ._jit import jit, jit_inline
+from .gsf import H_NSTILL as GSF_H_NSTILL
 from .gsf import H_SIZE as GSF_H_SIZE
 from .gsf import M_BG as GSF_M_BG
 from .gsf import M_SIZE as GSF_M_SIZE
@@ -52,6 +53,7 @@ from .packing import (
     P_YAW_RESET_ANGLE,
     P_YAW_RESET_BA_SIGMA,
     P_YAW_RESET_BG_SIGMA,
+    P_YAW_RESET_BG_SIGMA_REST,
     P_YAW_RESET_DISAGREE,
     P_YAW_RESET_MAX,
     P_YAW_RESET_NIS,
@@ -208,6 +210,9 @@ def replace_variance(P: np.ndarray, e: int, var: float) -> None:
 
 #: roll and pitch variance after a yaw reset, at least [rad^2] (the levelling sigma, 2.9 deg)
 YAW_RESET_TILT_VAR = 0.05**2
+#: still samples the GSF bank must have averaged into its gyro bias for a reset to take
+#: that bias with ``gsf.reset_gyro_bias_sigma`` (about 5 s at the bank's 50 Hz)
+RESET_REST_SAMPLES = 250.0
 
 
 @jit
@@ -416,7 +421,9 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     if w[W_YAW_RESETS] >= p[P_YAW_RESET_MAX] or t_s - w[W_LAST_YAW_RESET] < p[P_YAW_RESET_SPACING]:
         return False
     g = w[W_GSF:W_GSF + GSF_SIZE]
-    reset_yaw(x, P, yaw, sd * sd, gsf_gyro_bias(g), p[P_YAW_RESET_BG_SIGMA] ** 2, p[P_YAW_RESET_BA_SIGMA] ** 2)
+    # the bank's gyro bias is a rest measurement when it averaged enough still samples
+    bg_sigma = p[P_YAW_RESET_BG_SIGMA_REST] if g[GSF_H_NSTILL] >= RESET_REST_SAMPLES else p[P_YAW_RESET_BG_SIGMA]
+    reset_yaw(x, P, yaw, sd * sd, gsf_gyro_bias(g), bg_sigma ** 2, p[P_YAW_RESET_BA_SIGMA] ** 2)
     reset_horizontal_velocity(x, P, z, R)
     w[W_YAW_RESETS] += 1.0
     w[W_LAST_YAW_RESET] = t_s
