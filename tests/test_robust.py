@@ -249,6 +249,34 @@ def test_case3_no_writable_numba_cache_still_runs(tmp_path: Path, sim_tlog: Path
         assert any((tmp_path / f"strapnav-numba-{os.getuid()}").iterdir())
 
 
+def test_case3_a_cold_cache_is_announced(tmp_path: Path) -> None:
+    """``will_compile``: true for a cached numba function with nothing compiled in this
+    process and nothing in its on-disk cache; false once its cache holds it (the same
+    file imported again as another module), and false for what is not a dispatcher."""
+    import importlib.util
+
+    pytest.importorskip("numba")
+    from strapnav._jit import COMPILE_NOTICE, will_compile
+
+    src = tmp_path / "cold_mod.py"
+    src.write_text("import numba\n\n@numba.njit(cache=True)\ndef twice(x):\n    return 2.0 * x\n")
+
+    def load(name: str):  # noqa: ANN202
+        spec = importlib.util.spec_from_file_location(name, src)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+
+    a = load("cold_mod_a")
+    assert will_compile(a.twice)
+    assert a.twice(1.5) == 3.0  # compiles and writes the cache
+    assert not will_compile(a.twice)
+    b = load("cold_mod_b")  # a new dispatcher: nothing compiled, but the cache is fresh
+    assert not b.twice.signatures and not will_compile(b.twice)
+    assert not will_compile(len)
+    assert "first run" in COMPILE_NOTICE
+
+
 # ------------------------------------------------------------------ case 4/5: live link
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

@@ -101,3 +101,28 @@ def jit_inline(func: F) -> F:
         return njit_cached(func, fastmath=False, error_model="numpy", inline="always")
     func.py_func = func  # type: ignore[attr-defined]
     return func
+
+
+#: said before a run whose kernels are not in numba's cache (:func:`will_compile`)
+COMPILE_NOTICE = ("compiling the filter's numba kernels: the first run after an install or an upgrade "
+                  "takes 1-2 min; later runs load them from the cache")
+
+
+def will_compile(*funcs: Any) -> bool:
+    """True when a compiled function of ``funcs`` has nothing compiled in this process and
+    no fresh entry in numba's on-disk cache, so that its first call compiles (the replay
+    kernel: about a minute on a 2-core machine). False without numba, and when numba's
+    cache internals are not what this reads (a note is not worth an error)."""
+    if not HAVE_NUMBA:
+        return False
+    try:
+        for f in funcs:
+            if f.signatures:
+                continue
+            cache_file = getattr(f._cache, "_cache_file", None)
+            if cache_file is None or not cache_file._load_index():  # no cache, or empty / stale
+                return True
+    except Exception:  # noqa: BLE001 - numba internals changed: say nothing
+        return False
+    return False
+

@@ -83,4 +83,10 @@ def run(args: argparse.Namespace) -> int:
         allow_unsigned=args.allow_unsigned, request=not args.no_request, quiet=args.quiet,
         status=True if args.status else None,
     )
+    from .._jit import COMPILE_NOTICE, will_compile
+    from ..ekf.step import fuse
+    from ..progress import note
+
+    if will_compile(fuse):  # the filterpy engine's steps compile at the first samples
+        note(COMPILE_NOTICE, args.quiet)
     return LiveSession(cfg).run()

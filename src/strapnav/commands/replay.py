@@ -135,9 +135,15 @@ def run(args: argparse.Namespace) -> int:
         note(f"warning: {w}", args.quiet)
     if log.mag is None and params.mag.use:
         params.mag.use = False
+    if args.smooth and args.engine != "kernel":
+        raise InputError("--smooth needs --engine kernel")
+    from .._jit import COMPILE_NOTICE, will_compile
+    from ..ekf.kernel import run_kernel
+    from ..ekf.step import fuse
+
+    if will_compile(run_kernel if args.engine == "kernel" else fuse):
+        note(COMPILE_NOTICE, args.quiet)
     with Progress("filtering", 1.0, quiet=args.quiet) as prog:
-        if args.smooth and args.engine != "kernel":
-            raise InputError("--smooth needs --engine kernel")
         sol = replay(log, params, rate_hz=args.rate, engine=args.engine, origin_llh=origin,
                      progress=prog.update, smooth=args.smooth)
     try:
