@@ -125,4 +125,3 @@ def will_compile(*funcs: Any) -> bool:
     except Exception:  # noqa: BLE001 - numba internals changed: say nothing
         return False
     return False
-

@@ -10,7 +10,7 @@ from .state import E_PITCH, E_ROLL
 
 
 @jit
-def _inv_small(S: np.ndarray) -> np.ndarray:
+def inv_small(S: np.ndarray) -> np.ndarray:
     """Inverse of a symmetric 1x1, 2x2 or 3x3 matrix in closed form (NaN if singular)."""
     m = S.shape[0]
     out = np.empty((m, m))
@@ -89,7 +89,7 @@ def kalman_update(
                 v += H[a, k] * PHt[k, b]
             S[a, b] = v
     S = 0.5 * (S + S.T)
-    Si = _inv_small(S)
+    Si = inv_small(S)
     nis = 0.0
     for i in range(m):
         for j in range(m):

@@ -59,7 +59,7 @@ from ..state import (
     M_MAX,
     N_ERROR,
 )
-from ..update import _inv_small
+from ..update import inv_small
 
 
 # ------------------------------------------------------------------ events and R
@@ -256,7 +256,7 @@ def inflate_to_innovation(x: np.ndarray, P: np.ndarray, z_in: np.ndarray, r_in: 
     y = z_in[:3] - zp
     # y' S^-1 y with the closed-form 3x3 inverse: np.linalg.solve here compiled LAPACK's
     # binding and its error messages, 7 s of a fresh checkout's first run
-    Si = _inv_small(S)
+    Si = inv_small(S)
     nis = 0.0
     for a in range(3):
         for b in range(3):
