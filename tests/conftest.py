@@ -48,6 +48,29 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     items.sort(key=lambda it: rank.get(it.path.name, len(RUN_FIRST)))  # stable
 
 
+def run_cli_in_process(*args: str) -> subprocess.CompletedProcess:
+    """``strapnav ARGS`` run by ``strapnav.cli.main`` in this process (no interpreter
+    start-up: filterpy, scipy and the compiled kernels are already imported), with its
+    stdout and stderr captured. An exception escaping ``main`` is what a user would see
+    as a traceback, so it is reported as one (exit code 1, "Traceback" on stderr). In the
+    main thread SIGINT/SIGTERM are handled as in the command."""
+    import contextlib
+    import io
+
+    from strapnav.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(list(args))
+        except SystemExit as exc:  # argparse
+            code = exc.code if isinstance(exc.code, int) else 2
+        except Exception as exc:  # noqa: BLE001 - reported as the traceback a user would see
+            code = 1
+            err.write(f"Traceback (in-process): {type(exc).__name__}: {exc}\n")
+    return subprocess.CompletedProcess(["strapnav", *args], code, out.getvalue(), err.getvalue())
+
+
 def shared_log(name: str) -> Path:
     """Path of a shared log, skipping (or failing under CI) when it is not there."""
     path = SHARED_LOGS / name

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ROOT, shared_log
+from conftest import ROOT, run_cli_in_process, shared_log
 
 DEMO = ROOT / "data" / "demo.tlog"
 
@@ -39,26 +39,6 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 120.0) -> subp
     env.pop("STRAPNAV_DEMO", None)
     return subprocess.run([sys.executable, "-m", "strapnav.cli", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=timeout)
-
-
-def run_main(capsys: pytest.CaptureFixture, *args: str) -> subprocess.CompletedProcess:
-    """``strapnav.cli.main`` in this process (no interpreter start-up: ~10x faster).
-
-    An exception escaping ``main`` is what a user would see as a traceback, so it is
-    reported as one (exit code 1 with "Traceback" on stderr)."""
-    from strapnav.cli import main
-
-    capsys.readouterr()
-    try:
-        code = main(list(args))
-        tb = ""
-    except SystemExit as exc:  # argparse
-        code = exc.code if isinstance(exc.code, int) else 2
-        tb = ""
-    except Exception as exc:  # noqa: BLE001 - reported as the traceback a user would see
-        code, tb = 1, f"Traceback (in-process): {type(exc).__name__}: {exc}\n"
-    out = capsys.readouterr()
-    return subprocess.CompletedProcess(list(args), code, out.out, out.err + tb)
 
 
 def assert_one_line_error(res: subprocess.CompletedProcess, *needles: str) -> None:
@@ -164,12 +144,11 @@ def test_csv_position_consistent_with_gps_and_pymap3d(demo_run, demo_log) -> Non
     assert np.ptp(c["east_m"]) > 50.0  # the demo flies > 100 m
 
 
-def test_output_plot_and_rate(tmp_path: Path, demo_log, capsys: pytest.CaptureFixture,  # noqa: ANN001
-                              monkeypatch: pytest.MonkeyPatch) -> None:
+def test_output_plot_and_rate(tmp_path: Path, demo_log, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: ANN001
     out = tmp_path / "sub" / "out.csv"
     png = tmp_path / "p.png"
     monkeypatch.chdir(tmp_path)
-    res = run_main(capsys, "replay", str(DEMO), "-o", str(out), "--plot", str(png), "--rate", "10", "-q")
+    res = run_cli_in_process("replay", str(DEMO), "-o", str(out), "--plot", str(png), "--rate", "10", "-q")
     assert res.returncode == 0, res.stderr
     assert res.stderr.strip() == ""  # --quiet
     assert out.is_file() and str(out) in res.stdout
@@ -184,8 +163,8 @@ def test_output_plot_and_rate(tmp_path: Path, demo_log, capsys: pytest.CaptureFi
     assert t[-1] == pytest.approx(demo_log.imu.t_us[-1] * 1e-6, abs=0.2)
 
 
-def test_info_demo(capsys: pytest.CaptureFixture) -> None:
-    res = run_main(capsys, "info", str(DEMO))
+def test_info_demo() -> None:
+    res = run_cli_in_process("info", str(DEMO))
     assert res.returncode == 0, res.stderr
     assert "tlog" in res.stdout
     assert "IMU" in res.stdout and "GPS" in res.stdout
@@ -194,43 +173,43 @@ def test_info_demo(capsys: pytest.CaptureFixture) -> None:
 # -- bad input: exit 2, one line, no traceback ---------------------------------------------
 
 
-def test_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_missing_file(tmp_path: Path) -> None:
     missing = tmp_path / "nope.bin"
     assert_one_line_error(run_cli("replay", str(missing)), "nope.bin")  # a real process
-    assert_one_line_error(run_main(capsys, "info", str(missing)), "nope.bin")
+    assert_one_line_error(run_cli_in_process("info", str(missing)), "nope.bin")
 
 
-def test_empty_file(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_empty_file(tmp_path: Path) -> None:
     p = tmp_path / "empty.bin"
     p.write_bytes(b"")
-    assert_one_line_error(run_main(capsys, "replay", str(p)), "empty.bin")
-    assert_one_line_error(run_main(capsys, "info", str(p)), "empty.bin")
+    assert_one_line_error(run_cli_in_process("replay", str(p)), "empty.bin")
+    assert_one_line_error(run_cli_in_process("info", str(p)), "empty.bin")
 
 
 @pytest.mark.parametrize("suffix", [".bin", ".tlog", ".ulg", ".dat"])
-def test_random_bytes(tmp_path: Path, suffix: str, capsys: pytest.CaptureFixture) -> None:
+def test_random_bytes(tmp_path: Path, suffix: str) -> None:
     p = tmp_path / f"random{suffix}"
     p.write_bytes(np.random.default_rng(7).integers(0, 256, 50_000, dtype=np.uint8).tobytes())
-    assert_one_line_error(run_main(capsys, "replay", str(p)), p.name)
-    assert_one_line_error(run_main(capsys, "info", str(p)), p.name)
+    assert_one_line_error(run_cli_in_process("replay", str(p)), p.name)
+    assert_one_line_error(run_cli_in_process("info", str(p)), p.name)
 
 
 @pytest.mark.parametrize("name", ["DKLA_log171.bin", "ALD_log_0036_mechanical_failure.bin"])
-def test_truncated_dataflash(tmp_path: Path, name: str, capsys: pytest.CaptureFixture) -> None:
+def test_truncated_dataflash(tmp_path: Path, name: str) -> None:
     """The first 5000 bytes of a real log: FMT records and no usable IMU/GPS."""
     src = shared_log(name)
     p = tmp_path / f"head_{name}"
     p.write_bytes(src.read_bytes()[:5000])
     assert_one_line_error(run_cli("replay", str(p)), p.name)  # a real process
-    assert_one_line_error(run_main(capsys, "info", str(p)), p.name)
+    assert_one_line_error(run_cli_in_process("info", str(p)), p.name)
 
 
 @pytest.mark.parametrize("name", ["PXRS_esc_status_log.ulg"])
-def test_truncated_ulog(tmp_path: Path, name: str, capsys: pytest.CaptureFixture) -> None:
+def test_truncated_ulog(tmp_path: Path, name: str) -> None:
     src = shared_log(name)
     p = tmp_path / f"head_{name}"
     p.write_bytes(src.read_bytes()[:5000])
-    assert_one_line_error(run_main(capsys, "replay", str(p)), p.name)
+    assert_one_line_error(run_cli_in_process("replay", str(p)), p.name)
 
 
 @pytest.mark.parametrize(
@@ -244,10 +223,10 @@ def test_truncated_ulog(tmp_path: Path, name: str, capsys: pytest.CaptureFixture
         ("[gps\nx = 1\n", "TOML"),  # invalid TOML
     ],
 )
-def test_bad_params_file(tmp_path: Path, text: str, needle: str, capsys: pytest.CaptureFixture) -> None:
+def test_bad_params_file(tmp_path: Path, text: str, needle: str) -> None:
     p = tmp_path / "p.toml"
     p.write_text(text)
-    assert_one_line_error(run_main(capsys, "replay", "--params", str(p)), "p.toml", needle)
+    assert_one_line_error(run_cli_in_process("replay", "--params", str(p)), "p.toml", needle)
 
 
 def test_bad_params_file_process(tmp_path: Path) -> None:
@@ -256,38 +235,38 @@ def test_bad_params_file_process(tmp_path: Path) -> None:
     assert_one_line_error(run_cli("replay", "--params", str(p)), "p.toml")
 
 
-def test_params_file_missing(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    assert_one_line_error(run_main(capsys, "replay", "--params", str(tmp_path / "none.toml")), "none.toml")
+def test_params_file_missing(tmp_path: Path) -> None:
+    assert_one_line_error(run_cli_in_process("replay", "--params", str(tmp_path / "none.toml")), "none.toml")
 
 
 @pytest.mark.parametrize("rate", ["-1", "0", "abc"])
-def test_bad_rate(rate: str, capsys: pytest.CaptureFixture) -> None:
-    assert_one_line_error(run_main(capsys, "replay", "--rate", rate), "--rate")
+def test_bad_rate(rate: str) -> None:
+    assert_one_line_error(run_cli_in_process("replay", "--rate", rate), "--rate")
 
 
-def test_bad_plot_suffix(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    assert_one_line_error(run_main(capsys, "replay", "--plot", str(tmp_path / "x.jpg")), "x.jpg")
+def test_bad_plot_suffix(tmp_path: Path) -> None:
+    assert_one_line_error(run_cli_in_process("replay", "--plot", str(tmp_path / "x.jpg")), "x.jpg")
 
 
-def test_unwritable_output_proc(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    assert_one_line_error(run_main(capsys, "replay", "-o", "/proc/xyz.csv"), "/proc/xyz.csv")
+def test_unwritable_output_proc(tmp_path: Path) -> None:
+    assert_one_line_error(run_cli_in_process("replay", "-o", "/proc/xyz.csv"), "/proc/xyz.csv")
 
 
-def test_unwritable_plot(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    res = run_main(capsys, "replay", "-q", "-o", str(tmp_path / "x.csv"), "--plot", "/proc/xyz.png")
+def test_unwritable_plot(tmp_path: Path) -> None:
+    res = run_cli_in_process("replay", "-q", "-o", str(tmp_path / "x.csv"), "--plot", "/proc/xyz.png")
     # the CSV is written first ("wrote ..." on stdout); the failed plot is one line on stderr
     assert_one_line_error(res, "/proc/xyz.png")
 
 
 @pytest.mark.parametrize("where", ["file", "proc"])
-def test_unwritable_output_directory(tmp_path: Path, where: str, capsys: pytest.CaptureFixture) -> None:
+def test_unwritable_output_directory(tmp_path: Path, where: str) -> None:
     """-o under a path whose parent directory cannot be created."""
     if where == "file":
         (tmp_path / "afile").write_text("x")
         out = str(tmp_path / "afile" / "x.csv")  # parent is a regular file
     else:
         out = "/proc/strapnav_no_such_dir/x.csv"  # cannot mkdir in /proc
-    assert_one_line_error(run_main(capsys, "replay", "-o", out), "x.csv")
+    assert_one_line_error(run_cli_in_process("replay", "-o", out), "x.csv")
 
 
 # -- help and usage ------------------------------------------------------------------------
@@ -301,13 +280,13 @@ def test_help_exits_0() -> None:
 
 
 @pytest.mark.parametrize("cmd", COMMANDS)
-def test_subcommand_help_exits_0(cmd: str, capsys: pytest.CaptureFixture) -> None:
+def test_subcommand_help_exits_0(cmd: str) -> None:
     from strapnav.cli import build_parser
 
     registered = build_parser()._subparsers._group_actions[0].choices  # type: ignore[union-attr]
     if cmd not in registered:
         pytest.skip(f"sub-command {cmd} not built yet")
-    res = run_main(capsys, cmd, "--help") if cmd != "replay" else run_cli(cmd, "--help")
+    res = run_cli_in_process(cmd, "--help") if cmd != "replay" else run_cli(cmd, "--help")
     assert res.returncode == 0, res.stderr
     assert "usage:" in res.stdout and cmd in res.stdout
 
@@ -318,8 +297,8 @@ def test_no_command_exits_2() -> None:
     assert "Traceback" not in res.stderr
 
 
-def test_unknown_command_exits_2(capsys: pytest.CaptureFixture) -> None:
-    assert_one_line_error(run_main(capsys, "frobnicate"), "frobnicate")
+def test_unknown_command_exits_2() -> None:
+    assert_one_line_error(run_cli_in_process("frobnicate"), "frobnicate")
 
 
 def test_installed_entry_point() -> None:

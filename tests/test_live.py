@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from conftest import shared_log
+from conftest import run_cli_in_process, shared_log
 from strapnav.earth import geodetic_to_ned
 from strapnav.ekf.state import FLAG_GPS_COAST
 from strapnav.errors import InputError
@@ -366,30 +366,6 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "strapnav.cli", *args]
 
 
-def _live_here(*args: str) -> subprocess.CompletedProcess:
-    """``strapnav live ARGS`` run by ``strapnav.cli.main`` in this process, in the main
-    thread (so SIGINT/SIGTERM are handled as in the command), with its stdout and stderr
-    captured. It saves the 3 s of CPU a new interpreter spends importing filterpy, scipy
-    and the compiled kernels; the tests of the process itself (SIGINT, the one-line
-    errors, link loss, the serial device) still start ``strapnav live`` as a process. An
-    exception escaping ``main`` is reported as the traceback a user would see."""
-    import contextlib
-    import io
-
-    from strapnav.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            code = main(["live", *args])
-        except SystemExit as exc:  # argparse
-            code = exc.code if isinstance(exc.code, int) else 2
-        except Exception as exc:  # noqa: BLE001 - what a user would see as a traceback
-            code = 1
-            err.write(f"Traceback (in-process): {type(exc).__name__}: {exc}\n")
-    return subprocess.CompletedProcess(["strapnav", "live", *args], code, out.getvalue(), err.getvalue())
-
-
 def _pair(tlog: Path, csv: Path, drop: float = 0.0, speed: float = 20.0, live_extra: tuple[str, ...] = (),
           stream_extra: tuple[str, ...] = ()) -> tuple[subprocess.CompletedProcess, subprocess.CompletedProcess]:
     """``strapnav stream`` (a process: the vehicle) into ``strapnav live`` (this process)
@@ -403,8 +379,8 @@ def _pair(tlog: Path, csv: Path, drop: float = 0.0, speed: float = 20.0, live_ex
                  "--seed", "11", "--wait-timeout", "25", *stream_extra),
             stdout=so, stderr=se, text=True, env=env)
         try:
-            live = _live_here(f"udpin:127.0.0.1:{port}", "-o", str(csv), "--idle-exit", "1.5",
-                              "--heartbeat-timeout", "25", *live_extra)
+            live = run_cli_in_process("live", f"udpin:127.0.0.1:{port}", "-o", str(csv), "--idle-exit",
+                                      "1.5", "--heartbeat-timeout", "25", *live_extra)
             st.wait(timeout=60)
         finally:
             if st.poll() is None:
@@ -505,7 +481,8 @@ def test_low_rate_real_tlog_streamed_live_equals_replay(name: str, tmp_path: Pat
     try:
         _wait_line(stream, "streaming", 30)  # the server listens before live connects
         # --no-request: the stand-in would otherwise thin bursts to the requested rates
-        live = _live_here(here, "-o", str(csv), "--idle-exit", "2", "--heartbeat-timeout", "40", "--no-request")
+        live = run_cli_in_process("live", here, "-o", str(csv), "--idle-exit", "2", "--heartbeat-timeout", "40",
+                                  "--no-request")
         stream.communicate(timeout=60)
     finally:
         if stream.poll() is None:

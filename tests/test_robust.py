@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from conftest import ROOT, shared_log
+from conftest import ROOT, run_cli_in_process, shared_log
 from strapnav.io.dataflash_writer import write_dataflash
 from strapnav.sensors import ImuSamples
 from strapnav.sim import simulate
@@ -41,22 +41,6 @@ def _env(**extra: str) -> dict[str, str]:
 def _cli(*args: str, timeout: float = 60.0, **env: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "strapnav.cli", *args], capture_output=True, text=True,
                           timeout=timeout, env=_env(**env))
-
-
-def _main(capsys: pytest.CaptureFixture, *args: str) -> subprocess.CompletedProcess:
-    """``strapnav.cli.main`` in this process; an escaping exception counts as a traceback."""
-    from strapnav.cli import main
-
-    capsys.readouterr()
-    try:
-        code = main(list(args))
-        tb = ""
-    except SystemExit as exc:
-        code, tb = (exc.code if isinstance(exc.code, int) else 2), ""
-    except Exception as exc:  # noqa: BLE001
-        code, tb = 1, f"Traceback (in-process): {type(exc).__name__}: {exc}\n"
-    out = capsys.readouterr()
-    return subprocess.CompletedProcess(list(args), code, out.out, out.err + tb)
 
 
 def _one_line_error(res: subprocess.CompletedProcess, *needles: str) -> str:
@@ -146,7 +130,7 @@ def test_case1_all_inf_imu_is_refused_quickly_not_a_hang(tmp_path: Path, sim) ->
     assert not (tmp_path / "out.csv").exists()
 
 
-def test_case1_nonfinite_samples_dropped_and_counted(tmp_path: Path, sim, capsys) -> None:  # noqa: ANN001
+def test_case1_nonfinite_samples_dropped_and_counted(tmp_path: Path, sim) -> None:  # noqa: ANN001
     """37 IMU records with NaN, inf or absurd values: dropped, counted in meta and in
     ``info``, the rest read; replay runs without a single warning on stderr."""
     from strapnav.io import open_log
@@ -162,25 +146,25 @@ def test_case1_nonfinite_samples_dropped_and_counted(tmp_path: Path, sim, capsys
     assert len(log.imu) == len(gyro) - 37
     assert log.meta["dropped_samples"] == {"IMU": 37}
     assert np.isfinite(log.imu.gyro).all()
-    info = _main(capsys, "info", str(p))
+    info = run_cli_in_process("info", str(p))
     assert info.returncode == 0 and "dropped 37 non-finite or implausible sample(s) (IMU 37)" in info.stdout
-    rep = _main(capsys, "replay", str(p), "-o", str(tmp_path / "nan.csv"), "--rate", "5")
+    rep = run_cli_in_process("replay", str(p), "-o", str(tmp_path / "nan.csv"), "--rate", "5")
     assert rep.returncode == 0, rep.stderr
     assert "Warning" not in rep.stderr and "Traceback" not in rep.stderr
 
 
-def test_case1_parm_format_qq_is_no_memory_error(tmp_path: Path, sim, capsys) -> None:  # noqa: ANN001
+def test_case1_parm_format_qq_is_no_memory_error(tmp_path: Path, sim) -> None:  # noqa: ANN001
     """A PARM format rewritten to "QQ": ``bytes(huge int)`` raised MemoryError; now
     the parameters are ignored with a note and the log reads."""
     parm = _fmt(200, 3 + 16, "PARM", "QQ", "Name,Value")
     recs = b"".join(_rec(200, struct.pack("<QQ", 2**62 + k, 7)) for k in range(5))
     p = _df_log(tmp_path, sim, "parm.bin", extra=parm + recs)
-    res = _main(capsys, "info", str(p))
+    res = run_cli_in_process("info", str(p))
     assert res.returncode == 0, res.stderr
     assert "PARM: unusable FMT" in res.stdout
 
 
-def test_case1_ulog_bit_flipped_parameter_type(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+def test_case1_ulog_bit_flipped_parameter_type(tmp_path: Path) -> None:  # noqa: ANN001
     """A bit flip in a parameter's type name ("float" -> "fmoat") made pyulog return its
     raw bytes and ``float(b'...')`` raise ValueError; now that parameter is left out."""
     data = bytearray(shared_log("PYULOG_sample_px4_events.ulg").read_bytes())
@@ -194,7 +178,7 @@ def test_case1_ulog_bit_flipped_parameter_type(tmp_path: Path, capsys) -> None: 
     assert hits == 3
     p = tmp_path / "flip.ulg"
     p.write_bytes(bytes(data))
-    res = _main(capsys, "info", str(p))
+    res = run_cli_in_process("info", str(p))
     assert res.returncode == 0, res.stderr
     assert "Traceback" not in res.stderr
 
@@ -285,15 +269,14 @@ def _free_port() -> int:
 
 
 @pytest.mark.parametrize("opts", [("--duration", "1"), ("--idle-exit", "1")])
-def test_case4_live_with_nobody_sending(tmp_path: Path, capsys: pytest.CaptureFixture,
-                                       opts: tuple[str, str]) -> None:
+def test_case4_live_with_nobody_sending(tmp_path: Path, opts: tuple[str, str]) -> None:
     """Nothing arrives: one line saying so, exit 2, no CSV; ``--idle-exit`` counts from
     the start (it waited for a first packet, i.e. for --heartbeat-timeout, 30 s). (In
     this process: the one-line errors of a ``live`` process are tests/test_live.py's.)"""
     port = _free_port()
     csv = tmp_path / "live.csv"
     t0 = time.monotonic()
-    res = _main(capsys, "live", f"udpin:127.0.0.1:{port}", "-o", str(csv), *opts, "-q")
+    res = run_cli_in_process("live", f"udpin:127.0.0.1:{port}", "-o", str(csv), *opts, "-q")
     assert time.monotonic() - t0 < 20
     _one_line_error(res, "no MAVLink messages received on", f"127.0.0.1:{port}")
     assert not csv.exists()
@@ -330,39 +313,39 @@ def test_case5_live_udpout_speaks_first() -> None:
 
 
 # ------------------------------------------------------------------ case 6: outputs vs inputs
-def test_case6_replay_refuses_to_overwrite_its_input(tmp_path: Path, sim_tlog: Path, capsys) -> None:  # noqa: ANN001
+def test_case6_replay_refuses_to_overwrite_its_input(tmp_path: Path, sim_tlog: Path) -> None:  # noqa: ANN001
     p = tmp_path / "x.tlog"
     p.write_bytes(sim_tlog.read_bytes())
     h = _sha(p)
     link = tmp_path / "link.csv"
     link.symlink_to(p)
     for args in (("-o", str(p)), ("-o", str(link)), ("-o", str(tmp_path / ".." / tmp_path.name / "x.tlog"))):
-        res = _main(capsys, "replay", str(p), *args)
+        res = run_cli_in_process("replay", str(p), *args)
         _one_line_error(res, "refusing to overwrite an input")
     assert _sha(p) == h
 
 
-def test_case6_every_command_refuses(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+def test_case6_every_command_refuses(tmp_path: Path) -> None:  # noqa: ANN001
     prm = tmp_path / "p.toml"
     prm.write_text("[gps]\ndelay_s = 0.1\n")
     log = tmp_path / "l.bin"
     log.write_bytes(b"\xa3\x95" + bytes(100))
     h = _sha(prm)
-    _one_line_error(_main(capsys, "tune", str(log), "--params", str(prm), "-o", str(prm)), "refusing to overwrite")
-    _one_line_error(_main(capsys, "allan", str(log), "--params", str(prm), "--params-out", str(prm)),
+    _one_line_error(run_cli_in_process("tune", str(log), "--params", str(prm), "-o", str(prm)), "refusing to overwrite")
+    _one_line_error(run_cli_in_process("allan", str(log), "--params", str(prm), "--params-out", str(prm)),
                     "refusing to overwrite")
-    _one_line_error(_main(capsys, "live", "udpin:127.0.0.1:9", "--params", str(prm), "-o", str(prm)),
+    _one_line_error(run_cli_in_process("live", "udpin:127.0.0.1:9", "--params", str(prm), "-o", str(prm)),
                     "refusing to overwrite")
-    _one_line_error(_main(capsys, "sim", "-o", str(tmp_path / "a.tlog"), "--truth", str(tmp_path / "a.tlog")),
+    _one_line_error(run_cli_in_process("sim", "-o", str(tmp_path / "a.tlog"), "--truth", str(tmp_path / "a.tlog")),
                     "different files")
     assert _sha(prm) == h
 
 
 # ------------------------------------------------------------------ case 7: negative values
-def test_case7_negative_values_in_options(capsys) -> None:  # noqa: ANN001
+def test_case7_negative_values_in_options() -> None:  # noqa: ANN001
     from strapnav.cli import build_parser, join_negative_values
 
-    res = _main(capsys, "replay", "/nonexistent/x.bin", "--origin", "-35.3624,149.1659,590")
+    res = run_cli_in_process("replay", "/nonexistent/x.bin", "--origin", "-35.3624,149.1659,590")
     _one_line_error(res, "no such file")  # parsed; was "expected one argument"
     parser = build_parser()
     args = parser.parse_args(join_negative_values(parser, ["replay", "x", "--origin", "-35.3624,-149.1659,-5"]))
@@ -374,9 +357,9 @@ def test_case7_negative_values_in_options(capsys) -> None:  # noqa: ANN001
 
 
 # ------------------------------------------------------------------ case 8/9: --compare
-def test_case8_compare_without_onboard_estimate_writes_nothing(tmp_path: Path, sim_tlog: Path, capsys) -> None:  # noqa: ANN001
+def test_case8_compare_without_onboard_estimate_writes_nothing(tmp_path: Path, sim_tlog: Path) -> None:  # noqa: ANN001
     out = tmp_path / "c.csv"
-    res = _main(capsys, "replay", str(sim_tlog), "-o", str(out), "--compare")
+    res = run_cli_in_process("replay", str(sim_tlog), "-o", str(out), "--compare")
     _one_line_error(res, "--compare", "no onboard estimate", "nothing written")
     assert not out.exists() and not list(tmp_path.glob("c_compare*"))
 
@@ -452,7 +435,7 @@ def test_case9_short_log_window_is_explained(sim, tmp_path: Path, capsys) -> Non
 
 
 # ------------------------------------------------------------------ case 11: junk before a tlog
-def test_case11_tlog_with_leading_junk(tmp_path: Path, sim_tlog: Path, capsys) -> None:  # noqa: ANN001
+def test_case11_tlog_with_leading_junk(tmp_path: Path, sim_tlog: Path) -> None:  # noqa: ANN001
     from strapnav.io import detect_format
     from strapnav.io.tlog import read_tlog
 
@@ -468,11 +451,11 @@ def test_case11_tlog_with_leading_junk(tmp_path: Path, sim_tlog: Path, capsys) -
     np.testing.assert_array_equal(dirty.imu.t_us, clean.imu.t_us)
     w = [x for x in dirty.warnings if "skipped" in x]
     assert len(w) == 1 and f"skipped {len(junk)} bytes" in w[0] and "before the first MAVLink record" in w[0]
-    assert _main(capsys, "info", str(p)).returncode == 0
+    assert run_cli_in_process("info", str(p)).returncode == 0
 
 
 # ------------------------------------------------------------------ case 12: legacy .px4log
-def test_case12_px4log_reads_imu_baro_gps_with_start_time(capsys) -> None:  # noqa: ANN001
+def test_case12_px4log_reads_imu_baro_gps_with_start_time() -> None:  # noqa: ANN001
     """Facts from the shared logs' MANIFEST: IMU/IMU1 with mag at ~81 Hz, 5 Hz GPS
     (Fix 3), 70.5 s by TIME.StartTime, start near 40.466, -86.970; ATT/GPOS/LPOS."""
     from strapnav.io import open_log
@@ -493,9 +476,9 @@ def test_case12_px4log_reads_imu_baro_gps_with_start_time(capsys) -> None:  # no
     assert {"ATT", "GPOS", "LPOS"} <= set(log.reference)
 
 
-def test_case12_px4log_compare_with_onboard(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+def test_case12_px4log_compare_with_onboard(tmp_path: Path) -> None:  # noqa: ANN001
     path = shared_log("PX4T_01_07_59.px4log")
-    res = _main(capsys, "replay", str(path), "-o", str(tmp_path / "p.csv"), "--compare", "--rate", "10")
+    res = run_cli_in_process("replay", str(path), "-o", str(tmp_path / "p.csv"), "--compare", "--rate", "10")
     assert res.returncode == 0, res.stderr
     assert "position: GPOS" in res.stderr and "attitude: ATT" in res.stderr
     rms = {m.group(1): float(m.group(2)) for m in re.finditer(r"^\s+(\w+_\w+)\s+([\d.]+)", res.stderr, re.M)}
@@ -503,7 +486,7 @@ def test_case12_px4log_compare_with_onboard(tmp_path: Path, capsys) -> None:  # 
 
 
 # ------------------------------------------------------------------ case 13: package data
-def test_case13_package_data_lookup_and_wheel_manifest(capsys) -> None:  # noqa: ANN001
+def test_case13_package_data_lookup_and_wheel_manifest() -> None:  # noqa: ANN001
     from strapnav.resources import data_path, demo_log_path, preset_names, preset_path
 
     assert demo_log_path().is_file() and demo_log_path().name == "demo.tlog"
@@ -518,7 +501,7 @@ def test_case13_package_data_lookup_and_wheel_manifest(capsys) -> None:  # noqa:
     assert {"data/demo.tlog", "data/params/multirotor.toml", "data/params/fixedwing.toml",
             "data/params/telemetry_lowrate.toml"} <= shipped
     # --params takes a preset's name (what a non-editable install can reach)
-    res = _main(capsys, "replay", "/nonexistent.tlog", "--params", "fixedwing")
+    res = run_cli_in_process("replay", "/nonexistent.tlog", "--params", "fixedwing")
     _one_line_error(res, "no such file")
 
 
