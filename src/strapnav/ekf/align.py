@@ -44,7 +44,7 @@ import numpy as np
 from ..earth import geodetic_to_ned, ned_to_geodetic
 from ..frames import level_from_specific_force
 from ..params import FilterParams
-from .aiding.mag import magnetic_heading
+from .aiding.mag import magnetic_heading, usable_field
 from .events import Origin
 from .gates import chi2_ppf
 from .gsf import gsf_fuse_velocity, gsf_new, gsf_output, gsf_step
@@ -274,7 +274,7 @@ class Aligner:
             self._fast_since = int(t_us)
 
     def add_mag(self, t_us: int, field_b: np.ndarray) -> None:
-        if np.all(np.isfinite(field_b)) and np.linalg.norm(field_b) > 1e-3:
+        if usable_field(field_b):
             self._mag = (int(t_us), np.array(field_b, dtype=np.float64))
 
     def add_imu(self, t_us: int, dt: float, gyro_mean: np.ndarray, accel_mean: np.ndarray,

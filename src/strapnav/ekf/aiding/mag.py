@@ -108,6 +108,17 @@ from ..state import (
     N_ERROR,
 )
 
+#: a body-field sample below this norm [gauss] is a dead or disconnected sensor, not a field
+MIN_FIELD_NORM = 1e-3
+
+
+def usable_field(field_b: np.ndarray) -> bool:
+    """One body-field sample is finite and above :data:`MIN_FIELD_NORM` (the rule
+    :func:`events_from` applies to a whole log)."""
+    m = np.asarray(field_b, np.float64).reshape(3)
+    return (math.isfinite(m[0]) and math.isfinite(m[1]) and math.isfinite(m[2])
+            and math.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]) > MIN_FIELD_NORM)
+
 
 def events(mag: MagSamples | None) -> Events:
     if mag is None or len(mag) == 0:
@@ -119,10 +130,9 @@ def events_at(t_us: int, field_b: np.ndarray) -> Events:
     """The events of one streamed sample (empty if unusable): :func:`events_from`'s rows
     for one sample, built directly (its array passes cost 90 us a sample, a quarter of
     a streamed IMU step at 50 Hz magnetometer rate)."""
-    m = np.asarray(field_b, np.float64).reshape(3)
-    if not (math.isfinite(m[0]) and math.isfinite(m[1]) and math.isfinite(m[2])
-            and math.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]) > 1e-3):
+    if not usable_field(field_b):
         return Events.empty()
+    m = np.asarray(field_b, np.float64).reshape(3)
     t = np.full(2, t_us, np.int64)
     return Events(np.array([K_MAG, K_MAG3], np.int64), t, np.stack([m, m]), np.zeros((2, 3)),
                   np.array([1, 3], np.int64), t.copy())
@@ -133,7 +143,7 @@ def events_from(t_us: np.ndarray, field_b: np.ndarray) -> Events:
     magnetometer sources (heading and 3-axis: which one fuses it is decided in the
     filter)."""
     n = t_us.shape[0]
-    ok = np.all(np.isfinite(field_b), axis=1) & (np.linalg.norm(field_b, axis=1) > 1e-3)
+    ok = np.all(np.isfinite(field_b), axis=1) & (np.linalg.norm(field_b, axis=1) > MIN_FIELD_NORM)
     one = Events(np.full(n, K_MAG, np.int64), t_us, field_b, np.zeros((n, 3)), np.ones(n, np.int64)).select(ok)
     m = len(one)
     three = Events(np.full(m, K_MAG3, np.int64), one.t_us, one.z, np.zeros((m, 3)), np.full(m, 3, np.int64))
