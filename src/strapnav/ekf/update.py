@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import jit
+from ._jit import jit, jit_inline
 from .model import boxplus
 from .state import E_PITCH, E_ROLL
 
@@ -30,6 +30,16 @@ def inv_small(S: np.ndarray) -> np.ndarray:
         out[0, 1], out[1, 1], out[2, 1] = -(b * k - c * h) / det, (a * k - c * g) / det, -(a * h - b * g) / det
         out[0, 2], out[1, 2], out[2, 2] = (b * f - c * e) / det, -(a * f - c * d) / det, (a * e - b * d) / det
     return out
+
+
+@jit_inline
+def quad_form(y: np.ndarray, A: np.ndarray) -> float:
+    """y' A y for a short y (an NIS with A = S^-1), summed row by row."""
+    v = 0.0
+    for i in range(y.shape[0]):
+        for j in range(y.shape[0]):
+            v += y[i] * A[i, j] * y[j]
+    return v
 
 
 @jit
@@ -90,10 +100,7 @@ def kalman_update(
             S[a, b] = v
     S = 0.5 * (S + S.T)
     Si = inv_small(S)
-    nis = 0.0
-    for i in range(m):
-        for j in range(m):
-            nis += y[i] * Si[i, j] * y[j]
+    nis = quad_form(y, Si)
     K = _times_small(PHt, Si)
     if not (nis <= gate):  # also rejects NaN
         return nis, False, S, K

@@ -59,7 +59,7 @@ from ..state import (
     M_MAX,
     N_ERROR,
 )
-from ..update import inv_small
+from ..update import inv_small, quad_form
 
 
 # ------------------------------------------------------------------ events and R
@@ -256,11 +256,7 @@ def inflate_to_innovation(x: np.ndarray, P: np.ndarray, z_in: np.ndarray, r_in: 
     y = z_in[:3] - zp
     # y' S^-1 y with the closed-form 3x3 inverse: np.linalg.solve here compiled LAPACK's
     # binding and its error messages, 7 s of a fresh checkout's first run
-    Si = inv_small(S)
-    nis = 0.0
-    for a in range(3):
-        for b in range(3):
-            nis += y[a] * Si[a, b] * y[b]
+    nis = quad_form(y, inv_small(S))
     gate = p[P_GATE_POS3]
     if not (nis > gate):
         return False
