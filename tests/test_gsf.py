@@ -231,7 +231,9 @@ def test_ahrs_recovers_tilt_and_learns_gyro_bias_at_rest():
     bias = np.array([0.01, -0.02, 0.005])
     est, errs = _static_run(60.0, (np.radians(2), 0.0), bias, gsf_config())
     np.testing.assert_allclose(est.state[H_SIZE + M_BG : H_SIZE + M_BG + 3], bias, atol=1e-6)
-    assert max(errs[200:]) < 0.05
+    # learnt from the first still GPS interval on (0.2-0.4 s of the 0.02 rad/s bias
+    # unlearnt tilt the AHRS by ~0.5 deg; the tilt gain takes it back within ~5 s)
+    assert max(errs[1000:]) < 0.05
     yaws = est.model_yaws
     est2, _ = _static_run(60.0, (np.radians(2), 0.0), bias, gsf_config(still_tau_s=0.0))
     drift = np.degrees(wrap(est2.model_yaws - yaws))
@@ -249,6 +251,30 @@ def first_manoeuvre(truth) -> float:  # noqa: ANN001
     run = np.convolve((a >= 1.0).astype(float), np.ones(n2), mode="valid")
     return float(t[np.nonzero(run >= n2)[0][0]])
 
+
+
+def test_rest_gyro_bias_is_the_plain_mean_of_a_noisy_gyro():
+    """A vibrating airframe at rest: gyro noise (0.03 rad/s per sample) of the order of
+    the rest test's rate limit (3 deg/s = 0.052 rad/s). The bank's bias must be the
+    gyro's mean over the rest, as the rest test is on each GPS interval's mean; a test
+    on each sample keeps only the samples nearer zero and shrinks the bias (by ~40 %
+    here: about 3 mrad/s off on the 8 mrad/s axis)."""
+    rng = np.random.default_rng(7)
+    bias = np.array([0.008, -0.006, 0.004])
+    f_b = np.array([0.0, 0.0, -G])
+    n = 3000  # 30 s at 100 Hz
+    gyro = bias + 0.03 * rng.standard_normal((n, 3))
+    est = YawGsf()
+    for i in range(n):
+        est.predict(0.01, gyro[i], f_b)
+        if i % 20 == 19:  # GPS at 5 Hz says the vehicle stands still
+            est.fuse_velocity((i + 1) * 10_000, 0.0, 0.0, 0.01)
+    learnt = est.state[H_SIZE + M_BG : H_SIZE + M_BG + 3]
+    # the mean over the accepted span, ~0.55 mrad/s noise per axis: within 2 mrad/s
+    np.testing.assert_allclose(learnt, bias, atol=0.002)
+    # and close to the sample mean of what it saw (it skips at most the first intervals)
+    np.testing.assert_allclose(learnt, gyro[100:].mean(axis=0), atol=0.0005)
+    assert est.state[gsf.H_NSTILL] > 0.9 * n
 
 @pytest.mark.parametrize(
     "scenario, seed, duration, wind, min_dt",

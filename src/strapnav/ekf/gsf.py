@@ -69,7 +69,8 @@ low-passed specific force, ``H_GACC`` (2) low-passed GPS acceleration N/E,
 none), ``H_STILL`` (0/1) and ``H_NSTILL`` (still samples averaged), ``H_TSINCE``
 seconds predicted since the last GPS velocity, ``H_MOVED`` (0/1, the rest
 calibration is over), ``H_PEND`` (7) increments pending in
-:func:`gsf_step`. Then per model ``k``, at ``off = H_SIZE + k * M_SIZE``: ``M_R`` (9,
+:func:`gsf_step`, ``H_GSUM`` (3) and ``H_GCNT`` the gyro sum and the prediction count
+since the last GPS velocity. Then per model ``k``, at ``off = H_SIZE + k * M_SIZE``: ``M_R`` (9,
 row-major R body->NED), ``M_BG`` (3) gyro bias, ``M_X`` (3) = ``M_VN``, ``M_VE``,
 ``M_YAW`` (the yaw entry is refreshed from R at each fusion; the current yaw is
 always ``atan2(R10, R00)``), ``M_P`` (9, row-major 3x3 covariance), ``M_W`` weight,
@@ -104,7 +105,9 @@ H_NSTILL = 13  # still IMU samples averaged into the gyro bias so far
 H_TSINCE = 14  # seconds of IMU prediction since the last GPS velocity
 H_MOVED = 15  # 1 once a GPS speed above C_MOVED_SPEED was seen (ends the rest calibration)
 H_PEND = 16  # 7: IMU increments accumulated by gsf_step: sum dt, sum gyro dt (3), sum accel dt (3)
-H_SIZE = 24
+H_GSUM = 23  # 3: sum of gyro dt since the last GPS velocity (the rest test's interval mean)
+H_GCNT = 26  # predictions since the last GPS velocity
+H_SIZE = 28
 M_R = 0  # 9
 M_BG = 9  # 3
 M_X = 12  # 3: v_N, v_E, yaw
@@ -384,19 +387,10 @@ def gsf_predict(s: np.ndarray, cfg: np.ndarray, dt: float, gyro: np.ndarray, acc
         s[H_GACC] = 0.0
         s[H_GACC + 1] = 0.0
         s[H_STILL] = 0.0
-    if s[H_STILL] != 0.0 and s[H_MOVED] == 0.0 and cfg[C_STILL_TAU] > 0.0:
-        # at rest the gyro measures its bias (earth rate, < 0.005 deg/s, neglected):
-        # running mean over the still samples, then a low-pass of time constant
-        # C_STILL_TAU. A hover counts as rest too (it helps on real copter logs), so a
-        # slow hover yaw below C_STILL_RATE is partly learnt as bias; a finite
-        # C_MOVED_SPEED limits the learning to before the first motion instead.
-        if math.sqrt(gyro[0] * gyro[0] + gyro[1] * gyro[1] + gyro[2] * gyro[2]) < cfg[C_STILL_RATE]:
-            s[H_NSTILL] += 1.0
-            c = max(dt / cfg[C_STILL_TAU], 1.0 / s[H_NSTILL])
-            for k in range(n):
-                o = H_SIZE + k * M_SIZE
-                for j in range(3):
-                    s[o + M_BG + j] += c * (gyro[j] - s[o + M_BG + j])
+    # the gyro over the interval to the next GPS velocity, for the rest test there
+    s[H_GCNT] += 1.0
+    for j in range(3):
+        s[H_GSUM + j] += gyro[j] * dt
     started = s[H_STARTED] != 0.0
     qv = cfg[C_VEL_NOISE] * cfg[C_VEL_NOISE] * dt
     qy = cfg[C_YAW_NOISE] * cfg[C_YAW_NOISE] * dt
@@ -509,6 +503,39 @@ def _gps_acceleration(s: np.ndarray, cfg: np.ndarray, t_s: float, vn: float, ve:
 
 
 @jit
+def _rest_gyro_bias(s: np.ndarray, cfg: np.ndarray, span: float, still: bool) -> None:
+    """At a GPS velocity: learn the gyro bias from the interval since the previous one
+    (``span`` s of prediction) when the vehicle stood still over it, and clear the
+    interval's sums.
+
+    At rest the gyro measures its bias (earth rate, < 0.005 deg/s, neglected): running
+    mean over the still predictions, then a low-pass of time constant C_STILL_TAU. An
+    interval is still when the GPS speed at both its ends is below C_STILL_SPEED and
+    the gyro's mean over it is below C_STILL_RATE. The rate test is on the interval's
+    mean, not on each sample: with per-sample noise near C_STILL_RATE (a vibrating
+    airframe) a per-sample test keeps the samples on the near side of zero and shrinks
+    the measured bias (by 30-60 % in the simulated flights). A hover counts as rest too
+    (it helps on real copter logs), so a slow hover yaw below C_STILL_RATE is partly
+    learnt as bias; a finite C_MOVED_SPEED limits the learning to before the first
+    motion instead."""
+    m = s[H_GCNT]
+    if (still and s[H_STILL] != 0.0 and s[H_MOVED] == 0.0 and cfg[C_STILL_TAU] > 0.0 and m > 0.0
+            and span > 0.0):  # fmt: skip
+        gx, gy, gz = s[H_GSUM] / span, s[H_GSUM + 1] / span, s[H_GSUM + 2] / span
+        if math.sqrt(gx * gx + gy * gy + gz * gz) < cfg[C_STILL_RATE]:
+            s[H_NSTILL] += m
+            c = max(min(span / cfg[C_STILL_TAU], 1.0), m / s[H_NSTILL])
+            for k in range(int(s[H_N])):
+                o = H_SIZE + k * M_SIZE
+                s[o + M_BG] += c * (gx - s[o + M_BG])
+                s[o + M_BG + 1] += c * (gy - s[o + M_BG + 1])
+                s[o + M_BG + 2] += c * (gz - s[o + M_BG + 2])
+    s[H_GCNT] = 0.0
+    for j in range(3):
+        s[H_GSUM + j] = 0.0
+
+
+@jit
 def gsf_fuse_velocity(s: np.ndarray, cfg: np.ndarray, t_s: float, vn: float, ve: float, var: float) -> bool:
     """Fuse one GPS north/east velocity (variance ``var`` per axis); True when fused.
 
@@ -520,7 +547,9 @@ def gsf_fuse_velocity(s: np.ndarray, cfg: np.ndarray, t_s: float, vn: float, ve:
     s[H_TSINCE] = 0.0
     _gps_acceleration(s, cfg, t_s, vn, ve)
     speed = math.sqrt(vn * vn + ve * ve)
-    s[H_STILL] = 1.0 if speed < cfg[C_STILL_SPEED] else 0.0
+    still = speed < cfg[C_STILL_SPEED]
+    _rest_gyro_bias(s, cfg, gap, still)
+    s[H_STILL] = 1.0 if still else 0.0
     if speed > cfg[C_MOVED_SPEED]:
         s[H_MOVED] = 1.0
     if s[H_TILT_OK] == 0.0:

@@ -133,7 +133,7 @@ W_MAG_DIS_SINCE = 21  #: since when the GSF and the filter's yaw disagree beyond
 W_MAG_NIS_BASE = 22  #: the 3-axis magnetometer's usual NIS per dof (follows it down over 10 s, up over 120 s)
 W_GSF = 23  #: the EKF-GSF packed state (:mod:`strapnav.ekf.gsf`, GSF_SIZE) from here
 GSF_MODELS = 5  #: yaw hypotheses of the filter's GSF bank
-GSF_SIZE = 24 + 32 * GSF_MODELS  #: gsf.H_SIZE + GSF_MODELS * gsf.M_SIZE (tests check)
+GSF_SIZE = 28 + 32 * GSF_MODELS  #: gsf.H_SIZE + GSF_MODELS * gsf.M_SIZE (tests check)
 N_WORK = W_GSF + GSF_SIZE
 
 # ---------------------------------------------------------- measurement sources
