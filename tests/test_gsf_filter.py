@@ -242,3 +242,56 @@ def test_fixed_wing_compass_step_in_a_bank_is_reset_within_5_s() -> None:
     sol = replay(r.log, off, rate_hz=10.0)
     flagged = (sol.flags & FLAG_YAW_RESET) != 0
     assert not flagged[t <= 65.0].any()
+
+
+def _ready_bank() -> np.ndarray:
+    """A GSF bank's packed state, ready in flight (no-magnetometer fixed wing, 30 s)."""
+    from strapnav.ekf.aiding.gps import sigmas, velocity
+    from strapnav.ekf.events import imu_increments
+    from strapnav.ekf.gsf import YawGsf
+
+    r = simulate("fixedwing", seed=3, duration_s=30.0, imu_rate_hz=100.0, with_mag=False)
+    dt, gyro, accel = imu_increments(r.log.imu)
+    g = r.log.gps.select(r.log.gps.good(FilterParams().gps.min_fix))
+    z, _ = velocity(g)
+    _, _, s_vel = sigmas(g, FilterParams())
+    bank, j = YawGsf(), 0
+    for i in range(r.log.imu.t_us.size):
+        bank.predict(dt[i], gyro[i], accel[i])
+        while j < g.t_us.size and g.t_us[j] <= r.log.imu.t_us[i]:
+            bank.fuse_velocity(int(g.t_us[j]), z[j, 0], z[j, 1], s_vel[j] ** 2)
+            j += 1
+    assert bank.ready and bank.yaw_sd < math.radians(6.0)
+    return bank.state.copy()
+
+
+def test_gsf_heading_is_fused_only_while_the_yaw_sigma_is_above_the_floor() -> None:
+    """Without a magnetometer the GSF yaw is fused as a heading only while the filter's
+    own yaw 1-sigma is above ``gsf.heading_floor``: below it the filter knows its yaw
+    better than the bank, whose error is correlated over tens of seconds, and a fusion
+    would only pull it towards that error. With the floor at 0 it is fused at any sigma."""
+    from strapnav.ekf.gsf import gsf_yaw
+    from strapnav.ekf.packing import pack
+    from strapnav.ekf.state import A_LAST_MAG, N_AUX
+    from strapnav.ekf.step import NO_TIME, gsf_heading, new_memory
+
+    bank = _ready_bank()
+    yaw_gsf = float(gsf_yaw(bank)[0])
+    for floor, sd_deg, fused in ((0.07, 2.0, False), (0.07, 6.0, True), (0.0, 2.0, True), (0.0, 0.5, True)):
+        params = FilterParams()
+        params.gsf.heading_floor = floor
+        p = pack(params)
+        w, _, _ = new_memory(bank)
+        x = np.zeros(N_NOMINAL)
+        x[I_YAW] = yaw_gsf + math.radians(1.0)
+        P = np.eye(N_ERROR) * 1e-4
+        P[E_YAW, E_YAW] = math.radians(sd_deg) ** 2
+        aux = np.zeros(N_AUX)
+        aux[A_LAST_MAG] = NO_TIME
+        P0, x0 = P.copy(), x.copy()
+        assert gsf_heading(x, P, aux, w, p, 100.0) is fused, (floor, sd_deg)
+        if fused:
+            assert P[E_YAW, E_YAW] < P0[E_YAW, E_YAW] and x[I_YAW] != x0[I_YAW]
+        else:
+            np.testing.assert_array_equal(P, P0)
+            np.testing.assert_array_equal(x, x0)

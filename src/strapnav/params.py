@@ -224,6 +224,13 @@ class GsfParams:
     heading_rate_hz: float = 1.0
     #: ... with the GSF 1-sigma times this (its errors are correlated over many fixes)
     heading_sigma_scale: float = 2.0
+    #: ... and only while the filter's own yaw 1-sigma is above this [rad] (0: always).
+    #: About the bank's own 1-sigma in flight (3.4-4.7 deg in the simulated flights):
+    #: a filter that knows its yaw better than that from the GPS velocity would only
+    #: take on the bank's error, which is correlated over tens of seconds. So the
+    #: heading is a backstop for long unobservable stretches (straight flight, after a
+    #: reset), not a continuous aid
+    heading_floor: float = 0.07
 
 
 @dataclass
@@ -282,7 +289,8 @@ _BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto"
                    "fusion_3d", "reset", "max_resets"}
 _PROBABILITIES = {"gate_pos", "gate_vel", "gate", "gate_3d"}
 _MAY_BE_ZERO = {"delay_s", "offset_tau_s", "pos_walk", "bias_walk", "accel_motion", "gyro_motion",
-                "declination", "accel_bias_walk", "gyro_bias_walk", "earth_walk", "heading_rate_hz"}
+                "declination", "accel_bias_walk", "gyro_bias_walk", "earth_walk", "heading_rate_hz",
+                "heading_floor"}
 
 
 def _merge(obj: Any, data: dict[str, Any], where: str, prefix: str = "") -> Any:

@@ -50,8 +50,11 @@ P_MAG_STEP_RESET = 61  #: 1: a step in the 3-axis magnetometer innovations reset
 #: gyro-bias 1-sigma after a yaw reset when the GSF bank measured its bias at rest
 #: (gsf.reset_gyro_bias_sigma) [rad/s]
 P_YAW_RESET_BG_SIGMA_REST = 62
+#: the GSF heading is fused only while the filter's yaw 1-sigma is above this
+#: (gsf.heading_floor) [rad]
+P_GSF_YAW_FLOOR = 63
 #: the GSF tuning array (:func:`strapnav.ekf.gsf.gsf_config`, N_CFG entries) from here
-P_GSF_CFG = 63
+P_GSF_CFG = 64
 N_P = P_GSF_CFG + N_CFG
 
 def pack(params: FilterParams) -> np.ndarray:
@@ -119,6 +122,7 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_YAW_RESET_BA_SIGMA] = params.init.accel_bias_sigma
     p[P_GSF_YAW_PERIOD] = 1.0 / sp.heading_rate_hz if sp.use and sp.heading_rate_hz > 0 else 0.0
     p[P_GSF_YAW_SCALE] = sp.heading_sigma_scale
+    p[P_GSF_YAW_FLOOR] = sp.heading_floor
     p[P_GATE_GSF_YAW] = chi2_ppf(mp.gate, 1)
     p[P_YAW_RESET_DISAGREE] = sp.reset_disagree_s
     p[P_MAG_STEP_RESET] = float(sp.reset_on_mag_step)

@@ -41,6 +41,7 @@ from .packing import (
     P_GSF_CFG,
     P_GSF_MIN_DT,
     P_GSF_USE,
+    P_GSF_YAW_FLOOR,
     P_GSF_YAW_PERIOD,
     P_GSF_YAW_SCALE,
     P_MAG_STEP_RESET,
@@ -282,8 +283,11 @@ def gsf_heading(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p:
     the GSF yaw as a heading measurement at most every ``P_GSF_YAW_PERIOD`` seconds,
     with ``R = (P_GSF_YAW_SCALE * σ_GSF)^2`` (inflated: the bank's errors are correlated
     over many GPS fixes) and the magnetometer's chi-square gate; only a ready bank with
-    a 1-sigma below ``P_YAW_RESET_SD``. As ArduPilot EKF3's GSF yaw source, it keeps a
-    vehicle flying straight from drifting on its gyro-z bias. True when fused."""
+    a 1-sigma below ``P_YAW_RESET_SD``, and only while the filter's yaw 1-sigma is above
+    ``P_GSF_YAW_FLOOR``. As ArduPilot EKF3's GSF yaw source, it keeps a vehicle flying
+    straight from drifting on its gyro-z bias; the floor keeps the bank's slowly varying
+    error (up to 1.5 deg per flight) out of a yaw the GPS velocity already determines
+    better. True when fused."""
     if p[P_GSF_YAW_PERIOD] <= 0.0 or t_s - w[W_GSF_YAW_T] < p[P_GSF_YAW_PERIOD] - 1e-9:
         return False
     if w[W_MAG_OFF] == 0.0 and t_s - aux[A_LAST_MAG] < 5.0:
@@ -291,6 +295,8 @@ def gsf_heading(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p:
     yaw, sd, ready = gsf_output(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG])
     if not ready or not sd < p[P_YAW_RESET_SD]:
         return False
+    if P[E_YAW, E_YAW] < p[P_GSF_YAW_FLOOR] * p[P_GSF_YAW_FLOOR]:
+        return False  # the filter knows its yaw better than the floor: not needed
     w[W_GSF_YAW_T] = t_s
     d = wrap(yaw - x[I_YAW])
     H = np.zeros((1, N_ERROR))
