@@ -38,6 +38,24 @@ def test_take_off_run_is_not_levelled_as_rest() -> None:
     assert abs(pitch_err) < 5.0 and abs(roll_err) < 3.0
 
 
+
+def test_slow_start_of_the_run_is_rolled_back_out_of_the_tilt() -> None:
+    """The take-off run starts slowly (jerk-limited): for a second or two the speed stays
+    under the rest test's 0.5 m/s and the GPS acceleration under its 0.3 m/s^2, so the
+    last "static" windows hold up to ~0.5 m/s^2 of forward acceleration, and a levelling
+    from them is a/g (up to 3 deg) off in pitch. At the first sample in motion the tilt
+    is taken from the spell's levelling two windows before its last, carried on by the
+    gyro. Start pitch errors over seeds 0-4 were 1.0-3.4 deg, all positive (the run's
+    direction); they are now within the accelerometer-bias share of a rest levelling."""
+    errs = []
+    for seed in range(5):
+        truth, k, init = _start("fixedwing", seed, 20.0)
+        assert init.yaw_source == "gsf" and init.static_start
+        errs.append(math.degrees(init.x0[I_PITCH] - truth.euler[k, 1]))
+    errs = np.array(errs)
+    assert np.all(np.abs(errs) < 1.2), errs
+    assert abs(np.mean(errs)) < 0.6, errs  # no systematic tilt towards the run
+
 @pytest.mark.parametrize(("scenario", "seed"), [("multirotor", 1), ("fixedwing", 2)])
 def test_gyro_bias_from_rest_has_an_honest_sigma(scenario: str, seed: int) -> None:
     """Both vehicles wait at rest before moving: the initial gyro bias is the mean over

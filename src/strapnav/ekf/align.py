@@ -100,6 +100,9 @@ STILL_RATE = 0.05
 STILL_BLOCKS = 20
 STILL_RATE_SAMPLE = 0.1
 STILL_MARGIN_S = 0.5
+#: at the start of motion the tilt is the static spell's levelling this many windows
+#: before its last, carried to now on the gyro (Aligner._roll_back)
+ROLLBACK_WINDOWS = 2
 
 
 @dataclass
@@ -224,6 +227,12 @@ class Aligner:
         #: (bias, 1-sigma, stamp) of the best-measured spell over two windows long
         self._bg_spell: tuple[np.ndarray, float, int] | None = None
         self._bg_sigma = float(params.init.gyro_bias_sigma)  # 1-sigma of self._bg
+        #: anchors of the current static spell: [stamp, attitude, integrated gyro since]
+        #: of a levelling every window (_roll_back); the stamp of the spell's last
+        #: static levelling; whether the motion after it was handled
+        self._anchors: deque[list] = deque()
+        self._last_static_us: int | None = None
+        self._rolled = True
         self._u = np.zeros(3)  # integrated rotated specific force
         self._last_t: int | None = None
         self._vel_hist: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
@@ -291,6 +300,9 @@ class Aligner:
                      np.asarray(accel_mean, dtype=np.float64), self._gsf_min_dt)
         self._win.append(t_us, accel, gyro)
         win = int(self.params.init.level_window_s * 1e6)
+        if dt > 0:
+            for anchor in self._anchors:  # the gyro since each anchor
+                anchor[2] += dt * np.asarray(gyro_mean)
         while len(self._win) and self._win.first_us < t_us - win:
             t_old, g_old = self._win.pop_front()
             if self._still is not None:
@@ -307,14 +319,14 @@ class Aligner:
             return self._try_heading(t_us)
         # integrate roll, pitch, relative yaw and the rotated specific force
         self._still = None
+        if not self._rolled:
+            self._rolled = True
+            self._roll_back(win, dt, gyro_mean)
         if dt > 0:
             w = np.asarray(gyro_mean) - self._bg
-            r0 = euler_rate(self._att[0], self._att[1], w)
-            mid = self._att + 0.5 * dt * r0
-            rm = euler_rate(mid[0], mid[1], w)
+            mid = self._att + 0.5 * dt * euler_rate(self._att[0], self._att[1], w)
             self._u += dt * (C_nv_b(mid[0], mid[1], mid[2]) @ np.asarray(accel_mean))
-            self._att = self._att + dt * rm
-            self._att[2] = wrap(self._att[2])
+            self._att = self._integrate(self._att, float(dt), gyro_mean)
         self._last_t = t_us
         return self._try_heading(t_us)
 
@@ -344,6 +356,39 @@ class Aligner:
         slope = dt @ (vel - vel.mean(axis=0)) / (dt @ dt)
         return bool(np.hypot(slope[0], slope[1]) < STILL_ACCEL)
 
+    def _integrate(self, att: np.ndarray, dt: float, gyro_mean: np.ndarray) -> np.ndarray:
+        """Roll, pitch and relative yaw carried over ``dt`` on the bias-corrected gyro
+        (eq. 2.38, midpoint)."""
+        w = np.asarray(gyro_mean) - self._bg
+        mid = att + 0.5 * dt * euler_rate(att[0], att[1], w)
+        out = att + dt * euler_rate(mid[0], mid[1], w)
+        out[2] = wrap(out[2])
+        return out
+
+    def _roll_back(self, win: int, dt: float, gyro_mean: np.ndarray) -> None:
+        """At the first sample in motion after a static spell: take the tilt of the
+        spell's levelling ``ROLLBACK_WINDOWS`` windows before its last, carried to now
+        on the gyro. The last static windows often hold the start of the motion: a
+        take-off run that starts slowly passes the rest test (the speed under
+        STILL_SPEED, the GPS acceleration under STILL_ACCEL) for a second or two, and
+        levelling from them puts the acceleration into the pitch (a/g: 3 deg at
+        0.5 m/s^2). As the gyro bias, which is the spell's mean less its last window."""
+        if self._last_static_us is None or not self._anchors:
+            return
+        cut = self._last_static_us - ROLLBACK_WINDOWS * win
+        pick = self._anchors[0]  # the oldest, when none is old enough
+        for anchor in self._anchors:
+            if anchor[0] <= cut:
+                pick = anchor
+        # the spell was static: the rotation since the anchor is small, and its
+        # integrated bias-corrected rate, mapped through S^-1 at the anchor, is the change
+        span = (self._last_static_us - pick[0]) * 1e-6
+        if span <= 0.0:
+            return
+        rate = (pick[2] - max(dt, 0.0) * np.asarray(gyro_mean)) / span - self._bg  # less this sample's
+        self._att = pick[1] + span * euler_rate(pick[1][0], pick[1][1], rate)
+        self._att[2] = wrap(self._att[2])
+
     def _level(self, t_us: int, static: bool) -> None:
         acc, gyr = self._win.accel, self._win.gyro
         f = acc.mean(axis=0)
@@ -352,10 +397,21 @@ class Aligner:
         self._static = static
         ip = self.params.init
         if not static:
+            self._anchors.clear()
+            self._rolled = True
             self._still = None
             self._bg = np.zeros(3)
             self._bg_sigma = float(ip.gyro_bias_sigma)
         else:
+            win = int(ip.level_window_s * 1e6)
+            if self._last_static_us is None or t_us - self._last_static_us > win:
+                self._anchors.clear()  # a new spell (a flicker of motion keeps the old)
+            if not self._anchors or t_us - self._anchors[-1][0] >= win:
+                self._anchors.append([int(t_us), self._att.copy(), np.zeros(3)])
+            while self._anchors[0][0] < t_us - (ROLLBACK_WINDOWS + 1) * win:
+                self._anchors.popleft()
+            self._last_static_us = int(t_us)
+            self._rolled = False
             if self._still is None:
                 self._still = (np.zeros(3), 0, 0)
             s_g, n_g, t_g = self._still
