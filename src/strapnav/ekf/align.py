@@ -300,7 +300,9 @@ class Aligner:
                      np.asarray(accel_mean, dtype=np.float64), self._gsf_min_dt)
         self._win.append(t_us, accel, gyro)
         win = int(self.params.init.level_window_s * 1e6)
-        if dt > 0:
+        if self._anchors and self._last_static_us is not None and t_us - self._last_static_us > win:
+            self._anchors.clear()  # the spell is over: a later rest starts new anchors
+        elif dt > 0:
             for anchor in self._anchors:  # the gyro since each anchor
                 anchor[2] += dt * np.asarray(gyro_mean)
         while len(self._win) and self._win.first_us < t_us - win:
@@ -324,9 +326,12 @@ class Aligner:
             self._roll_back(win, dt, gyro_mean)
         if dt > 0:
             w = np.asarray(gyro_mean) - self._bg
-            mid = self._att + 0.5 * dt * euler_rate(self._att[0], self._att[1], w)
+            r0 = euler_rate(self._att[0], self._att[1], w)
+            mid = self._att + 0.5 * dt * r0
+            rm = euler_rate(mid[0], mid[1], w)
             self._u += dt * (C_nv_b(mid[0], mid[1], mid[2]) @ np.asarray(accel_mean))
-            self._att = self._integrate(self._att, float(dt), gyro_mean)
+            self._att = self._att + dt * rm
+            self._att[2] = wrap(self._att[2])
         self._last_t = t_us
         return self._try_heading(t_us)
 
@@ -355,15 +360,6 @@ class Aligner:
         dt = t - t.mean()
         slope = dt @ (vel - vel.mean(axis=0)) / (dt @ dt)
         return bool(np.hypot(slope[0], slope[1]) < STILL_ACCEL)
-
-    def _integrate(self, att: np.ndarray, dt: float, gyro_mean: np.ndarray) -> np.ndarray:
-        """Roll, pitch and relative yaw carried over ``dt`` on the bias-corrected gyro
-        (eq. 2.38, midpoint)."""
-        w = np.asarray(gyro_mean) - self._bg
-        mid = att + 0.5 * dt * euler_rate(att[0], att[1], w)
-        out = att + dt * euler_rate(mid[0], mid[1], w)
-        out[2] = wrap(out[2])
-        return out
 
     def _roll_back(self, win: int, dt: float, gyro_mean: np.ndarray) -> None:
         """At the first sample in motion after a static spell: take the tilt of the
