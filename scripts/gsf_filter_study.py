@@ -13,7 +13,10 @@ magnetometer and the emergency yaw reset (simulated flights with truth).
 * ``yaw``, ``roll``, ``pitch``: RMS error from ``t_man + 15 s`` to the end [deg]
   (goals 1.5, 0.3, 0.3); ``yaw_1st``/``yaw_2nd``: yaw RMS over the first and second
   half of that span (does the filter hold the yaw, or drift?); ``max``: max |yaw error|
-  over it; ``in3σ``: fraction of those rows with |yaw error| <= 3 yaw_sd.
+  over it; ``in3σ``: fraction of those rows with |yaw error| <= 3 yaw_sd;
+* ``s_yaw``, ``s_roll``, ``s_pitch``: the same RMS errors of the smoothed solution
+  (``replay --smooth``, what an offline reprocessing gives): the backward pass carries
+  the accelerometer bias and heading the flight showed later back to its start.
 
 ``fault`` (magnetometer failure, ``SimErrors(mag_failure_s, mag_failure_deg)``): the
 compass reads ``DEG`` off from ``T`` on. Per seed: resets (times), ``gsf_rdy``: the
@@ -68,7 +71,9 @@ def align_case(scenario: str, seed: int) -> dict:
     e = err[after]
     sd = np.degrees(sol.sd_euler[after, 2])
     half = e.shape[0] // 2
-    return {"t_man": tm, "t_align": (sol.init.t_us - res.truth.t_us[0]) * 1e-6, "src": sol.init.yaw_source,
+    _, err_s, _ = _errors(replay(res.log, FilterParams(), rate_hz=RATE_HZ, smooth=True), res.truth)
+    es = err_s[after]
+    return {"s_yaw": _rms(es[:, 2]), "s_roll": _rms(es[:, 0]), "s_pitch": _rms(es[:, 1]),"t_man": tm, "t_align": (sol.init.t_us - res.truth.t_us[0]) * 1e-6, "src": sol.init.yaw_source,
             "t5": t5, "yaw": _rms(e[:, 2]), "roll": _rms(e[:, 0]), "pitch": _rms(e[:, 1]),
             "yaw_1st": _rms(e[:half, 2]), "yaw_2nd": _rms(e[half:, 2]), "max": float(np.max(np.abs(e[:, 2]))),
             "resets": sol.yaw_resets, "in3": float(np.mean(np.abs(e[:, 2]) <= 3.0 * sd))}  # fmt: skip
@@ -114,14 +119,16 @@ def main() -> int:
     if "align" in args.parts:
         print("in-flight yaw alignment, no magnetometer (replay, kernel; errors vs truth)")
         head = (f"{'case':<11}{'seed':>5}{'t_man':>7}{'t_align':>8} {'src':<12}{'t5':>6}{'yaw':>6}{'roll':>6}"
-                f"{'pitch':>6}{'yaw_1st':>8}{'yaw_2nd':>8}{'max':>6}{'resets':>7}{'in3σ':>7}")  # fmt: skip
+                f"{'pitch':>6}{'yaw_1st':>8}{'yaw_2nd':>8}{'max':>6}{'resets':>7}{'in3σ':>7}"
+                f"{'s_yaw':>7}{'s_roll':>7}{'s_pitch':>8}")  # fmt: skip
         print(head)
         for sc in scen:
             for s in args.seeds:
                 r = align_case(sc, s)
                 print(f"{sc:<11}{s:>5}{r['t_man']:>7.1f}{r['t_align']:>8.1f} {r['src']:<12}{r['t5']:>6.1f}"
                       f"{r['yaw']:>6.2f}{r['roll']:>6.2f}{r['pitch']:>6.2f}{r['yaw_1st']:>8.2f}{r['yaw_2nd']:>8.2f}"
-                      f"{r['max']:>6.2f}{r['resets']:>7d}{100 * r['in3']:>6.1f}%")  # fmt: skip
+                      f"{r['max']:>6.2f}{r['resets']:>7d}{100 * r['in3']:>6.1f}%"
+                      f"{r['s_yaw']:>7.2f}{r['s_roll']:>7.2f}{r['s_pitch']:>8.2f}")  # fmt: skip
     if "fault" in args.parts:
         for t_fail, deg in args.fault or [(0.0, 90.0), (60.0, 45.0)]:
             print(f"\nmagnetometer failure: {deg:g} deg from t = {t_fail:g} s (default fusion: 3-axis in flight)")
