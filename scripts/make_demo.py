@@ -16,11 +16,13 @@ import tempfile
 import time
 from pathlib import Path
 
-from strapnav.sim import simulate
+from strapnav.sim import SimErrors, simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "data"
-SETTINGS = dict(scenario="multirotor", seed=1, duration_s=180.0, imu_rate_hz=200.0, gps_rate_hz=5.0)
+#: the demo keeps the declination it was made with (3.0 deg: 0.48 deg off the WMM's at its date)
+SETTINGS = dict(scenario="multirotor", seed=1, duration_s=180.0, imu_rate_hz=200.0, gps_rate_hz=5.0,
+                errors=SimErrors(mag_declination_deg=3.0))
 
 
 def make(tlog: Path, truth: Path) -> tuple[int, int, float, float]:

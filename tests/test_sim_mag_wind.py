@@ -15,6 +15,8 @@ from strapnav.errors import InputError
 from strapnav.sim import SimErrors, simulate
 
 DEG = np.pi / 180.0
+#: the simulator's default declination: the WMM2025's at its default origin (Zurich), 2025.0
+DECL = 3.42 * DEG
 
 
 def rz(a: float) -> np.ndarray:
@@ -66,7 +68,7 @@ def test_hard_iron_percent_and_soft_iron():
     s = np.array([[si[0], si[3], si[4]], [si[3], si[1], si[5]], [si[4], si[5], si[2]]])
     np.testing.assert_array_equal(tr.mag_soft_iron, s)
     # independent model: m = S C_b/n m_n + h
-    m_n = f * np.array([np.cos(63 * DEG) * np.cos(3 * DEG), np.cos(63 * DEG) * np.sin(3 * DEG), np.sin(63 * DEG)])
+    m_n = f * np.array([np.cos(63 * DEG) * np.cos(DECL), np.cos(63 * DEG) * np.sin(DECL), np.sin(63 * DEG)])
     pred = np.array([s @ c_n_b(*tr.euler[i]).T @ m_n + h for i in idx])
     assert np.abs(m - pred).max() < 1e-5  # noise 1e-6 per axis
     # the calibration ellipsoid: |S^-1 (m - h)| = F for every sample
@@ -85,7 +87,7 @@ def test_disturbance_gives_the_configured_heading_error():
     res = simulate("multirotor", seed=1, duration_s=45.0, imu_rate_hz=100.0, with_baro=False, errors=err)
     tr, m, idx = _mag_rows(res)
     tau = (tr.t_us[idx] - tr.t_us[0]) * 1e-6
-    e = np.array([compass_heading(m[j] - tr.mag_hard_iron, *tr.euler[i, :2], 3 * DEG) - tr.euler[i, 2]
+    e = np.array([compass_heading(m[j] - tr.mag_hard_iron, *tr.euler[i, :2], DECL) - tr.euler[i, 2]
                   for j, i in enumerate(idx)])  # fmt: skip
     e = np.degrees(wrap(e))
     plateau = (tau >= 15.0) & (tau <= 33.0)  # the window less its 1 s ramps
@@ -121,7 +123,7 @@ def test_failure_is_a_persisting_heading_step():
     tilt = np.degrees(np.hypot(tr.euler[idx, 0], tr.euler[idx, 1]))
     level = after & (tilt < 0.2)
     assert level.sum() > 100
-    e = np.array([compass_heading(m[j] - rz(45 * DEG).T @ tr.mag_hard_iron, *tr.euler[i, :2], 3 * DEG)
+    e = np.array([compass_heading(m[j] - rz(45 * DEG).T @ tr.mag_hard_iron, *tr.euler[i, :2], DECL)
                   - tr.euler[i, 2] for j, i in zip(np.nonzero(level)[0], idx[level], strict=True)])  # fmt: skip
     assert np.abs(np.degrees(wrap(e)) - 45.0).max() < 0.5
     assert np.all(tr.mag_rotation[tr.t_us >= tr.t_us[0] + 30_000_000] == 45.0 * DEG)

@@ -124,10 +124,14 @@ class SimErrors:
     gps_vel_white: float = 0.1
     #: satellites in view reported with every fix
     gps_nsats: int = 14
-    #: earth magnetic field: total intensity [gauss], inclination and declination [deg]
+    #: earth magnetic field: total intensity [gauss], inclination and declination [deg].
+    #: The declination is the WMM's at the default origin (WMM2025 at 2025.0, the year
+    #: the filter takes for a log without a date: 3.42 deg; a tlog written with the
+    #: default epoch, 2024-06-01, gets 3.48 deg from it), so a flight has no WMM
+    #: declination error unless one is asked for: set another value, e.g. 4.42 for 1 deg
     mag_field_gauss: float = 0.48
     mag_inclination_deg: float = 63.0
-    mag_declination_deg: float = 3.0
+    mag_declination_deg: float = 3.42
     #: magnetometer hard-iron offset per body axis [gauss] (drawn once per flight)
     mag_hard_iron_sigma: float = 0.02
     #: hard-iron size as a percentage of the field intensity: when set, the offset has
