@@ -74,6 +74,7 @@ def test_field_contradicting_the_wmm_is_taken_from_the_sample() -> None:
 @pytest.mark.parametrize("measured", [True, False])
 def test_start_covariance_matches_a_monte_carlo_of_the_nonlinear_functions(measured: bool) -> None:
     p = FilterParams()
+    p.mag.declination_sigma = 0.0  # the WMM declination prior has its own test
     roll, pitch, yaw = 0.03, -0.02, 2.0
     m_n, m_b = _truth(0.7 if measured else 1.0, yaw, roll, pitch)
     al = _align(m_b, roll, pitch, p)
@@ -115,3 +116,39 @@ def test_start_covariance_matches_a_monte_carlo_of_the_nonlinear_functions(measu
     bad = np.abs(model - mc) > tol
     assert not bad.any(), f"covariance mismatch at {np.argwhere(bad).tolist()}:\n{model}\n{mc}"
     assert np.linalg.eigvalsh(P).min() > 0.0
+
+
+def test_wmm_declination_prior_adds_its_information_to_the_field_declination_only() -> None:
+    """``mag.declination_sigma``: the earth field's declination variance goes from v to
+    1 / (1/v + 1/sigma^2) (information adds), its strength and inclination keep theirs,
+    and there is no prior when the declination is not the WMM's."""
+    m_n, m_b = _truth(1.0, 0.7, 0.02, -0.01)
+    m_b = m_b + np.array([0.01, -0.005, 0.008])
+    off, on = FilterParams(), FilterParams()
+    off.mag.declination_sigma = 0.0
+    on.mag.declination_sigma = 0.02
+    P0, P1 = _align(m_b, 0.02, -0.01, off).result.P0, _align(m_b, 0.02, -0.01, on).result.P0
+    x0 = _align(m_b, 0.02, -0.01, on).result.x0
+    mn, me, md = x0[MAG_EARTH]
+    i = E_MAG_EARTH.start
+    # gradients of declination, horizontal strength and down component by the field states
+    g_dec, g_h, g_d = np.zeros(P0.shape[0]), np.zeros(P0.shape[0]), np.zeros(P0.shape[0])
+    g_dec[i:i + 2] = np.array([-me, mn]) / (mn**2 + me**2)
+    g_h[i:i + 2] = np.array([mn, me]) / math.hypot(mn, me)
+    g_d[i + 2] = 1.0
+    v0, v1 = g_dec @ P0 @ g_dec, g_dec @ P1 @ g_dec
+    assert math.degrees(math.sqrt(v0)) > 3.0  # earth_sigma alone: a loose declination
+    assert v1 == pytest.approx(1.0 / (1.0 / v0 + 1.0 / 0.02**2), rel=1e-9)
+    for g in (g_h, g_d):
+        assert g @ P1 @ g == pytest.approx(g @ P0 @ g, rel=1e-9)
+    assert np.all(np.linalg.eigvalsh(P1) > 0.0)
+    # the user's own declination (declination_auto false) gets no WMM prior
+    manual = FilterParams()
+    manual.mag.declination_auto = False
+    manual.mag.declination = 0.05
+    manual_off = FilterParams()
+    manual_off.mag.declination_auto = False
+    manual_off.mag.declination = 0.05
+    manual_off.mag.declination_sigma = 0.0
+    np.testing.assert_array_equal(_align(m_b, 0.02, -0.01, manual).result.P0,
+                                  _align(m_b, 0.02, -0.01, manual_off).result.P0)

@@ -107,6 +107,13 @@ class MagParams:
     declination: float = 0.0
     #: take the declination from the World Magnetic Model at the first GPS fix
     declination_auto: bool = True
+    #: 1-sigma [rad] of the WMM's declination: at the alignment the earth-field states
+    #: take it as a prior on their declination (PX4 EKF2 fuses the WMM declination with
+    #: 0.02 rad after resetting its field states). Without it the field's declination
+    #: is only as tight as ``earth_sigma`` over the horizontal field (5 deg here), and
+    #: 3-axis fusion cannot tell a rotated earth field from a yaw error. 0: no prior;
+    #: none either when the declination is not the WMM's (``declination_auto`` false)
+    declination_sigma: float = 0.02
     #: fuse heading at most this often: magnetometer errors are correlated in time [Hz]
     max_rate_hz: float = 1.0
     # --- 3-axis fusion (strapnav.ekf.aiding.mag). Defaults follow PX4 EKF2 where it has
@@ -290,7 +297,7 @@ _BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto"
 _PROBABILITIES = {"gate_pos", "gate_vel", "gate", "gate_3d"}
 _MAY_BE_ZERO = {"delay_s", "offset_tau_s", "pos_walk", "bias_walk", "accel_motion", "gyro_motion",
                 "declination", "accel_bias_walk", "gyro_bias_walk", "earth_walk", "heading_rate_hz",
-                "heading_floor"}
+                "heading_floor", "declination_sigma"}
 
 
 def _merge(obj: Any, data: dict[str, Any], where: str, prefix: str = "") -> Any:

@@ -568,6 +568,23 @@ class Aligner:
         P[np.ix_(rows, tilt)] = L[:, 3:] @ p_tt
         P[np.ix_(tilt, rows)] = P[np.ix_(rows, tilt)].T
 
+    def _declination_prior(self, P: np.ndarray, x: np.ndarray) -> None:
+        """The WMM's declination as a prior on the earth-field states' (``mag.declination_sigma``):
+        a scalar Kalman update of ``P`` with ``h = d atan2(m_e, m_n) / d m_n`` and a zero
+        innovation (the field was built with that declination). Only when the WMM gave
+        the declination."""
+        s = self.params.mag.declination_sigma
+        mn, me = float(x[MAG_EARTH][0]), float(x[MAG_EARTH][1])
+        hn2 = mn * mn + me * me
+        if s <= 0.0 or not self._declination_set or hn2 <= 0.0:
+            return
+        h = np.zeros(N_ERROR)
+        h[E_MAG_EARTH.start] = -me / hn2
+        h[E_MAG_EARTH.start + 1] = mn / hn2
+        ph = P @ h
+        P -= np.outer(ph, ph) / (h @ ph + s * s)
+        P[:] = 0.5 * (P + P.T)
+
     def _try_heading(self, t_us: int) -> InitialState | None:
         self._declination()
         ip = self.params.init
@@ -633,6 +650,7 @@ class Aligner:
         sig[E_MAG_BIAS] = mag_bias_sigma(self.params, x[MAG_EARTH])
         np.fill_diagonal(P, sig**2)
         self._mag_covariance(P, jac, field_measured, source == "magnetometer")
+        self._declination_prior(P, x)
         # the fix = position + GPS error state: the position inherits the error state's
         # variance with a negative cross-covariance (x = fix, error state = 0)
         for i in range(3):
