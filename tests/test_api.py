@@ -95,13 +95,14 @@ def test_innovations_per_source_agree_with_the_filters_gate(demo_sol) -> None:  
     from scipy.stats import chi2
 
     frames = demo_sol.innovations.to_pandas()
-    assert set(frames) == {"gps_pos", "gps_vel", "mag", "mag3d", "baro"}
+    assert set(frames) == {"gps_pos", "gps_vel", "mag", "mag3d", "baro", "zaru"}
     assert list(demo_sol.innovations) == list(frames) and "mag" in demo_sol.innovations
     with pytest.raises(KeyError, match="unknown aiding source"):
         demo_sol.innovations["gps"]
     params = demo_sol.meta["params"]
     prob = {"gps_pos": params.gps.gate_pos, "gps_vel": params.gps.gate_vel,
-            "mag": params.mag.gate, "mag3d": params.mag.gate_3d, "baro": params.baro.gate}
+            "mag": params.mag.gate, "mag3d": params.mag.gate_3d, "baro": params.baro.gate,
+            "zaru": params.imu.zaru_gate}
     summary = demo_sol.innovations.summary()
     for name, df in frames.items():
         assert len(df) == summary[name]["used"]

@@ -179,6 +179,7 @@ COMPONENTS: dict[str, tuple[tuple[str, ...], str]] = {
     "baro": (("alt",), "m"),
     "level": (("roll", "pitch"), "deg"),
     "mag3d": (("x", "y", "z"), "gauss"),
+    "zaru": (("x", "y", "z"), "radps"),
 }
 
 
@@ -191,6 +192,7 @@ def gates(params: FilterParams | None) -> dict[tuple[str, int], float]:
         P_GATE_POS3,
         P_GATE_VEL2,
         P_GATE_VEL3,
+        P_GATE_ZARU,
         pack,
     )
     from .params import FilterParams
@@ -199,7 +201,7 @@ def gates(params: FilterParams | None) -> dict[tuple[str, int], float]:
     return {("gps_pos", 3): float(p[P_GATE_POS3]), ("gps_vel", 3): float(p[P_GATE_VEL3]),
             ("gps_vel", 2): float(p[P_GATE_VEL2]), ("mag", 1): float(p[P_GATE_MAG]),
             ("baro", 1): float(p[P_GATE_BARO]), ("level", 2): math.inf,
-            ("mag3d", 3): float(p[P_GATE_MAG3])}
+            ("mag3d", 3): float(p[P_GATE_MAG3]), ("zaru", 3): float(p[P_GATE_ZARU])}
 
 
 def innovation_frame(il: InnovationLog, source: str, params: FilterParams | None = None) -> pd.DataFrame:

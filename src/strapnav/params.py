@@ -46,6 +46,19 @@ class ImuParams:
     #: as extra velocity/attitude uncertainty and sets FLAG_VIOLENT
     violent_gyro: float = 10.0
     violent_accel: float = 49.0
+    #: zero angular rate updates at rest before the first motion
+    #: (:mod:`strapnav.ekf.aiding.zaru`): the mean gyro of each rest window measures the
+    #: gyro bias
+    zaru: bool = True
+    #: their window [s]
+    zaru_window_s: float = 1.0
+    #: 1-sigma floor of a window's mean rate per axis [rad/s] (rocking, vibration)
+    zaru_sigma: float = 0.001
+    #: chi-square gate probability (3 dof)
+    zaru_gate: float = 0.9999
+    #: 1-sigma added to each gyro bias at the first motion [rad/s]: the bias in flight
+    #: differs from the one measured at rest (vibration, temperature)
+    gyro_bias_takeoff_sigma: float = 0.0015
 
 
 @dataclass
@@ -293,11 +306,11 @@ class FilterParams:
 
 
 _BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto", "delay_auto", "sparse",
-                   "fusion_3d", "reset", "max_resets"}
-_PROBABILITIES = {"gate_pos", "gate_vel", "gate", "gate_3d"}
+                   "fusion_3d", "reset", "max_resets", "zaru"}
+_PROBABILITIES = {"gate_pos", "gate_vel", "gate", "gate_3d", "zaru_gate"}
 _MAY_BE_ZERO = {"delay_s", "offset_tau_s", "pos_walk", "bias_walk", "accel_motion", "gyro_motion",
                 "declination", "accel_bias_walk", "gyro_bias_walk", "earth_walk", "heading_rate_hz",
-                "heading_floor", "declination_sigma"}
+                "heading_floor", "declination_sigma", "gyro_bias_takeoff_sigma"}
 
 
 def _merge(obj: Any, data: dict[str, Any], where: str, prefix: str = "") -> Any:

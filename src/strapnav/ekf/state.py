@@ -109,7 +109,10 @@ A_LAST_MAG3, A_AIRBORNE = 10, 11
 A_LAST_VIOLENT = 12  #: time of the latest violent IMU step [s]
 #: 1 while a ready EKF-GSF agrees with the filter's yaw (set by the yaw watch)
 A_YAW_CONFIRMED = 13
-N_AUX = 14
+#: 1 once the filter's speed has exceeded mag.takeoff_speed (the IMU step latches it; a
+#: violent step drops it): no zero-rate updates after that
+A_MOVED = 14
+N_AUX = 15
 
 # -------------------------------------------- work (scalars of the step routine)
 W_COV_ACC = 0  #: covariance interval accumulated since the last flush [s]
@@ -137,9 +140,10 @@ GSF_SIZE = 28 + 32 * GSF_MODELS  #: gsf.H_SIZE + GSF_MODELS * gsf.M_SIZE (tests 
 N_WORK = W_GSF + GSF_SIZE
 
 # ---------------------------------------------------------- measurement sources
-K_GPS_POS, K_GPS_VEL, K_MAG, K_BARO, K_LEVEL, K_MAG3 = 0, 1, 2, 3, 4, 5
-#: "mag" is the heading-only magnetometer fusion, "mag3d" the 3-axis field fusion
-KIND_NAMES = ("gps_pos", "gps_vel", "mag", "baro", "level", "mag3d")
+K_GPS_POS, K_GPS_VEL, K_MAG, K_BARO, K_LEVEL, K_MAG3, K_ZARU = 0, 1, 2, 3, 4, 5, 6
+#: "mag" is the heading-only magnetometer fusion, "mag3d" the 3-axis field fusion, "zaru"
+#: the zero angular rate update at rest
+KIND_NAMES = ("gps_pos", "gps_vel", "mag", "baro", "level", "mag3d", "zaru")
 #: largest measurement dimension; innovation records are sized for it
 M_MAX = 3
 

@@ -44,9 +44,11 @@ from .packing import (
     P_GSF_YAW_FLOOR,
     P_GSF_YAW_PERIOD,
     P_GSF_YAW_SCALE,
+    P_GYRO_BIAS_TAKEOFF,
     P_MAG_STEP_RESET,
     P_MAX_GAP,
     P_SPARSE,
+    P_TAKEOFF_SPEED,
     P_VIOLENT_ACCEL,
     P_VIOLENT_GYRO,
     P_YAW_RESET,
@@ -66,6 +68,7 @@ from .state import (
     A_LAST_MAG,
     A_LAST_POS_OK,
     A_LAST_VIOLENT,
+    A_MOVED,
     A_RESETS,
     A_YAW_CONFIRMED,
     E_ATT0,
@@ -525,6 +528,8 @@ def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_
         for i in range(3):
             w[W_GYRO + i] = gyro[i]
             w[W_ACCEL + i] = accel[i]
+        if aux[A_MOVED] == 0.0 and x[I_VN] ** 2 + x[I_VE] ** 2 + x[I_VD] ** 2 > p[P_TAKEOFF_SPEED] ** 2:
+            takeoff(P, aux, p)
         if violent(gyro, accel, p):
             # beyond what the model covers (an impact, a tumble, a clipping sensor): the
             # interval's specific force and rate may be wrong by their whole size, and
@@ -537,6 +542,7 @@ def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_
                 P[E_ATT0 + i, E_ATT0 + i] += g2
             w[W_FLAGS] = int(w[W_FLAGS]) | FLAG_VIOLENT
             aux[A_LAST_VIOLENT] = t_us * 1e-6
+            aux[A_MOVED] = 0.0  # after a crash the vehicle may rest again
         elif w[W_COV_ACC] >= p[P_COV_PERIOD] - 1e-9:
             flush(x, P, w, p, smooth, phi_acc)
         if p[P_GSF_USE] != 0.0:
@@ -547,6 +553,21 @@ def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_
                 gsf_step(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG], dt, gyro, accel,
                          p[P_GSF_MIN_DT])
     push_history(x, w, hist_t, hist_x, t_us)
+
+
+@jit
+def takeoff(P: np.ndarray, aux: np.ndarray, p: np.ndarray) -> None:
+    """The first motion (speed over ``mag.takeoff_speed``): no zero-rate updates from here
+    on (``aux[A_MOVED]``, :mod:`strapnav.ekf.aiding.zaru`), and the gyro-bias variance
+    grows by ``imu.gyro_bias_takeoff_sigma`` squared per axis: the bias in flight is not
+    the one at rest (vibration, temperature). On the shared copter logs the gyro-z bias
+    at rest and the one the filter learns in flight differ by 1-2 mrad/s (DKLA -0.3 and
+    1.0, ALD_0036 3.3 and 2.3, ERLE copter 0.0 and 2.0), while 10-60 rest windows had
+    measured it to 0.2-0.4 mrad/s."""
+    aux[A_MOVED] = 1.0
+    q = p[P_GYRO_BIAS_TAKEOFF] ** 2
+    for i in range(3):
+        P[E_BG0 + i, E_BG0 + i] += q
 
 
 @jit_inline

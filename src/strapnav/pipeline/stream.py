@@ -28,6 +28,7 @@ from ..ekf.aiding import baro as baro_source
 from ..ekf.aiding import gps as gps_source
 from ..ekf.aiding import level as level_source
 from ..ekf.aiding import mag as mag_source
+from ..ekf.aiding import zaru as zaru_source
 from ..ekf.align import Aligner, InitialState
 from ..ekf.engine import EngineSnapshot, StrapdownEKF
 from ..ekf.events import Events, averaged_mask, imu_increment_one
@@ -71,6 +72,7 @@ class NavigatorSnapshot:
     n_innov: int
     n_reinit: int
     recent: list[tuple[int, str, object]]
+    zaru: tuple | None = None
 
 
 class Navigator:
@@ -102,6 +104,7 @@ class Navigator:
         self.use_mag = use_mag and self.params.mag.use
         self._prev: tuple[int, np.ndarray, np.ndarray] | None = None
         self._pending: list[_Pending] = []
+        self._zaru: zaru_source.Windows | None = None
         self._seq = 0
         self._last_bin: int | None = None
         self._reinit_flag = False
@@ -131,7 +134,7 @@ class Navigator:
             self.ekf.snapshot() if self.ekf is not None else None, self.ekf, self.aligner, self.init,
             self._reinit_flag, list(self._pending), self._seq,
             self._last_bin, self._prev, self.n_imu, self.n_late, len(self.rows), len(self.innovations),
-            len(self.reinit_s), list(self._recent))
+            len(self.reinit_s), list(self._recent), self._zaru.state() if self._zaru is not None else None)
 
     def restore(self, s: NavigatorSnapshot) -> None:
         self.ekf, self.aligner, self.init, self._reinit_flag = s.engine, s.aligner, s.init, s.reinit_flag
@@ -145,6 +148,11 @@ class Navigator:
         del self.innovations[s.n_innov:]
         del self.reinit_s[s.n_reinit:]
         self._recent = list(s.recent)
+        if s.zaru is None:
+            self._zaru = None
+        else:
+            assert self._zaru is not None
+            self._zaru.set_state(s.zaru)
 
     # --------------------------------------------------------------- profile
     @property
@@ -196,6 +204,15 @@ class Navigator:
         dt, gm, am = imu_increment_one(self._prev, t_us, gyro, accel, averaged)
         self._prev = (t_us, gyro, accel)
         self.n_imu += 1
+        # the rest windows on the log's grid (replay: aiding.zaru.events); a window closed
+        # before the filter runs is dropped, as replay drops events up to its start
+        ip = self.params.imu
+        if ip.zaru and not ip.sparse:
+            if self._zaru is None:
+                self._zaru = zaru_source.Windows(ip.zaru_window_s)
+            ev = self._zaru.push(t_us, gyro, accel)
+            if len(ev) and self.ekf is not None:
+                self._queue(ev)
         recent, self._recent = self._recent, []
         if self.ekf is None:
             return self._align_imu(t_us, dt, gm, am, gyro, accel)

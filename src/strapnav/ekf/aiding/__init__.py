@@ -33,11 +33,12 @@ from ..state import (
     K_LEVEL,
     K_MAG,
     K_MAG3,
+    K_ZARU,
     KIND_NAMES,
     M_MAX,
     N_ERROR,
 )
-from . import baro, gps, level, mag
+from . import baro, gps, level, mag, zaru
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,7 @@ SOURCES: tuple[Source, ...] = (
     Source("mag", (K_MAG, K_MAG3), lambda log, o, p: mag.events(log.mag) if p.mag.use else Events.empty()),
     Source("baro", (K_BARO,), lambda log, o, p: baro.events(log.baro) if p.baro.use else Events.empty()),
     Source("level", (K_LEVEL,), lambda log, o, p: level.events(log.imu.t_us, log.imu.accel, p)),
+    Source("zaru", (K_ZARU,), lambda log, o, p: zaru.events(log.imu, p)),
 )
 assert sorted(k for s in SOURCES for k in s.kinds) == list(range(len(KIND_NAMES)))
 
@@ -94,6 +96,8 @@ def due(kind: int, t_s: float, aux: np.ndarray, p: np.ndarray) -> bool:
         return level.due(t_s, aux, p)
     if kind == K_MAG3:
         return mag.due3(t_s, aux, p)
+    if kind == K_ZARU:
+        return zaru.due(t_s, aux, p)
     return False
 
 
@@ -129,6 +133,8 @@ def measure(
         return level.measure(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
     if kind == K_MAG3:
         return mag.measure3(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    if kind == K_ZARU:
+        return zaru.measure(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
     return False, np.zeros(M_MAX), np.zeros(M_MAX), np.zeros((M_MAX, N_ERROR)), np.zeros((M_MAX, M_MAX)), 0.0, 0
 
 

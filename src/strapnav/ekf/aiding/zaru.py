@@ -1,0 +1,174 @@
+"""Zero angular rate update (ZARU) -- everything about when and how it is fused.
+
+At rest the gyro measures its bias plus the earth's rate, so a stationary vehicle
+shows the gyro bias directly, on all three axes (Groves, *Principles of GNSS,
+Inertial, and Multisensor Integrated Navigation Systems*, 2nd ed., 2013, sec. 15.3.3).
+The aligner starts the filter after its first levelling window (1 s): before this
+source, the gyro-z bias then kept its power-on 1-sigma ``init.gyro_bias_sigma`` (10
+mrad/s) through every second on the ground, because a heading fused at 0.5 rad tells
+nothing about it. The shared real copter logs took off with 7-10 mrad/s, and 3-axis
+magnetometer fusion then moved the gyro-z bias by several mrad/s in the first turn,
+turning the yaw with a compass deviation instead of following the gyro.
+
+**Events** (:func:`events`, :class:`Windows`): the IMU samples are cut into windows
+of ``imu.zaru_window_s`` on a grid from the first sample. A window is at rest when it
+holds at least :data:`MIN_SAMPLES` samples, the norm of its specific force varies by
+less than :data:`ACCEL_STD` (1-sigma) and the mean rate of each of its
+:data:`BLOCKS` stretches is under :data:`RATE` (the aligner's rest test on the IMU,
+``STILL_RATE`` in :mod:`strapnav.ekf.align`). Its event is the mean body rate, with the
+variance of that mean per axis (the samples' variance over their count), stamped with
+the first sample of the next window (the one that closes it: a live stream knows a
+window is over only then, and replay uses the same stamp, so both fuse it at the same
+step).
+
+**Fusion**: ``z = mean rate``, ``h(x) = b_g + C_b/n w_ie^n`` (the earth rate in body
+axes when ``earth_rate`` is on; its derivative by the attitude, 7e-5 rad/s per rad, is
+left out of H), ``R = diag(var / n) + imu.zaru_sigma^2`` (the floor covers rocking
+and vibration on the ground, which are not white), chi-square gated (3 dof,
+``imu.zaru_gate``).
+
+**When**: only before the vehicle has moved (the filter's speed once above
+``mag.takeoff_speed``, latched in ``aux[A_MOVED]`` by the IMU step) and while its speed
+is under :data:`MAX_SPEED`: a hovering multirotor passes the IMU test, and its
+real rates would go into the bias. A violent IMU step (a crash) drops the latch, so a
+vehicle at rest after it is used again. Off for sparse (telemetry-rate) IMU logs and
+with ``imu.zaru = false``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ...params import FilterParams
+from ...sensors import ImuSamples
+from .._jit import jit
+from ..events import Events
+from ..model import nav_rotation_rate_body
+from ..packing import P_EARTH_RATE, P_GATE_ZARU, P_USE_ZARU, P_ZARU_SIGMA
+from ..state import A_MOVED, E_BG0, I_BG0, I_VD, I_VE, I_VN, K_ZARU, M_MAX, N_ERROR
+
+#: fewest IMU samples in a window for it to count
+MIN_SAMPLES = 10
+#: 1-sigma of the specific force's norm over a window at rest, at most [m/s^2] (the
+#: aligner's rest test: 0.5)
+ACCEL_STD = 0.5
+#: stretches of a window whose mean rates are tested, and their limit [rad/s] (the
+#: aligner's STILL_RATE)
+BLOCKS = 5
+RATE = 0.05
+#: the filter's speed must be under this for the update [m/s] (the aligner's STILL_SPEED)
+MAX_SPEED = 0.5
+
+
+def window_event(gyro: np.ndarray, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(mean rate, variance of the mean per axis) of one window's samples, or None when
+    the window is not at rest. Replay and live call this same function on the same
+    samples, so their events agree to the bit."""
+    n = gyro.shape[0]
+    if n < MIN_SAMPLES:
+        return None
+    g = np.asarray(gyro, dtype=np.float64)
+    norms = np.linalg.norm(np.asarray(accel, dtype=np.float64), axis=1)
+    if not (np.all(np.isfinite(g)) and np.all(np.isfinite(norms))) or float(np.std(norms)) >= ACCEL_STD:
+        return None
+    m = n // BLOCKS * BLOCKS
+    blocks = g[n - m:].reshape(BLOCKS, -1, 3).mean(axis=1)
+    if float(np.max(np.linalg.norm(blocks, axis=1))) >= RATE:
+        return None
+    return g.mean(axis=0), g.var(axis=0) / n
+
+
+class Windows:
+    """The streaming builder: push IMU samples one by one; a closed window at rest
+    comes back as its event (:func:`window_event`, stamped with the closing sample)."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_us = int(round(window_s * 1e6))
+        self.t0: int | None = None
+        self.index = -1
+        self.gyro: list[np.ndarray] = []
+        self.accel: list[np.ndarray] = []
+
+    def push(self, t_us: int, gyro: np.ndarray, accel: np.ndarray) -> Events:
+        if self.t0 is None:
+            self.t0 = int(t_us)
+        k = (int(t_us) - self.t0) // self.window_us
+        out = Events.empty()
+        if k != self.index:
+            if self.gyro:
+                ev = window_event(np.array(self.gyro), np.array(self.accel))
+                if ev is not None:
+                    out = _one(int(t_us), ev)
+            self.index, self.gyro, self.accel = k, [], []
+        self.gyro.append(np.asarray(gyro, dtype=np.float64).reshape(3))
+        self.accel.append(np.asarray(accel, dtype=np.float64).reshape(3))
+        return out
+
+
+    def state(self) -> tuple:
+        """What :meth:`set_state` needs to resume from here (the sample lists are only
+        appended to, or replaced at a new window, so their lengths suffice)."""
+        return self.t0, self.index, self.gyro, self.accel, len(self.gyro)
+
+    def set_state(self, s: tuple) -> None:
+        self.t0, self.index, self.gyro, self.accel, n = s
+        del self.gyro[n:]
+        del self.accel[n:]
+
+
+def _one(t_us: int, ev: tuple[np.ndarray, np.ndarray]) -> Events:
+    t = np.array([t_us], np.int64)
+    return Events(np.array([K_ZARU], np.int64), t, ev[0].reshape(1, 3), ev[1].reshape(1, 3),
+                  np.array([3], np.int64), t.copy())
+
+
+def events(imu: ImuSamples, params: FilterParams) -> Events:
+    """The rest windows of a whole log (:class:`Windows`' events, from its arrays)."""
+    n = len(imu)
+    if not params.imu.zaru or params.imu.sparse or n == 0:
+        return Events.empty()
+    t = np.asarray(imu.t_us, dtype=np.int64)
+    w = int(round(params.imu.zaru_window_s * 1e6))
+    k = (t - t[0]) // w
+    starts = np.flatnonzero(np.diff(k)) + 1  # first sample of each later window
+    bounds = np.concatenate([[0], starts])
+    rows, stamps = [], []
+    for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True):
+        ev = window_event(imu.gyro[a:b], imu.accel[a:b])
+        if ev is not None:
+            rows.append(ev)
+            stamps.append(int(t[b]))
+    if not rows:
+        return Events.empty()
+    m = len(rows)
+    ts = np.array(stamps, np.int64)
+    return Events(np.full(m, K_ZARU, np.int64), ts, np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
+                  np.full(m, 3, np.int64), ts.copy())
+
+
+@jit
+def due(t_s: float, aux: np.ndarray, p: np.ndarray) -> bool:
+    """Switched on and the vehicle has not moved yet (``aux[A_MOVED]``)."""
+    return p[P_USE_ZARU] != 0.0 and aux[A_MOVED] == 0.0
+
+
+@jit
+def measure(
+    x: np.ndarray, P: np.ndarray, x_eval: np.ndarray, z_in: np.ndarray, r_in: np.ndarray,
+    dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray
+) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, int]:
+    z = np.zeros(M_MAX)
+    zp = np.zeros(M_MAX)
+    H = np.zeros((M_MAX, N_ERROR))
+    R = np.zeros((M_MAX, M_MAX))
+    if x[I_VN] ** 2 + x[I_VE] ** 2 + x[I_VD] ** 2 >= MAX_SPEED**2:
+        return False, z, zp, H, R, 0.0, 0
+    w_b = nav_rotation_rate_body(x) if p[P_EARTH_RATE] != 0.0 else np.zeros(3)
+    floor = p[P_ZARU_SIGMA] ** 2
+    for i in range(3):
+        z[i] = z_in[i]
+        zp[i] = x[I_BG0 + i] + w_b[i]
+        H[i, E_BG0 + i] = 1.0
+        R[i, i] = r_in[i] + floor
+    return True, z, zp, H, R, p[P_GATE_ZARU], 3
+
