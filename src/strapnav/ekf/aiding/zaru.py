@@ -60,22 +60,53 @@ RATE = 0.05
 MAX_SPEED = 0.5
 
 
+def window_events(gyro: np.ndarray, accel: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                                  np.ndarray]:
+    """(at rest, mean rate, variance of the mean per axis) of the windows of ``gyro`` /
+    ``accel`` that begin at ``starts`` (each runs to the next start, the last to the end).
+
+    Sums per window with ``np.add.reduceat``, which reduces each segment on its own: a
+    live stream that calls this on one window's samples gets the same bits as replay
+    calling it on the whole log."""
+    g = np.asarray(gyro, dtype=np.float64)
+    a = np.asarray(accel, dtype=np.float64)
+    starts = np.asarray(starts, dtype=np.int64)
+    total = g.shape[0]
+    ends = np.append(starts[1:], total)
+    n = ends - starts
+    k = starts.shape[0]
+    rest = n >= MIN_SAMPLES
+    mean = np.zeros((k, 3))
+    var = np.zeros((k, 3))
+    if not rest.any():
+        return rest, mean, var
+    norms = np.sqrt(np.einsum("ij,ij->i", a, a))
+    nf = n.astype(np.float64)
+    s_n = np.add.reduceat(norms, starts)
+    s_n2 = np.add.reduceat(norms * norms, starts)
+    var_n = np.maximum(s_n2 / nf - (s_n / nf) ** 2, 0.0)
+    s_g = np.add.reduceat(g, starts, axis=0)
+    s_g2 = np.add.reduceat(g * g, starts, axis=0)
+    mean = s_g / nf[:, None]
+    var = np.maximum(s_g2 / nf[:, None] - mean * mean, 0.0) / nf[:, None]
+    finite = np.isfinite(s_g).all(axis=1) & np.isfinite(s_n2)
+    rest &= finite & (var_n < ACCEL_STD**2)
+    # the mean rate of each of the last BLOCKS * (n // BLOCKS) samples' BLOCKS stretches
+    for i in np.flatnonzero(rest).tolist():
+        m = int(n[i]) // BLOCKS * BLOCKS
+        b0 = int(ends[i]) - m
+        edges = b0 + np.arange(BLOCKS) * (m // BLOCKS)
+        blocks = np.add.reduceat(g[b0:int(ends[i])], edges - b0, axis=0) / (m // BLOCKS)
+        if float(np.max(np.einsum("ij,ij->i", blocks, blocks))) >= RATE**2:
+            rest[i] = False
+    return rest, mean, var
+
+
 def window_event(gyro: np.ndarray, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """(mean rate, variance of the mean per axis) of one window's samples, or None when
-    the window is not at rest. Replay and live call this same function on the same
-    samples, so their events agree to the bit."""
-    n = gyro.shape[0]
-    if n < MIN_SAMPLES:
-        return None
-    g = np.asarray(gyro, dtype=np.float64)
-    norms = np.linalg.norm(np.asarray(accel, dtype=np.float64), axis=1)
-    if not (np.all(np.isfinite(g)) and np.all(np.isfinite(norms))) or float(np.std(norms)) >= ACCEL_STD:
-        return None
-    m = n // BLOCKS * BLOCKS
-    blocks = g[n - m:].reshape(BLOCKS, -1, 3).mean(axis=1)
-    if float(np.max(np.linalg.norm(blocks, axis=1))) >= RATE:
-        return None
-    return g.mean(axis=0), g.var(axis=0) / n
+    the window is not at rest (:func:`window_events` for a single window)."""
+    rest, mean, var = window_events(gyro, accel, np.zeros(1, dtype=np.int64))
+    return (mean[0], var[0]) if rest[0] else None
 
 
 class Windows:
@@ -130,20 +161,14 @@ def events(imu: ImuSamples, params: FilterParams) -> Events:
     t = np.asarray(imu.t_us, dtype=np.int64)
     w = int(round(params.imu.zaru_window_s * 1e6))
     k = (t - t[0]) // w
-    starts = np.flatnonzero(np.diff(k)) + 1  # first sample of each later window
-    bounds = np.concatenate([[0], starts])
-    rows, stamps = [], []
-    for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True):
-        ev = window_event(imu.gyro[a:b], imu.accel[a:b])
-        if ev is not None:
-            rows.append(ev)
-            stamps.append(int(t[b]))
-    if not rows:
+    closes = np.flatnonzero(np.diff(k)) + 1  # first sample of each later window
+    if closes.size == 0:
         return Events.empty()
-    m = len(rows)
-    ts = np.array(stamps, np.int64)
-    return Events(np.full(m, K_ZARU, np.int64), ts, np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
-                  np.full(m, 3, np.int64), ts.copy())
+    starts = np.concatenate([[0], closes[:-1]])  # the closed windows (the last is open)
+    rest, mean, var = window_events(imu.gyro[: closes[-1]], imu.accel[: closes[-1]], starts)
+    ts = t[closes[rest]]
+    m = ts.shape[0]
+    return Events(np.full(m, K_ZARU, np.int64), ts, mean[rest], var[rest], np.full(m, 3, np.int64), ts.copy())
 
 
 @jit
