@@ -109,3 +109,22 @@ def test_rest_before_takeoff_measures_the_gyro_bias(flights: dict) -> None:
     t_move = tr.t_us[np.argmax(np.linalg.norm(tr.vel_ned, axis=1) > 0.05)]
     assert np.all(il.t_us[acc] <= t_move)
     assert np.all(il.t_us[used] <= t_takeoff + 1_000_000)  # none after the first motion
+
+
+def test_the_first_motion_widens_a_rest_measured_bias_only(flights: dict) -> None:
+    """At the first motion the gyro-bias variance grows by imu.gyro_bias_takeoff_sigma^2
+    when zero-rate updates measured it; a filter that starts in motion (no magnetometer,
+    the GSF's yaw) keeps the aligner's rest bias sigma."""
+    on, tr = flights["on"], flights["res"].truth
+    t_takeoff = tr.t_us[np.argmax(np.linalg.norm(tr.vel_ned, axis=1) > 1.0)]
+    before = on.sd[int(np.searchsorted(on.t_us, t_takeoff - 500_000)), E_BG]
+    after = on.sd[int(np.searchsorted(on.t_us, t_takeoff + 500_000)), E_BG]
+    q = FilterParams().imu.gyro_bias_takeoff_sigma
+    np.testing.assert_allclose(after**2, before**2 + q**2, rtol=0.05)
+    r = simulate("fixedwing", seed=0, duration_s=30.0, imu_rate_hz=100.0, with_mag=False)
+    sol = replay(r.log, FilterParams())
+    assert sol.init.yaw_source == "gsf"
+    p0 = np.sqrt(np.diag(sol.init.P0)[E_BG])
+    np.testing.assert_allclose(sol.sd[5, E_BG], p0, rtol=0.01)
+    assert np.all(p0 < 2e-3)  # the aligner's rest measurement, not the 10 mrad/s prior
+

@@ -112,7 +112,10 @@ A_YAW_CONFIRMED = 13
 #: 1 once the filter's speed has exceeded mag.takeoff_speed (the IMU step latches it; a
 #: violent step drops it): no zero-rate updates after that
 A_MOVED = 14
-N_AUX = 15
+#: 1 once a zero-rate update has been accepted since the last motion (the gyro bias is a
+#: rest measurement: the first motion widens it)
+A_ZARU_FUSED = 15
+N_AUX = 16
 
 # -------------------------------------------- work (scalars of the step routine)
 W_COV_ACC = 0  #: covariance interval accumulated since the last flush [s]

@@ -71,6 +71,7 @@ from .state import (
     A_MOVED,
     A_RESETS,
     A_YAW_CONFIRMED,
+    A_ZARU_FUSED,
     E_ATT0,
     E_BAX,
     E_BAY,
@@ -558,13 +559,20 @@ def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_
 @jit
 def takeoff(P: np.ndarray, aux: np.ndarray, p: np.ndarray) -> None:
     """The first motion (speed over ``mag.takeoff_speed``): no zero-rate updates from here
-    on (``aux[A_MOVED]``, :mod:`strapnav.ekf.aiding.zaru`), and the gyro-bias variance
-    grows by ``imu.gyro_bias_takeoff_sigma`` squared per axis: the bias in flight is not
-    the one at rest (vibration, temperature). On the shared copter logs the gyro-z bias
+    on (``aux[A_MOVED]``, :mod:`strapnav.ekf.aiding.zaru`), and, when they had measured
+    the gyro bias (``aux[A_ZARU_FUSED]``), its variance grows by
+    ``imu.gyro_bias_takeoff_sigma`` squared per axis: the bias in flight is not the one
+    at rest (vibration, temperature). A filter that starts in motion (no magnetometer:
+    the EKF-GSF's yaw at the first manoeuvre) keeps the aligner's rest bias and sigma,
+    which the no-magnetometer fixed wing needs (seed 0's yaw 5.5 deg off in its straight
+    climb-out with the wider sigma). On the shared copter logs the gyro-z bias
     at rest and the one the filter learns in flight differ by 1-2 mrad/s (DKLA -0.3 and
     1.0, ALD_0036 3.3 and 2.3, ERLE copter 0.0 and 2.0), while 10-60 rest windows had
     measured it to 0.2-0.4 mrad/s."""
     aux[A_MOVED] = 1.0
+    if aux[A_ZARU_FUSED] == 0.0:
+        return
+    aux[A_ZARU_FUSED] = 0.0
     q = p[P_GYRO_BIAS_TAKEOFF] ** 2
     for i in range(3):
         P[E_BG0 + i, E_BG0 + i] += q

@@ -177,4 +177,6 @@ def after(
         return baro.after(accepted, x, P, z, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
     if kind == K_MAG3:
         return mag.after3(accepted, x, P, z, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    if kind == K_ZARU:
+        return zaru.after(accepted, x, P, z, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
     return False

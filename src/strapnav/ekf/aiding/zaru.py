@@ -45,7 +45,7 @@ from .._jit import jit
 from ..events import Events
 from ..model import nav_rotation_rate_body
 from ..packing import P_EARTH_RATE, P_GATE_ZARU, P_USE_ZARU, P_ZARU_SIGMA
-from ..state import A_MOVED, E_BG0, I_BG0, I_VD, I_VE, I_VN, K_ZARU, M_MAX, N_ERROR
+from ..state import A_MOVED, A_ZARU_FUSED, E_BG0, I_BG0, I_VD, I_VE, I_VN, K_ZARU, M_MAX, N_ERROR
 
 #: fewest IMU samples in a window for it to count
 MIN_SAMPLES = 10
@@ -197,3 +197,14 @@ def measure(
         R[i, i] = r_in[i] + floor
     return True, z, zp, H, R, p[P_GATE_ZARU], 3
 
+
+@jit
+def after(
+    accepted: bool, x: np.ndarray, P: np.ndarray, z: np.ndarray, z_in: np.ndarray, r_in: np.ndarray,
+    dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray,
+) -> bool:
+    """An accepted update makes the gyro bias a rest measurement (``aux[A_ZARU_FUSED]``),
+    which the first motion widens (:func:`strapnav.ekf.step.takeoff`)."""
+    if accepted:
+        aux[A_ZARU_FUSED] = 1.0
+    return False
