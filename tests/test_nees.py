@@ -9,14 +9,15 @@ The filter is given the simulator's own noise values (IMU white noise and bias w
 the magnetometer's field noise), as a consistency test must: the defaults are sized
 for real vehicles (accelerometer noise 4x, magnetometer 25x the simulator's) and give
 mean NEES 0.61 (attitude) and 1.70 (velocity) here, below the band, i.e. conservative.
-With the simulator's values the grand means are 3.86 and 2.71 (band 2.02-4.16); per
-seed, attitude NEES ranges 0.8-13.6 (the hard iron is estimated, the magnetometer's
+With the simulator's values the grand means are 3.43 and 2.71 (band 2.02-4.16); per
+seed, attitude NEES ranges 0.8-10.5 (the hard iron is estimated, the magnetometer's
 field noise is taken as the only magnetometer error), so the per-epoch run mean of the
-attitude is above the band's top at about a quarter of the epochs. The velocity's is
-above it at 1 of the 19 epochs (4.21 at 36 s): seed 15, whose hard iron (12 % of the
-field) is 2.4 times the filter's bias prior, starts 18 deg off in yaw and corrects it
-at its first manoeuvre, with a velocity NEES of 25 there. Without the WMM declination
-prior (``mag.declination_sigma`` = 0) that epoch is at 3.53 and none is above the band."""
+attitude can be above the band's top (at 1 of the 19 epochs: 4.50 at 43 s; at about a
+quarter of them before the zero-rate updates). The velocity's
+highest epoch is 4.03 (36 s): seed 15, whose hard iron (12 % of the field) is 2.4
+times the filter's bias prior, starts 18 deg off in yaw and corrects it at its first
+manoeuvre, with a velocity NEES of 25 there. (With the WMM declination prior and
+before the zero-rate updates that epoch was at 4.21, over the band.)"""
 
 from __future__ import annotations
 
@@ -78,7 +79,7 @@ def test_monte_carlo_nees_attitude_and_velocity() -> None:
     vel = np.array([v for _, v in runs])
     n = len(SEEDS)
     lo, hi = chi2.ppf([0.025, 0.975], 3 * n) / n  # band of the mean of n NEES (dof 3)
-    for name, nees, max_over in (("attitude", att, 0.4), ("velocity", vel, 0.06)):
+    for name, nees, max_over in (("attitude", att, 0.4), ("velocity", vel, 0.05)):
         mean_k = nees.mean(axis=0)
         grand = float(mean_k.mean())
         assert lo <= grand <= hi, f"{name}: mean NEES {grand:.2f} outside the 95 % band {lo:.2f}-{hi:.2f}"
