@@ -20,9 +20,8 @@ from ..state import (
     I_PITCH,
     I_ROLL,
     K_LEVEL,
-    M_MAX,
-    N_ERROR,
 )
+from .record import blank
 
 #: 1-sigma of the level prior [rad]
 LEVEL_SIGMA = 0.3
@@ -53,10 +52,7 @@ def measure(
     x: np.ndarray, P: np.ndarray, x_eval: np.ndarray, z_in: np.ndarray, r_in: np.ndarray,
     dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray
 ) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, int]:
-    z = np.zeros(M_MAX)
-    zp = np.zeros(M_MAX)
-    H = np.zeros((M_MAX, N_ERROR))
-    R = np.zeros((M_MAX, M_MAX))
+    z, zp, H, R = blank()
     z[0], z[1] = z_in[0], z_in[1]
     zp[0], zp[1] = x_eval[I_ROLL], x_eval[I_PITCH]
     H[0, E_ROLL] = 1.0

@@ -45,7 +45,8 @@ from .._jit import jit
 from ..events import Events
 from ..model import nav_rotation_rate_body
 from ..packing import P_EARTH_RATE, P_GATE_ZARU, P_USE_ZARU, P_ZARU_SIGMA
-from ..state import A_MOVED, A_ZARU_FUSED, E_BG0, I_BG0, I_VD, I_VE, I_VN, K_ZARU, M_MAX, N_ERROR
+from ..state import A_MOVED, A_ZARU_FUSED, E_BG0, I_BG0, I_VD, I_VE, I_VN, K_ZARU
+from .record import blank
 
 #: fewest IMU samples in a window for it to count
 MIN_SAMPLES = 10
@@ -182,10 +183,7 @@ def measure(
     x: np.ndarray, P: np.ndarray, x_eval: np.ndarray, z_in: np.ndarray, r_in: np.ndarray,
     dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray
 ) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, int]:
-    z = np.zeros(M_MAX)
-    zp = np.zeros(M_MAX)
-    H = np.zeros((M_MAX, N_ERROR))
-    R = np.zeros((M_MAX, M_MAX))
+    z, zp, H, R = blank()
     if x[I_VN] ** 2 + x[I_VE] ** 2 + x[I_VD] ** 2 >= MAX_SPEED**2:
         return False, z, zp, H, R, 0.0, 0
     w_b = nav_rotation_rate_body(x) if p[P_EARTH_RATE] != 0.0 else np.zeros(3)
