@@ -59,7 +59,7 @@ def test_streamed_windows_equal_the_logs_events() -> None:
     batch = zaru.events(imu, FilterParams())
     w = zaru.Windows(1.0)
     got = [w.push(int(t[i]), gyro[i], accel[i]) for i in range(n)]
-    got = [e for e in got if len(e)]
+    got = [e for e in got if e is not None]
     assert len(batch) == len(got) == 4  # 7 windows closed; the turn spoils three
     for i, e in enumerate(got):
         assert e.kind[0] == K_ZARU and e.t_us[0] == batch.t_us[i] == e.t_arr[0]

@@ -211,7 +211,7 @@ class Navigator:
             if self._zaru is None:
                 self._zaru = zaru_source.Windows(ip.zaru_window_s)
             ev = self._zaru.push(t_us, gyro, accel)
-            if len(ev) and self.ekf is not None:
+            if ev is not None and self.ekf is not None:
                 self._queue(ev)
         recent, self._recent = self._recent, []
         if self.ekf is None:

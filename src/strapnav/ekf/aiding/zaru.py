@@ -121,21 +121,23 @@ class Windows:
         self.gyro: list[np.ndarray] = []
         self.accel: list[np.ndarray] = []
 
-    def push(self, t_us: int, gyro: np.ndarray, accel: np.ndarray) -> Events:
+    def push(self, t_us: int, gyro: np.ndarray, accel: np.ndarray) -> Events | None:
+        """Add one sample (float64 3-vectors, kept by reference); the event of the window
+        it closes, if that was at rest, else None (the common case costs no allocation:
+        this runs for every streamed IMU sample)."""
         if self.t0 is None:
-            self.t0 = int(t_us)
-        k = (int(t_us) - self.t0) // self.window_us
-        out = Events.empty()
+            self.t0 = t_us
+        k = (t_us - self.t0) // self.window_us
+        out = None
         if k != self.index:
             if self.gyro:
                 ev = window_event(np.array(self.gyro), np.array(self.accel))
                 if ev is not None:
-                    out = _one(int(t_us), ev)
+                    out = _one(t_us, ev)
             self.index, self.gyro, self.accel = k, [], []
-        self.gyro.append(np.asarray(gyro, dtype=np.float64).reshape(3))
-        self.accel.append(np.asarray(accel, dtype=np.float64).reshape(3))
+        self.gyro.append(gyro)
+        self.accel.append(accel)
         return out
-
 
     def state(self) -> tuple:
         """What :meth:`set_state` needs to resume from here (the sample lists are only
