@@ -60,6 +60,12 @@ class ImuParams:
     #: differs from the one measured at rest (vibration, temperature)
     gyro_bias_takeoff_sigma: float = 0.0015
 
+    @property
+    def zaru_active(self) -> bool:
+        """Zero-rate updates are on and the IMU is not sparse (replay's events, the live
+        window builder and the packed switch all ask this)."""
+        return self.zaru and not self.sparse
+
 
 @dataclass
 class GpsParams:

@@ -50,6 +50,7 @@ from .gates import chi2_ppf
 from .gsf import gsf_fuse_velocity, gsf_new, gsf_output, gsf_step
 from .model import C_nv_b, euler_rate, wrap
 from .packing import gsf_cfg
+from .rest import STILL_ACCEL_STD, STILL_RATE, STILL_SPEED
 from .state import (
     A_LAST_BARO,
     A_LAST_MAG,
@@ -85,18 +86,17 @@ COURSE_SPEED = 6.0
 COURSE_AFTER_S = 10.0
 #: a levelling window counts as static only if the GPS agrees: every fix with a velocity
 #: over the window (and ``STILL_MARGIN_S`` before it) slower than ``STILL_SPEED`` [m/s]
-#: horizontally, and the velocities' least-squares slope under ``STILL_ACCEL`` [m/s^2]
-#: (its noise is 0.08 m/s^2 per axis for 8 fixes of 0.1 m/s). The accelerometer's norm
-#: alone misses a smooth straight acceleration: in a take-off run at 2.5 m/s^2 the norm
-#: grows by 0.3 m/s^2 while the levelled pitch is 14 deg off.
-STILL_SPEED = 0.5
+#: horizontally (:mod:`strapnav.ekf.rest`), and the velocities' least-squares slope under
+#: ``STILL_ACCEL`` [m/s^2] (its noise is 0.08 m/s^2 per axis for 8 fixes of 0.1 m/s).
+#: The accelerometer's norm alone misses a smooth straight acceleration: in a take-off
+#: run at 2.5 m/s^2 the norm grows by 0.3 m/s^2 while the levelled pitch is 14 deg off.
 STILL_ACCEL = 0.3
-#: ... and the gyro steady: the rate averaged over each of ``STILL_BLOCKS`` stretches of
-#: the window under ``STILL_RATE`` [rad/s] (a test on every sample fails about once a
-#: second on the white noise alone at 0.002 rad/s/sqrt(Hz) and 200 Hz, which keeps
-#: cutting a static spell short); with fewer samples than blocks, every sample's rate
-#: under ``STILL_RATE_SAMPLE``
-STILL_RATE = 0.05
+#: ... and the IMU steady (:mod:`strapnav.ekf.rest`): the specific force's norm within
+#: ``STILL_ACCEL_STD``, and the rate averaged over each of ``STILL_BLOCKS`` stretches of
+#: the window under ``STILL_RATE`` (a test on every sample fails about once a second on
+#: the white noise alone at 0.002 rad/s/sqrt(Hz) and 200 Hz, which keeps cutting a
+#: static spell short); with fewer samples than blocks, every sample's rate under
+#: ``STILL_RATE_SAMPLE``
 STILL_BLOCKS = 20
 STILL_RATE_SAMPLE = 0.1
 STILL_MARGIN_S = 0.5
@@ -344,7 +344,7 @@ class Aligner:
             blocks, rate_max = gyr[gyr.shape[0] - n:].reshape(STILL_BLOCKS, -1, 3).mean(axis=1), STILL_RATE
         else:  # under STILL_BLOCKS samples a window (a low-rate log): every sample
             blocks, rate_max = gyr, STILL_RATE_SAMPLE
-        if not (np.std(norms) < 0.5 and np.max(np.linalg.norm(blocks, axis=1)) < rate_max):
+        if not (np.std(norms) < STILL_ACCEL_STD and np.max(np.linalg.norm(blocks, axis=1)) < rate_max):
             return False
         t0 = self._win.first_us - int(STILL_MARGIN_S * 1e6)
         recent = [(t, v) for t, v in self._recent_vel if t >= t0]

@@ -53,11 +53,11 @@ P_YAW_RESET_BG_SIGMA_REST = 62
 #: the GSF heading is fused only while the filter's yaw 1-sigma is above this
 #: (gsf.heading_floor) [rad]
 P_GSF_YAW_FLOOR = 63
-#: the GSF tuning array (:func:`strapnav.ekf.gsf.gsf_config`, N_CFG entries) from here
 #: zero angular rate update: switch, 1-sigma floor [rad/s], gate (chi-square 3 dof)
 P_USE_ZARU, P_ZARU_SIGMA, P_GATE_ZARU = 64, 65, 66
 #: 1-sigma added to the gyro bias per axis at the first motion [rad/s]
 P_GYRO_BIAS_TAKEOFF = 67
+#: the GSF tuning array (:func:`strapnav.ekf.gsf.gsf_config`, N_CFG entries) from here
 P_GSF_CFG = 68
 N_P = P_GSF_CFG + N_CFG
 
@@ -130,7 +130,7 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_GATE_GSF_YAW] = chi2_ppf(mp.gate, 1)
     p[P_YAW_RESET_DISAGREE] = sp.reset_disagree_s
     p[P_MAG_STEP_RESET] = float(sp.reset_on_mag_step)
-    p[P_USE_ZARU] = 1.0 if ip.zaru and not ip.sparse else 0.0
+    p[P_USE_ZARU] = 1.0 if ip.zaru_active else 0.0
     p[P_ZARU_SIGMA] = ip.zaru_sigma
     p[P_GYRO_BIAS_TAKEOFF] = ip.gyro_bias_takeoff_sigma
     p[P_GATE_ZARU] = chi2_ppf(ip.zaru_gate, 3)

@@ -206,10 +206,9 @@ class Navigator:
         self.n_imu += 1
         # the rest windows on the log's grid (replay: aiding.zaru.events); a window closed
         # before the filter runs is dropped, as replay drops events up to its start
-        ip = self.params.imu
-        if ip.zaru and not ip.sparse:
+        if self.params.imu.zaru_active:
             if self._zaru is None:
-                self._zaru = zaru_source.Windows(ip.zaru_window_s)
+                self._zaru = zaru_source.Windows(self.params.imu.zaru_window_s)
             ev = self._zaru.push(t_us, gyro, accel)
             if ev is not None and self.ekf is not None:
                 self._queue(ev)

@@ -35,10 +35,9 @@ from ..state import (
     K_MAG3,
     K_ZARU,
     KIND_NAMES,
-    M_MAX,
-    N_ERROR,
 )
 from . import baro, gps, level, mag, zaru
+from .record import blank
 
 
 @dataclass(frozen=True)
@@ -135,7 +134,8 @@ def measure(
         return mag.measure3(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
     if kind == K_ZARU:
         return zaru.measure(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
-    return False, np.zeros(M_MAX), np.zeros(M_MAX), np.zeros((M_MAX, N_ERROR)), np.zeros((M_MAX, M_MAX)), 0.0, 0
+    z, zp, H, R = blank()
+    return False, z, zp, H, R, 0.0, 0
 
 
 @jit

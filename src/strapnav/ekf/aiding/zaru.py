@@ -13,9 +13,9 @@ turning the yaw with a compass deviation instead of following the gyro.
 **Events** (:func:`events`, :class:`Windows`): the IMU samples are cut into windows
 of ``imu.zaru_window_s`` on a grid from the first sample. A window is at rest when it
 holds at least :data:`MIN_SAMPLES` samples, the norm of its specific force varies by
-less than :data:`ACCEL_STD` (1-sigma) and the mean rate of each of its
-:data:`BLOCKS` stretches is under :data:`RATE` (the aligner's rest test on the IMU,
-``STILL_RATE`` in :mod:`strapnav.ekf.align`). Its event is the mean body rate, with the
+less than ``STILL_ACCEL_STD`` (1-sigma) and the mean rate of each of its
+:data:`BLOCKS` stretches is under ``STILL_RATE`` (the aligner's thresholds,
+:mod:`strapnav.ekf.rest`; the aligner tests 20 stretches). Its event is the mean body rate, with the
 variance of that mean per axis (the samples' variance over their count), stamped with
 the first sample of the next window (the one that closes it: a live stream knows a
 window is over only then, and replay uses the same stamp, so both fuse it at the same
@@ -29,7 +29,7 @@ and vibration on the ground, which are not white), chi-square gated (3 dof,
 
 **When**: only before the vehicle has moved (the filter's speed once above
 ``mag.takeoff_speed``, latched in ``aux[A_MOVED]`` by the IMU step) and while its speed
-is under :data:`MAX_SPEED`: a hovering multirotor passes the IMU test, and its
+is under ``STILL_SPEED``: a hovering multirotor passes the IMU test, and its
 real rates would go into the bias. A violent IMU step (a crash) drops the latch, so a
 vehicle at rest after it is used again. Off for sparse (telemetry-rate) IMU logs and
 with ``imu.zaru = false``.
@@ -45,21 +45,16 @@ from .._jit import jit
 from ..events import Events
 from ..model import nav_rotation_rate_body
 from ..packing import P_EARTH_RATE, P_GATE_ZARU, P_USE_ZARU, P_ZARU_SIGMA
+from ..rest import STILL_ACCEL_STD, STILL_RATE, STILL_SPEED
 from ..state import A_MOVED, A_ZARU_FUSED, E_BG0, I_BG0, I_VD, I_VE, I_VN, K_ZARU
 from .record import blank
 
 #: fewest IMU samples in a window for it to count
 MIN_SAMPLES = 10
-#: 1-sigma of the specific force's norm over a window at rest, at most [m/s^2] (the
-#: aligner's rest test: 0.5)
-ACCEL_STD = 0.5
-#: stretches of a window whose mean rates are tested, and their limit [rad/s] (the
-#: aligner's STILL_RATE)
+#: stretches of a window whose mean rates are tested (each under the aligner's
+#: STILL_RATE; the norm of the specific force within STILL_ACCEL_STD; the filter's speed
+#: under STILL_SPEED: :mod:`strapnav.ekf.rest`)
 BLOCKS = 5
-RATE = 0.05
-#: the filter's speed must be under this for the update [m/s] (the aligner's STILL_SPEED)
-MAX_SPEED = 0.5
-
 
 def window_events(gyro: np.ndarray, accel: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray,
                                                                                   np.ndarray]:
@@ -91,14 +86,14 @@ def window_events(gyro: np.ndarray, accel: np.ndarray, starts: np.ndarray) -> tu
     mean = s_g / nf[:, None]
     var = np.maximum(s_g2 / nf[:, None] - mean * mean, 0.0) / nf[:, None]
     finite = np.isfinite(s_g).all(axis=1) & np.isfinite(s_n2)
-    rest &= finite & (var_n < ACCEL_STD**2)
+    rest &= finite & (var_n < STILL_ACCEL_STD**2)
     # the mean rate of each of the last BLOCKS * (n // BLOCKS) samples' BLOCKS stretches
     for i in np.flatnonzero(rest).tolist():
         m = int(n[i]) // BLOCKS * BLOCKS
         b0 = int(ends[i]) - m
         edges = b0 + np.arange(BLOCKS) * (m // BLOCKS)
         blocks = np.add.reduceat(g[b0:int(ends[i])], edges - b0, axis=0) / (m // BLOCKS)
-        if float(np.max(np.einsum("ij,ij->i", blocks, blocks))) >= RATE**2:
+        if float(np.max(np.einsum("ij,ij->i", blocks, blocks))) >= STILL_RATE**2:
             rest[i] = False
     return rest, mean, var
 
@@ -159,7 +154,7 @@ def _one(t_us: int, ev: tuple[np.ndarray, np.ndarray]) -> Events:
 def events(imu: ImuSamples, params: FilterParams) -> Events:
     """The rest windows of a whole log (:class:`Windows`' events, from its arrays)."""
     n = len(imu)
-    if not params.imu.zaru or params.imu.sparse or n == 0:
+    if not params.imu.zaru_active or n == 0:
         return Events.empty()
     t = np.asarray(imu.t_us, dtype=np.int64)
     w = int(round(params.imu.zaru_window_s * 1e6))
@@ -186,7 +181,7 @@ def measure(
     dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray
 ) -> tuple[bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, int]:
     z, zp, H, R = blank()
-    if x[I_VN] ** 2 + x[I_VE] ** 2 + x[I_VD] ** 2 >= MAX_SPEED**2:
+    if x[I_VN] ** 2 + x[I_VE] ** 2 + x[I_VD] ** 2 >= STILL_SPEED**2:
         return False, z, zp, H, R, 0.0, 0
     w_b = nav_rotation_rate_body(x) if p[P_EARTH_RATE] != 0.0 else np.zeros(3)
     floor = p[P_ZARU_SIGMA] ** 2
