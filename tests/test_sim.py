@@ -594,8 +594,13 @@ def test_mag_and_baro_models(short_multirotor):  # noqa: ANN001
     f = tr.mag_field_ned
     assert np.linalg.norm(f) == pytest.approx(0.48)
     assert np.degrees(np.arctan2(f[2], np.hypot(f[0], f[1]))) == pytest.approx(63.0)
-    # the WMM2025's declination at the default origin (Zurich), 2025.0
-    assert np.degrees(np.arctan2(f[1], f[0])) == pytest.approx(3.42)
+    # the WMM2025's declination at the default origin (Zurich), 2025.0 (pygeomag): a
+    # simulated flight carries no WMM declination error unless one is set
+    from strapnav.geomag import field
+    from strapnav.sim.core import DEFAULT_ORIGIN_LLH
+
+    wmm_decl = math.degrees(field(*DEFAULT_ORIGIN_LLH, 2025.0)[2])
+    assert np.degrees(np.arctan2(f[1], f[0])) == pytest.approx(wmm_decl, abs=0.01)
     assert 0.0 < np.linalg.norm(tr.mag_hard_iron) < 0.1
     # barometer: ISA pressure altitude = true height + modelled error (float32 hPa)
     ib = np.searchsorted(tr.t_us, baro.t_us)
