@@ -43,24 +43,34 @@ def test_batch_local_and_dask_agree_and_a_bad_log_is_a_row(shared_logs_dir: Path
     t0 = time.perf_counter()
     rc_local = main(["batch", *args, "-o", str(tmp_path / "local"), "--jobs", "2"])
     t_local = time.perf_counter() - t0
+    err = capsys.readouterr().err
+    assert f"[{len(logs) + 1}/{len(logs) + 1}]" in err  # progress over logs
+    # the dask path on one log of each container format and the corrupted file (every
+    # log again would double the test's time for no new path through the code)
+    some = [p for p in logs if p.name.startswith(("PHX_", "PXRS_", "ERLE_pxf_plane"))]
+    assert len(some) == 3
     t0 = time.perf_counter()
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster:
         t_up = time.perf_counter() - t0
-        rc_dask = main(["batch", *args, "-o", str(tmp_path / "dask"), "--scheduler",
-                        cluster.scheduler_address])
+        rc_dask = main(["batch", *map(str, some), str(bad), "--rate", "1", "-o", str(tmp_path / "dask"),
+                        "--scheduler", cluster.scheduler_address])
     t_dask = time.perf_counter() - t0
     err = capsys.readouterr().err
-    print(f"batch of {len(logs) + 1} logs: local {t_local:.1f} s, dask {t_dask:.1f} s "
+    print(f"batch of {len(logs) + 1} logs locally {t_local:.1f} s; {len(some) + 1} logs on dask {t_dask:.1f} s "
           f"(cluster start {t_up:.1f} s)")
     assert rc_local == rc_dask == 2  # some logs failed: exit 2, after writing everything
     assert "Traceback" not in err
-    assert f"[{len(logs) + 1}/{len(logs) + 1}]" in err  # progress over logs
 
     local = pd.read_parquet(tmp_path / "local" / "summary.parquet")
     dask = pd.read_parquet(tmp_path / "dask" / "summary.parquet")
-    pd.testing.assert_frame_equal(local, dask)
-    assert (tmp_path / "local" / "summary.csv").read_text() == (tmp_path / "dask" / "summary.csv").read_text()
+    same = local[local["log"].isin([str(p) for p in [*some, bad]])].reset_index(drop=True)
+    assert len(same) == len(some) + 1
+    pd.testing.assert_frame_equal(same, dask)
+    csv_local = (tmp_path / "local" / "summary.csv").read_text().splitlines()
+    csv_dask = (tmp_path / "dask" / "summary.csv").read_text().splitlines()
+    assert csv_dask[0] == csv_local[0] and len(csv_dask) == len(some) + 2
+    assert all(line in csv_local for line in csv_dask[1:])
     assert list(local.columns) == list(SUMMARY_COLUMNS)
 
     # every shared log is a row, in the order given, and the corrupted file is the last
