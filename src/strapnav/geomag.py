@@ -28,6 +28,7 @@ def _model(cof: str):  # noqa: ANN202
     return GeoMag(coefficients_file=cof)
 
 
+@lru_cache(maxsize=64)  # a tuning run asks for the same place and year hundreds of times
 def _calculate(lat_rad: float, lon_rad: float, alt_m: float, year: float | None):  # noqa: ANN202
     y = DEFAULT_YEAR if year is None or not math.isfinite(year) else float(year)
     y = min(max(y, _MODELS[0][0]), _MODELS[-1][0] + 4.99)
