@@ -308,6 +308,20 @@ def test_dkla_second_imu_selected() -> None:
     assert log.imu.instance == 2 and log.imu.source.endswith("IMU3")
 
 
+def test_calibrated_offsets_are_recognised(synth) -> None:  # noqa: ANN001
+    """MagX..Z are logged after the offsets OfsX..Z: DKLA's compass was calibrated
+    (COMPASS_OFS -98, 118, 213 mGauss, logged in MAG.OfsX..Z), the simulator's
+    writer logs zero offsets, an uncalibrated compass."""
+    dkla = read_dataflash(shared_log("DKLA_log171.bin"))
+    raw = dataflash_messages(shared_log("DKLA_log171.bin"), ["MAG"])["MAG"]
+    assert np.all(raw["OfsX"] == -97) and np.all(raw["OfsZ"] == 213)
+    assert dkla.mag.calibrated and "calibrated offsets applied" in dkla.mag.source
+    *_, paths = synth
+    for style in ("modern", "old"):
+        log = read_dataflash(paths[style], imu=2 if style == "modern" else 0, gps=None)
+        assert not log.mag.calibrated and "no calibrated offsets" in log.mag.source
+
+
 def _record_offsets(path: Path) -> np.ndarray:
     from strapnav.io.dataflash import _Log
 

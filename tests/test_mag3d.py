@@ -19,6 +19,7 @@ from strapnav.ekf.packing import pack
 from strapnav.ekf.state import (
     A_AIRBORNE,
     A_LAST_VIOLENT,
+    E_MB0,
     FLAG_MAG_3D,
     FLAG_MAG_USED,
     I_PITCH,
@@ -83,6 +84,38 @@ def test_three_axis_fusion_estimates_yaw_and_hard_iron(flight) -> None:  # noqa:
     k3 = il.used & (il.kind == KIND_NAMES.index("mag3d"))
     assert il.nis[k3 & il.accepted].mean() < 1.0
     assert np.all(il.accepted[k3])
+
+
+def test_calibrated_compass_takes_the_tighter_bias_prior() -> None:
+    """A compass the autopilot calibrated (``MagSamples.calibrated``): 1.5 % residual hard
+    iron, and a scale that misfits the WMM's field as ALD_0036's does (horizontal axes
+    12 % strong, z 5 % weak; measured there: 0.305 against the WMM's 0.264 gauss
+    horizontal, 0.332 against 0.351 down). The body-bias prior shrinks from 5 % to 2 %
+    of the field. With the 5 % prior the bias takes up part of the scale misfit: its
+    error leaves 3 sigma on some rows and ends about 6x the bias; with 2 % (measured
+    on this flight: 2.3x) it stays inside 3 sigma on every row, in the compiled
+    kernel and in the filterpy engine (which measures the data's profile itself)."""
+    f = simulate("multirotor", seed=3, duration_s=DURATION_S, imu_rate_hz=100.0,
+                 errors=SimErrors(mag_hard_iron_pct=1.5, mag_soft_iron=(1.12, 1.12, 0.95, 0.0, 0.0, 0.0)))
+    calibrated = dataclasses.replace(f.log, mag=dataclasses.replace(f.log.mag, calibrated=True))
+    b_true = np.asarray(f.truth.mag_hard_iron)
+    f_norm = np.linalg.norm(f.truth.mag_field_ned)
+    p = FilterParams()
+    res = {}
+    for name, log in (("uncalibrated", f.log), ("calibrated", calibrated)):
+        sol = replay(log, p)
+        err = sol.x[:, MAG_BIAS] - b_true
+        z = np.abs(err) / sol.sd[:, E_MB0:E_MB0 + 3]
+        res[name] = (sol.sd[0, E_MB0:E_MB0 + 3] / f_norm, z.max(), np.linalg.norm(err[-1]) / np.linalg.norm(b_true))
+    # the prior at the first row: the fraction of the field each path asked for (the
+    # first row follows one levelling window, so the bias sigma has not moved yet)
+    np.testing.assert_allclose(res["uncalibrated"][0], p.mag.bias_sigma_frac, rtol=0.03)
+    np.testing.assert_allclose(res["calibrated"][0], p.mag.bias_sigma_frac_calibrated, rtol=0.03)
+    assert res["uncalibrated"][1] > 3.0, res  # the failure the tighter prior removes
+    assert res["calibrated"][1] < 3.0, res
+    assert res["calibrated"][2] < 0.6 * res["uncalibrated"][2], res
+    eng = replay(calibrated, p, engine="filterpy", rate_hz=1.0)
+    np.testing.assert_allclose(eng.sd[0, E_MB0:E_MB0 + 3] / f_norm, p.mag.bias_sigma_frac_calibrated, rtol=0.03)
 
 
 def test_heading_only_mode_still_works(flight) -> None:  # noqa: ANN001

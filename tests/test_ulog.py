@@ -117,6 +117,7 @@ def test_old_layout_extras() -> None:
     assert any("sensor_baro" in s and "mbar" in s for s in srcs)
     assert any("baro_alt_meter" in s for s in srcs)
     assert "sensor_combined magnetometer_ga" in log.mag.source
+    assert log.mag.calibrated  # PX4's sensors module applied the calibration
     assert log.mag.rate_hz < log.imu.rate_hz  # de-duplicated, not one row per IMU sample
     sb = next(b for b in log.baros if "sensor_baro" in b.source)
     # logged altitude vs ISA altitude from the converted pressure: same within metres
@@ -167,6 +168,7 @@ def test_instance_selection() -> None:
     path = shared_log("ASCEND_test.ulg")
     log = read_ulog(path, gps=1)
     assert log.gps.source == "ULog sensor_gps" and log.gps.instance == 1
+    assert log.mag.calibrated and "vehicle_magnetometer" in log.mag.source
     with pytest.raises(InputError, match="no IMU instance 3"):
         read_ulog(path, imu=3)
 

@@ -164,6 +164,13 @@ class MagParams:
     earth_gate: float = 0.999
     #: initial 1-sigma of each bias component, as a fraction of the field intensity
     bias_sigma_frac: float = 0.05
+    #: the same where the log says the autopilot's calibrated offsets are already applied
+    #: (``MagSamples.calibrated``: DataFlash MAG with non-zero OfsX..Z, PX4's calibrated
+    #: topics): only the calibration's residual is left. ArduPilot accepts an onboard
+    #: calibration whose fit residual is under COMPASS_CAL_FIT, 16 mGauss RMS by
+    #: default; 0.02 of a 0.45-0.6 gauss field is 9-12 mGauss. The smaller of the two
+    #: fractions is used
+    bias_sigma_frac_calibrated: float = 0.02
     #: the field is "disturbed" (heading-only fusion) when the bias-corrected field norm
     #: differs from the estimated earth field's by more than this [gauss] ...
     check_strength: float = 0.2

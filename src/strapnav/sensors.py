@@ -169,12 +169,15 @@ class GpsSamples(_Columns):
 
 @dataclass(frozen=True)
 class MagSamples(_Columns):
-    """Magnetometer samples, body FRD, gauss."""
+    """Magnetometer samples, body FRD, gauss. ``calibrated``: the autopilot's calibrated
+    hard-iron offsets are already applied to ``field_b`` (the reader says so from the
+    log's own record of them), so only a residual bias is left to estimate."""
 
     t_us: I64
     field_b: F64  # (n, 3) gauss
     instance: int = 0
     source: str = ""
+    calibrated: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "t_us", _t(self.t_us))

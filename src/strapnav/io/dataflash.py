@@ -650,12 +650,18 @@ def _mags(log: _Log) -> list[MagSamples]:
     for inst, m in _family(log, ["MAG", "MAG2", "MAG3"]):
         if not m.has("MagX", "MagY", "MagZ"):
             continue
+        # MagX..Z are logged after the offsets OfsX..Z; offsets that are all zero are an
+        # uncalibrated compass, not a calibrated one
+        ofs = _xyz(m, "OfsX", "OfsY", "OfsZ") if m.has("OfsX", "OfsY", "OfsZ") else np.zeros((0, 3))
+        calibrated = bool(np.any(np.nan_to_num(ofs) != 0.0))
         out.append(
             _sorted(MagSamples(
                 t_us=m.t_us(),
                 field_b=_xyz(m, "MagX", "MagY", "MagZ") * 1e-3,
                 instance=inst,
-                source=f"DataFlash {m.name} (offsets applied)",
+                source=f"DataFlash {m.name} (" + ("calibrated offsets applied" if calibrated else
+                                                 "no calibrated offsets") + ")",
+                calibrated=calibrated,
             ))
         )
     return out

@@ -225,12 +225,15 @@ def _mags(topics: dict[str, list[_Topic]]) -> list[MagSamples]:
     for tp in topics.get("vehicle_magnetometer", []):
         if len(tp) and tp.has("magnetometer_ga[0]"):
             out.append(
-                _sorted(MagSamples(tp.t_us, tp.vec("magnetometer_ga"), len(out), tp.label + " (calibrated, body)"))
+                _sorted(MagSamples(tp.t_us, tp.vec("magnetometer_ga"), len(out), tp.label + " (calibrated, body)",
+                                   calibrated=True))
             )
     for tp in topics.get("sensor_combined", []):
         if len(tp) and tp.has("magnetometer_ga[0]", "magnetometer_timestamp_relative"):
             t, ok = _rel_times(tp, "magnetometer_timestamp_relative")
-            s = MagSamples(t, tp.vec("magnetometer_ga"), len(out), tp.label + " magnetometer_ga (body)")
+            # PX4's sensors module publishes sensor_combined after applying the calibration
+            s = MagSamples(t, tp.vec("magnetometer_ga"), len(out), tp.label + " magnetometer_ga (calibrated, body)",
+                           calibrated=True)
             out.append(s.select(ok).sorted())
     if not out:
         for tp in topics.get("sensor_mag", []):

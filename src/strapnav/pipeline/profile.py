@@ -13,7 +13,9 @@ live link both have before the filter starts, so both derive the same parameters
   turned PHX's (0.9 Hz) yaw 110 deg and PXRS's (8.6 Hz) 150 deg from the autopilot's,
   against 48 and 18 deg without them;
 * below ``imu.min_strapdown_rate_hz`` the filter runs in sparse mode (no specific-force
-  integration, a level prior; velocity a random walk that covers manoeuvring).
+  integration, a level prior; velocity a random walk that covers manoeuvring);
+* where the log says the autopilot's calibrated compass offsets are already applied
+  (``MagSamples.calibrated``), the body-bias prior is ``mag.bias_sigma_frac_calibrated``.
 """
 
 from __future__ import annotations
@@ -34,14 +36,17 @@ MIN_PROFILE_SAMPLES = 11
 
 
 def apply_profile(params: FilterParams, t_us: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
-                  autopilot_gps_delay_s: object = None) -> FilterParams:
+                  autopilot_gps_delay_s: object = None, mag_calibrated: bool = False) -> FilterParams:
     """A copy of ``params`` with the data's profile applied (see the module docstring):
     ``t_us``/``gyro``/``accel`` are the first IMU samples (at most :data:`PROFILE_SAMPLES`
-    are used)."""
+    are used); ``mag_calibrated``: the magnetometer's calibrated offsets are applied
+    (``MagSamples.calibrated``)."""
     params = copy.deepcopy(params).validate()
     d = autopilot_gps_delay_s
     if params.gps.delay_auto and isinstance(d, float) and 0.0 <= d <= 1.0:
         params.gps.delay_s = d
+    if mag_calibrated:
+        params.mag.bias_sigma_frac = min(params.mag.bias_sigma_frac, params.mag.bias_sigma_frac_calibrated)
     t_us, gyro, accel = t_us[:PROFILE_SAMPLES], gyro[:PROFILE_SAMPLES], accel[:PROFILE_SAMPLES]
     n = t_us.shape[0]
     span = (int(t_us[-1]) - int(t_us[0])) * 1e-6 if n > 1 else 0.0
@@ -69,4 +74,5 @@ def apply_profile(params: FilterParams, t_us: np.ndarray, gyro: np.ndarray, acce
 def log_specific(params: FilterParams, log: SensorLog) -> FilterParams:
     """:func:`apply_profile` for a whole log."""
     imu = log.imu
-    return apply_profile(params, imu.t_us, imu.gyro, imu.accel, log.meta.get("autopilot_gps_delay_s"))
+    return apply_profile(params, imu.t_us, imu.gyro, imu.accel, log.meta.get("autopilot_gps_delay_s"),
+                         mag_calibrated=log.mag is not None and log.mag.calibrated)

@@ -83,9 +83,10 @@ class Navigator:
                  record_innovations: bool = True,
                  year: float | Callable[[], float | None] | None = None,
                  max_wait_s: float = ONLINE_MAX_WAIT_S,
-                 autopilot_gps_delay_s: float | None = None) -> None:
+                 autopilot_gps_delay_s: float | None = None, mag_calibrated: bool = False) -> None:
         self.base_params = copy.deepcopy(params or FilterParams()).validate()
         self.autopilot_gps_delay_s = autopilot_gps_delay_s
+        self.mag_calibrated = mag_calibrated
         # the data's profile (strapnav.pipeline.profile) is measured on the first IMU
         # samples; until then every sample is held, then all of them are replayed
         self._held: list[tuple[str, tuple]] | None = []
@@ -176,7 +177,7 @@ class Navigator:
         t = np.array([s[0] for s in imu], dtype=np.int64)
         g = np.array([s[1] for s in imu], dtype=np.float64).reshape(-1, 3)
         a = np.array([s[2] for s in imu], dtype=np.float64).reshape(-1, 3)
-        self.params = apply_profile(self.base_params, t, g, a, self.autopilot_gps_delay_s)
+        self.params = apply_profile(self.base_params, t, g, a, self.autopilot_gps_delay_s, self.mag_calibrated)
         self.use_mag = self.use_mag and self.params.mag.use
         self.aligner = Aligner(self.params, self.origin_llh, max_wait_s=self.max_wait_s, year=self.year)
         out = None
@@ -372,7 +373,8 @@ def replay_stream(log: SensorLog, params: FilterParams, rate_hz: float,
 
     nav = Navigator(params, rate_hz, origin_llh, use_mag=params.mag.use and log.mag is not None,
                     year=log_year(log), max_wait_s=float("inf"),
-                    autopilot_gps_delay_s=log.meta.get("autopilot_gps_delay_s"))
+                    autopilot_gps_delay_s=log.meta.get("autopilot_gps_delay_s"),
+                    mag_calibrated=log.mag is not None and log.mag.calibrated)
     sid, ix = merged_order(log)
     averaged = averaged_mask(log.imu)
     gps = log.gps
