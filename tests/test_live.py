@@ -553,9 +553,9 @@ def test_udp_signed_link(flight, tmp_path: Path) -> None:  # noqa: ANN001
     np.testing.assert_allclose(got["north_sd_m"], sol.sd_pos_ned[:n, 0], atol=1e-4)
     bad = tmp_path / "bad.csv"
     # (--idle-exit off: the wrong-key session must end on the heartbeat timeout, not race it)
-    live, st = _pair(flight["path"], bad, live_extra=("--signing-key", "wrong", "--heartbeat-timeout", "2",
+    live, st = _pair(flight["path"], bad, live_extra=("--signing-key", "wrong", "--heartbeat-timeout", "1",
                                                       "--idle-exit", "60"),
-                     stream_extra=key + ("--wait-timeout", "2.5"))
+                     stream_extra=key + ("--wait-timeout", "1.5"))
     assert live.returncode == 2
     assert "no heartbeat" in live.stderr and "Traceback" not in live.stderr
 

@@ -60,8 +60,9 @@ def test_tcp_sender_close_loses_nothing_while_the_reader_keeps_writing(size: int
 
     th = threading.Thread(target=send_and_close)
     th.start()
-    t_end = time.monotonic() + 3.0
-    while time.monotonic() < t_end:  # busy for 3 s: writes a heartbeat, reads nothing
+    # busy for 1.5 s, longer than the old 1-s linger: writes a heartbeat, reads nothing
+    t_end = time.monotonic() + 1.5
+    while time.monotonic() < t_end:
         client.send_raw(b"heartbeat")
         time.sleep(0.25)
     sock = client.conn.port
