@@ -485,3 +485,36 @@ def test_after_a_crash_sigma_and_flags_tell_the_truth() -> None:
     assert ok.mean() >= 0.93, f"{100 * (1 - ok.mean()):.1f} % of rows after the crash off GPS, unflagged"
     assert dist.max() < 60.0  # (it ran 300 m away before sigma followed the innovations)
     assert any("violent motion beyond the IMU model" in ln for ln in summary_lines(sol, log))
+
+
+def test_gps_vertical_velocity_bias_check(capsys: pytest.CaptureFixture) -> None:
+    """strapnav.ekf.aiding.gps.vertical_velocity_bias: the receiver's vertical velocity
+    against its own altitude. On a simulated flight (white velocity noise 0.1 m/s,
+    Gauss-Markov altitude error) it finds nothing; with 0.08 m/s added to v_down it finds
+    that, also with a 5-s gap in the fixes (two stretches). ERLE copter's receiver
+    reads 7 cm/s: its v_down integrates to 26 m of descent while the GPS altitude and
+    the barometer moved 2 m and 0.3 m (measured by hand from the log), and `info`
+    says so."""
+    from strapnav.ekf.aiding.gps import vertical_velocity_bias
+    from strapnav.sim import simulate
+
+    gps = simulate("multirotor", seed=2, duration_s=180.0, imu_rate_hz=50.0).log.gps
+    bias0, used = vertical_velocity_bias(gps)
+    assert abs(bias0) < 0.01 and used > 170
+    vel = gps.vel_ned.copy()
+    vel[:, 2] += 0.08
+    biased = dataclasses.replace(gps, vel_ned=vel)
+    assert vertical_velocity_bias(biased)[0] == pytest.approx(0.08 + bias0, abs=0.002)
+    t = biased.t_us * 1e-6
+    gapped = biased.select((t < 60) | (t > 65))
+    b, used = vertical_velocity_bias(gapped)
+    # shorter stretches see more of the altitude's 1.5-m, 30-s Gauss-Markov wander
+    assert b == pytest.approx(0.08, abs=0.02) and used < 176
+    assert vertical_velocity_bias(gps.select(t < 30)) is None  # too short to tell
+
+    erle = run_info("ERLE_pxf_copter_5-12-2014_218.BIN", capsys).text
+    m = re.search(r"GPS vertical velocity against the GPS altitude: \+([\d.]+) cm/s", erle)
+    assert m and 6.0 < float(m.group(1)) < 8.5
+    assert "vertical velocity and altitude disagree" in erle
+    dkla = run_info("DKLA_log171.bin", capsys).text
+    assert "GPS vertical velocity against" in dkla and "disagree" not in dkla

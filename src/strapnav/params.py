@@ -80,6 +80,10 @@ class GpsParams:
     pos_scale: float = 0.5
     #: multiplies velocity sigma (reported or default)
     vel_scale: float = 1.0
+    #: vertical velocity 1-sigma over the horizontal one. Receivers' vertical velocity
+    #: is noisier than the horizontal, and can carry a bias: ERLE copter's integrates
+    #: to 26 m of climb over 335 s in which the GPS altitude and the barometer moved 2 m
+    vel_vertical_ratio: float = 1.5
     #: lower bounds on the receiver-reported accuracies [m], [m/s]
     min_pos_sigma: float = 0.5
     min_vel_sigma: float = 0.1

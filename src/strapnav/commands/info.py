@@ -8,6 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+#: a vertical-velocity bias at least this large gets a note [m/s] (ERLE copter: 0.073)
+VD_NOTE_MPS = 0.03
+
 HELP = "describe a log: format, vehicle, sensors and their rates, GPS fix quality, onboard estimates"
 
 
@@ -31,7 +34,10 @@ def _gaps(t_us: np.ndarray) -> str:
 
 
 def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
+    from ..ekf.aiding.gps import vertical_velocity_bias
+
     meta = log.meta
+    notes: list[str] = []
     lines = [f"{Path(meta.get('path', '?')).name}: {meta.get('format', '?')}"]
     for key in ("firmware", "vehicle_type", "hardware", "autopilot"):
         if meta.get(key):
@@ -79,6 +85,15 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
                 lines.append(f"  reported horizontal accuracy: median {np.median(hacc):.2f} m")
             vel = "NED velocity" if np.isfinite(gg.vel_ned).all(axis=1).any() else "ground speed and course only"
             lines.append(f"  GPS velocity: {vel}")
+            vd = vertical_velocity_bias(g)
+            if vd is not None:
+                bias, used = vd
+                lines.append(f"  GPS vertical velocity against the GPS altitude: {100 * bias:+.1f} cm/s "
+                             f"(down positive, over {used:.0f} s)")
+                if abs(bias) >= VD_NOTE_MPS:
+                    notes.append(f"the receiver's vertical velocity and altitude disagree by {bias:+.2f} m/s "
+                                 f"({abs(bias) * used:.0f} m over the log): with a tight gps.vel_scale the height "
+                                 "follows the velocity; gps.vel_vertical_ratio de-weights it")
         alt_ref = meta.get("gps_alt_ref", g.alt_ref)
         lines.append(f"  altitude reference (alt_m in the output): {alt_ref}")
     if log.reference:
@@ -90,7 +105,8 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
     for w in log.warnings:
         lines.append(f"  warning: {w}")
     if len(log.imu) > 1 and log.imu.rate_hz < 40:
-        lines.append(f"  note: IMU at {log.imu.rate_hz:.1f} Hz limits strapdown accuracy; GPS dominates the solution")
+        notes.append(f"IMU at {log.imu.rate_hz:.1f} Hz limits strapdown accuracy; GPS dominates the solution")
+    lines.extend(f"  note: {n}" for n in notes)
     return lines
 
 

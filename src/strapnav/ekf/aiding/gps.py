@@ -6,7 +6,8 @@
   *available* at its stamp and *valid* ``gps.delay_s`` earlier.
 * **Noise.** Position: the receiver's reported accuracy (or the default), floored and
   scaled by ``pos_scale`` -- the white part of the error; the slowly varying part is the
-  Gauss-Markov error state. Velocity: reported speed accuracy (vertical 1.5x).
+  Gauss-Markov error state. Velocity: reported speed accuracy (vertical
+  ``vel_vertical_ratio`` times it).
 * **Model.** Position z = R_n/e(ref) (P_e(x) - P_e,ref) (eq. 2.23) + GPS error state;
   velocity: the vehicle-carried NED velocity (eq. 2.39: both NED frames share axes).
 * **Gate.** Chi-square at ``gate_pos`` / ``gate_vel``.
@@ -92,6 +93,42 @@ def velocity(gps: GpsSamples) -> tuple[np.ndarray, np.ndarray]:
     return z, dim
 
 
+#: a gap between fixes longer than this ends a stretch of the vertical-velocity check [s]
+VD_CHECK_GAP_S = 2.0
+#: ... which needs this much time with fixes [s]
+VD_CHECK_MIN_S = 60.0
+
+
+def vertical_velocity_bias(gps: GpsSamples, min_fix: int = 3) -> tuple[float, float] | None:
+    """(bias [m/s, down positive], seconds used) of the receiver's vertical velocity
+    against its own altitude, or None with less than ``VD_CHECK_MIN_S`` of fixes.
+
+    The altitude change minus the integral of -v_down (trapezoid, within stretches
+    without gaps over ``VD_CHECK_GAP_S``) is fitted by a straight line in time per
+    stretch; the common slope is the velocity's bias. Only an offline check can see it:
+    it needs minutes of fixes, while each fix's innovation looks fine."""
+    good = gps.good(min_fix) & np.isfinite(gps.vel_ned[:, 2])
+    t = gps.t_us[good] * 1e-6
+    if t.size < 3:
+        return None
+    alt, vd = gps.alt_m[good], gps.vel_ned[good, 2]
+    cut = np.flatnonzero(np.diff(t) > VD_CHECK_GAP_S) + 1
+    num = den = used = 0.0
+    for a, b in zip(np.concatenate([[0], cut]), np.concatenate([cut, [t.size]]), strict=True):
+        if b - a < 3:
+            continue
+        ts, dt = t[a:b] - t[a], np.diff(t[a:b])
+        climb = np.concatenate([[0.0], np.cumsum(-0.5 * (vd[a + 1:b] + vd[a:b - 1]) * dt)])
+        r = (alt[a:b] - alt[a]) - climb  # grows at +bias [m/s] when v_down reads too high
+        tc, rc = ts - ts.mean(), r - r.mean()
+        num += float(tc @ rc)
+        den += float(tc @ tc)
+        used += float(ts[-1])
+    if used < VD_CHECK_MIN_S or den <= 0.0:
+        return None
+    return num / den, used
+
+
 def events(gps: GpsSamples | None, origin: Origin, params: FilterParams) -> Events:
     """Position (NED in the takeoff-origin frame) and velocity events from good fixes."""
     if gps is None or len(gps) == 0:
@@ -106,7 +143,7 @@ def events(gps: GpsSamples | None, origin: Origin, params: FilterParams) -> Even
     sh, sv, ss = sigmas(g, params)
     r_pos = np.stack([sh**2, sh**2, sv**2], axis=1)
     z_vel, dim = velocity(g)
-    r_vel = np.stack([ss**2, ss**2, (1.5 * ss) ** 2], axis=1)
+    r_vel = np.stack([ss**2, ss**2, (params.gps.vel_vertical_ratio * ss) ** 2], axis=1)
     pos = Events(np.full(n, K_GPS_POS, np.int64), t_valid, z_pos, r_pos, np.full(n, 3, np.int64), g.t_us.copy())
     hv = dim > 0
     vel = Events(np.full(int(hv.sum()), K_GPS_VEL, np.int64), t_valid[hv], z_vel[hv], r_vel[hv], dim[hv],
