@@ -169,6 +169,10 @@ def summary_lines(sol, log=None) -> list[str]:  # noqa: ANN001 - Solution / Sens
     if n_yaw:
         lines.append(f"  yaw reset from the EKF-GSF {n_yaw} time(s) (flag yaw_reset; magnetometer no longer fused "
                      "after it)")
+    vdb = float(sol.meta.get("gps_vel_down_bias") or 0.0)
+    if vdb:
+        lines.append(f"  GPS down velocity: a bias of {100 * vdb:+.1f} cm/s removed before fusion "
+                     "(gps.vel_down_bias; measured from this log when its GPS altitude and barometer agree)")
     coast = float(np.mean((sol.flags & FLAG_GPS_COAST) != 0))
     if coast > 0:
         lines.append(f"  coasting without GPS position for {100 * coast:.1f} % of rows")

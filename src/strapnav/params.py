@@ -84,6 +84,12 @@ class GpsParams:
     #: is noisier than the horizontal, and can carry a bias: ERLE copter's integrates
     #: to 26 m of climb over 335 s in which the GPS altitude and the barometer moved 2 m
     vel_vertical_ratio: float = 1.5
+    #: bias of the receiver's down velocity [m/s], subtracted before it is fused
+    vel_down_bias: float = 0.0
+    #: offline replay measures that bias from the log when two height sources agree on
+    #: it (:func:`strapnav.ekf.aiding.gps.measured_down_bias`) and uses it instead of
+    #: ``vel_down_bias``; a live link has no log to measure it on
+    vel_down_bias_auto: bool = True
     #: lower bounds on the receiver-reported accuracies [m], [m/s]
     min_pos_sigma: float = 0.5
     min_vel_sigma: float = 0.1
@@ -323,7 +329,7 @@ class FilterParams:
 
 
 _BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto", "delay_auto", "sparse",
-                   "fusion_3d", "reset", "max_resets", "zaru"}
+                   "fusion_3d", "reset", "max_resets", "zaru", "vel_down_bias_auto"}
 _PROBABILITIES = {"gate_pos", "gate_vel", "gate", "gate_3d", "zaru_gate"}
 _MAY_BE_ZERO = {"delay_s", "offset_tau_s", "pos_walk", "bias_walk", "accel_motion", "gyro_motion",
                 "declination", "accel_bias_walk", "gyro_bias_walk", "earth_walk", "heading_rate_hz",
@@ -377,6 +383,9 @@ def _validate(obj: Any, where: str, prefix: str = "") -> None:
         elif f.name == "declination":
             if abs(v) > math.pi:
                 raise InputError(f"{where}: '{name}' must be within +-pi rad, got {v}")
+        elif f.name == "vel_down_bias":
+            if abs(v) > 5.0:
+                raise InputError(f"{where}: '{name}' must be within +-5 m/s, got {v}")
         elif f.name in _MAY_BE_ZERO:
             if v < 0:
                 raise InputError(f"{where}: '{name}' must be >= 0, got {v}")

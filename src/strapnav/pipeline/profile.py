@@ -15,7 +15,10 @@ live link both have before the filter starts, so both derive the same parameters
 * below ``imu.min_strapdown_rate_hz`` the filter runs in sparse mode (no specific-force
   integration, a level prior; velocity a random walk that covers manoeuvring);
 * where the log says the autopilot's calibrated compass offsets are already applied
-  (``MagSamples.calibrated``), the body-bias prior is ``mag.bias_sigma_frac_calibrated``.
+  (``MagSamples.calibrated``), the body-bias prior is ``mag.bias_sigma_frac_calibrated``;
+* offline only (it needs the whole log): a bias of the receiver's down velocity that
+  the GPS altitude and the barometer both show (``gps.vel_down_bias_auto``) is removed
+  before it is fused. The filterpy engine's replay of a log is given the same value.
 """
 
 from __future__ import annotations
@@ -36,15 +39,20 @@ MIN_PROFILE_SAMPLES = 11
 
 
 def apply_profile(params: FilterParams, t_us: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
-                  autopilot_gps_delay_s: object = None, mag_calibrated: bool = False) -> FilterParams:
+                  autopilot_gps_delay_s: object = None, mag_calibrated: bool = False,
+                  gps_down_bias: float | None = None) -> FilterParams:
     """A copy of ``params`` with the data's profile applied (see the module docstring):
     ``t_us``/``gyro``/``accel`` are the first IMU samples (at most :data:`PROFILE_SAMPLES`
     are used); ``mag_calibrated``: the magnetometer's calibrated offsets are applied
-    (``MagSamples.calibrated``)."""
+    (``MagSamples.calibrated``); ``gps_down_bias``: the receiver's down-velocity bias
+    measured over the whole log (:func:`~strapnav.ekf.aiding.gps.measured_down_bias`),
+    None when it was not (or could not be) measured."""
     params = copy.deepcopy(params).validate()
     d = autopilot_gps_delay_s
     if params.gps.delay_auto and isinstance(d, float) and 0.0 <= d <= 1.0:
         params.gps.delay_s = d
+    if params.gps.vel_down_bias_auto and gps_down_bias is not None:
+        params.gps.vel_down_bias = float(gps_down_bias)
     if mag_calibrated:
         params.mag.bias_sigma_frac = min(params.mag.bias_sigma_frac, params.mag.bias_sigma_frac_calibrated)
     t_us, gyro, accel = t_us[:PROFILE_SAMPLES], gyro[:PROFILE_SAMPLES], accel[:PROFILE_SAMPLES]
@@ -71,8 +79,20 @@ def apply_profile(params: FilterParams, t_us: np.ndarray, gyro: np.ndarray, acce
     return params
 
 
+def log_down_bias(log: SensorLog, params: FilterParams) -> float | None:
+    """The receiver's down-velocity bias measured over the whole log (GPS altitude and
+    barometer agreeing), or None: what only offline replay can know before it starts."""
+    from ..ekf.aiding.gps import measured_down_bias
+
+    b = log.baro
+    if not params.gps.vel_down_bias_auto or b is None or len(b.alt_m) != len(b):
+        return None
+    return measured_down_bias(log.gps, b.t_us, b.alt_m, params.gps.min_fix)
+
+
 def log_specific(params: FilterParams, log: SensorLog) -> FilterParams:
     """:func:`apply_profile` for a whole log."""
     imu = log.imu
     return apply_profile(params, imu.t_us, imu.gyro, imu.accel, log.meta.get("autopilot_gps_delay_s"),
-                         mag_calibrated=log.mag is not None and log.mag.calibrated)
+                         mag_calibrated=log.mag is not None and log.mag.calibrated,
+                         gps_down_bias=log_down_bias(log, params))

@@ -56,7 +56,7 @@ def align_log(log: SensorLog, params: FilterParams, origin_llh: np.ndarray | Non
     if not good.any():
         raise NoUsableData(f"{log.meta.get('path', 'log')}: no usable GPS fix (fix type >= {params.gps.min_fix}) in the log")
     sh, sv, ss = gps_source.sigmas(gps, params)
-    vel, vdim = gps_source.velocity(gps)
+    vel, vdim = gps_source.velocity(gps, params.gps.vel_down_bias)
     llh = gps.llh
     dt, gm, am = increments if increments is not None else imu_increments(log.imu)
     use_mag = params.mag.use and log.mag is not None and len(log.mag) > 0
@@ -248,7 +248,8 @@ def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, eng
     assert first_init is not None
     t_us, x, sd, flags, il_all, gsf = _joined(parts)
     sol = Solution(t_us, x, sd, flags, first_init.origin.llh, il_all, first_init,
-                   meta={"engine": "kernel", "reinit_s": reinits, "smoothed": smooth}, gsf=gsf)
+                   meta={"engine": "kernel", "reinit_s": reinits, "smoothed": smooth,
+                         "gps_vel_down_bias": params.gps.vel_down_bias}, gsf=gsf)
     if progress:
         progress(1.0)
     return sol

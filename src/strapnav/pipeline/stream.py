@@ -40,7 +40,7 @@ from ..params import FilterParams
 from ..sensors import GpsSamples, SensorLog
 from .epochs import output_due
 from .order import BARO, GPS, IMU, MAG, merged_order
-from .profile import PROFILE_SAMPLES, apply_profile
+from .profile import PROFILE_SAMPLES, apply_profile, log_down_bias
 from .solution import OutputRow, Solution
 
 ProgressFn = Callable[[float], None]
@@ -83,10 +83,12 @@ class Navigator:
                  record_innovations: bool = True,
                  year: float | Callable[[], float | None] | None = None,
                  max_wait_s: float = ONLINE_MAX_WAIT_S,
-                 autopilot_gps_delay_s: float | None = None, mag_calibrated: bool = False) -> None:
+                 autopilot_gps_delay_s: float | None = None, mag_calibrated: bool = False,
+                 gps_down_bias: float | None = None) -> None:
         self.base_params = copy.deepcopy(params or FilterParams()).validate()
         self.autopilot_gps_delay_s = autopilot_gps_delay_s
         self.mag_calibrated = mag_calibrated
+        self.gps_down_bias = gps_down_bias
         # the data's profile (strapnav.pipeline.profile) is measured on the first IMU
         # samples; until then every sample is held, then all of them are replayed
         self._held: list[tuple[str, tuple]] | None = []
@@ -177,7 +179,8 @@ class Navigator:
         t = np.array([s[0] for s in imu], dtype=np.int64)
         g = np.array([s[1] for s in imu], dtype=np.float64).reshape(-1, 3)
         a = np.array([s[2] for s in imu], dtype=np.float64).reshape(-1, 3)
-        self.params = apply_profile(self.base_params, t, g, a, self.autopilot_gps_delay_s, self.mag_calibrated)
+        self.params = apply_profile(self.base_params, t, g, a, self.autopilot_gps_delay_s, self.mag_calibrated,
+                                    self.gps_down_bias)
         self.use_mag = self.use_mag and self.params.mag.use
         self.aligner = Aligner(self.params, self.origin_llh, max_wait_s=self.max_wait_s, year=self.year)
         out = None
@@ -294,7 +297,7 @@ class Navigator:
             assert isinstance(gps, GpsSamples)
             good = gps.good(self.params.gps.min_fix)
             sh, sv, ss = gps_source.sigmas(gps, self.params)
-            vel, vdim = gps_source.velocity(gps)
+            vel, vdim = gps_source.velocity(gps, self.params.gps.vel_down_bias)
             llh = gps.llh
             for i in np.nonzero(good)[0]:
                 self.aligner.add_gps(int(gps.t_us[i]), llh[i], vel[i], int(vdim[i]), float(sh[i]), float(sv[i]),
@@ -359,7 +362,7 @@ class Navigator:
         il = InnovationLog.from_records([k for k, _, _ in self.innovations],
                                         [r for _, _, r in self.innovations],
                                         [t for _, t, _ in self.innovations])
-        m = {"reinit_s": list(self.reinit_s)}
+        m = {"reinit_s": list(self.reinit_s), "gps_vel_down_bias": self.params.gps.vel_down_bias}
         m.update(meta or {})
         gsf = np.array([r.gsf for r in self.rows]).reshape(n, 2)
         return Solution(t, x, sd, fl, self.first_init.origin.llh, il, self.first_init, meta=m, gsf=gsf)
@@ -374,7 +377,8 @@ def replay_stream(log: SensorLog, params: FilterParams, rate_hz: float,
     nav = Navigator(params, rate_hz, origin_llh, use_mag=params.mag.use and log.mag is not None,
                     year=log_year(log), max_wait_s=float("inf"),
                     autopilot_gps_delay_s=log.meta.get("autopilot_gps_delay_s"),
-                    mag_calibrated=log.mag is not None and log.mag.calibrated)
+                    mag_calibrated=log.mag is not None and log.mag.calibrated,
+                    gps_down_bias=log_down_bias(log, params))
     sid, ix = merged_order(log)
     averaged = averaged_mask(log.imu)
     gps = log.gps

@@ -76,15 +76,16 @@ def sigmas(gps: GpsSamples, params: FilterParams) -> tuple[np.ndarray, np.ndarra
     return sh, sv, ss
 
 
-def velocity(gps: GpsSamples) -> tuple[np.ndarray, np.ndarray]:
+def velocity(gps: GpsSamples, down_bias: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(n,3) NED velocity measurement and its dimension: 3 when the receiver gives NED
-    velocity, 2 (north, east from ground speed and course) when that is all it has, 0
-    when neither."""
+    velocity (its down component less ``down_bias``), 2 (north, east from ground speed
+    and course) when that is all it has, 0 when neither."""
     n = len(gps)
     z = np.zeros((n, 3))
     dim = np.zeros(n, dtype=np.int64)
     full = np.all(np.isfinite(gps.vel_ned), axis=1)
     z[full] = gps.vel_ned[full]
+    z[full, 2] -= down_bias
     dim[full] = 3
     sc = ~full & np.isfinite(gps.speed) & np.isfinite(gps.course)
     z[sc, 0] = gps.speed[sc] * np.cos(gps.course[sc])
@@ -99,19 +100,22 @@ VD_CHECK_GAP_S = 2.0
 VD_CHECK_MIN_S = 60.0
 
 
-def vertical_velocity_bias(gps: GpsSamples, min_fix: int = 3) -> tuple[float, float] | None:
+def vertical_velocity_bias(gps: GpsSamples, min_fix: int = 3,
+                           alt_m: np.ndarray | None = None) -> tuple[float, float] | None:
     """(bias [m/s, down positive], seconds used) of the receiver's vertical velocity
-    against its own altitude, or None with less than ``VD_CHECK_MIN_S`` of fixes.
+    against its own altitude (or ``alt_m``, another height at the fixes' times, e.g.
+    the barometer's), or None with less than ``VD_CHECK_MIN_S`` of fixes.
 
     The altitude change minus the integral of -v_down (trapezoid, within stretches
     without gaps over ``VD_CHECK_GAP_S``) is fitted by a straight line in time per
     stretch; the common slope is the velocity's bias. Only an offline check can see it:
     it needs minutes of fixes, while each fix's innovation looks fine."""
-    good = gps.good(min_fix) & np.isfinite(gps.vel_ned[:, 2])
+    height = gps.alt_m if alt_m is None else np.asarray(alt_m, dtype=np.float64)
+    good = gps.good(min_fix) & np.isfinite(gps.vel_ned[:, 2]) & np.isfinite(height)
     t = gps.t_us[good] * 1e-6
     if t.size < 3:
         return None
-    alt, vd = gps.alt_m[good], gps.vel_ned[good, 2]
+    alt, vd = height[good], gps.vel_ned[good, 2]
     cut = np.flatnonzero(np.diff(t) > VD_CHECK_GAP_S) + 1
     num = den = used = 0.0
     for a, b in zip(np.concatenate([[0], cut]), np.concatenate([cut, [t.size]]), strict=True):
@@ -129,6 +133,38 @@ def vertical_velocity_bias(gps: GpsSamples, min_fix: int = 3) -> tuple[float, fl
     return num / den, used
 
 
+#: smallest bias the log's own check removes [m/s] ...
+DOWN_BIAS_MIN = 0.03
+#: ... when the barometer's estimate of it agrees within this [m/s] ...
+DOWN_BIAS_AGREE = 0.02
+#: ... over at least this much time with fixes [s]
+DOWN_BIAS_MIN_S = 120.0
+
+
+def measured_down_bias(gps: GpsSamples, baro_t_us: np.ndarray | None, baro_alt_m: np.ndarray | None,
+                       min_fix: int = 3) -> float | None:
+    """The receiver's down-velocity bias [m/s] measured over a whole log, when two
+    independent heights agree on it: the GPS altitude and the barometer each against
+    the integral of v_down (:func:`vertical_velocity_bias`), both at least
+    ``DOWN_BIAS_MIN``, within ``DOWN_BIAS_AGREE`` of each other, over at least
+    ``DOWN_BIAS_MIN_S``. Returns the GPS altitude's estimate, else None.
+
+    ERLE copter's receiver: +7.3 cm/s against its altitude, +8.5 cm/s against the
+    barometer, over 335 s. Left in, the filter's height follows the integral wherever
+    the velocity is trusted more than the altitude (a tuned ``gps.vel_scale``)."""
+    if baro_t_us is None or baro_alt_m is None or len(baro_t_us) < 2:
+        return None
+    own = vertical_velocity_bias(gps, min_fix)
+    if own is None or abs(own[0]) < DOWN_BIAS_MIN or own[1] < DOWN_BIAS_MIN_S:
+        return None
+    inside = (gps.t_us >= baro_t_us[0]) & (gps.t_us <= baro_t_us[-1])
+    alt_baro = np.where(inside, np.interp(gps.t_us, baro_t_us, baro_alt_m), np.nan)
+    baro = vertical_velocity_bias(gps, min_fix, alt_m=alt_baro)
+    if baro is None or baro[1] < DOWN_BIAS_MIN_S or abs(baro[0] - own[0]) > DOWN_BIAS_AGREE:
+        return None
+    return own[0]
+
+
 def events(gps: GpsSamples | None, origin: Origin, params: FilterParams) -> Events:
     """Position (NED in the takeoff-origin frame) and velocity events from good fixes."""
     if gps is None or len(gps) == 0:
@@ -142,7 +178,7 @@ def events(gps: GpsSamples | None, origin: Origin, params: FilterParams) -> Even
     z_pos = geodetic_to_ned(g.llh, origin.llh)
     sh, sv, ss = sigmas(g, params)
     r_pos = np.stack([sh**2, sh**2, sv**2], axis=1)
-    z_vel, dim = velocity(g)
+    z_vel, dim = velocity(g, params.gps.vel_down_bias)
     r_vel = np.stack([ss**2, ss**2, (params.gps.vel_vertical_ratio * ss) ** 2], axis=1)
     pos = Events(np.full(n, K_GPS_POS, np.int64), t_valid, z_pos, r_pos, np.full(n, 3, np.int64), g.t_us.copy())
     hv = dim > 0
