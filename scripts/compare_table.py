@@ -100,6 +100,7 @@ def analyse(path: Path, skip_s: float) -> Row:
     from strapnav.earth import geodetic_to_ned
     from strapnav.errors import InputError
     from strapnav.io import open_log
+    from strapnav.params import FilterParams
     from strapnav.pipeline import replay
 
     row = Row(path.name)
@@ -187,6 +188,14 @@ def analyse(path: Path, skip_s: float) -> Row:
     if log.imu.rate_hz < 40:
         notes.append(f"IMU at {log.imu.rate_hz:.1f} Hz (< 40 Hz, {log.imu.source}): strapdown propagation between "
                      "samples is coarse and the gates of the issue do not apply")
+    vdb = float(sol.meta.get("gps_vel_down_bias") or 0.0)
+    if vdb:
+        notes.append(f"the receiver's down velocity reads {100 * vdb:+.1f} cm/s off its altitude and the barometer: "
+                     "removed before fusion (gps.vel_down_bias_auto)")
+    if log.mag is not None and len(log.mag):
+        mp = FilterParams().mag
+        frac = min(mp.bias_sigma_frac, mp.bias_sigma_frac_calibrated) if log.mag.calibrated else mp.bias_sigma_frac
+        notes.append(f"magnetometer: {log.mag.source}, body-bias prior {100 * frac:.0f} % of the field")
     t_fix = float(tg[0]) if tg.size else float("nan")
     if t_sol[0] - t_fix > 5.0:
         notes.append(f"the solution starts {t_sol[0] - t_fix:.0f} s after the first usable fix "
