@@ -102,6 +102,7 @@ def analyse(path: Path, skip_s: float) -> Row:
     from strapnav.io import open_log
     from strapnav.params import FilterParams
     from strapnav.pipeline import replay
+    from strapnav.pipeline.profile import log_specific
 
     row = Row(path.name)
     t_start = time.perf_counter()
@@ -193,8 +194,7 @@ def analyse(path: Path, skip_s: float) -> Row:
         notes.append(f"the receiver's down velocity reads {100 * vdb:+.1f} cm/s off its altitude and the barometer: "
                      "removed before fusion (gps.vel_down_bias_auto)")
     if log.mag is not None and len(log.mag):
-        mp = FilterParams().mag
-        frac = min(mp.bias_sigma_frac, mp.bias_sigma_frac_calibrated) if log.mag.calibrated else mp.bias_sigma_frac
+        frac = log_specific(FilterParams(), log).mag.bias_sigma_frac
         notes.append(f"magnetometer: {log.mag.source}, body-bias prior {100 * frac:.0f} % of the field")
     t_fix = float(tg[0]) if tg.size else float("nan")
     if t_sol[0] - t_fix > 5.0:

@@ -516,5 +516,8 @@ def test_gps_vertical_velocity_bias_check(capsys: pytest.CaptureFixture) -> None
     m = re.search(r"GPS vertical velocity against the GPS altitude: \+([\d.]+) cm/s", erle)
     assert m and 6.0 < float(m.group(1)) < 8.5
     assert "vertical velocity and altitude disagree" in erle
+    assert "the barometer agrees, so replay removes it" in erle  # tests/test_gps_down_bias.py
+    plane = run_info("ERLE_pxf_plane_5-12-2014_05_12_2014_E.BIN", capsys).text  # no barometer
+    assert "disagree" in plane and "not confirmed by a barometer" in plane
     dkla = run_info("DKLA_log171.bin", capsys).text
     assert "GPS vertical velocity against" in dkla and "disagree" not in dkla

@@ -82,7 +82,7 @@ class GpsParams:
     vel_scale: float = 1.0
     #: vertical velocity 1-sigma over the horizontal one. Receivers' vertical velocity
     #: is noisier than the horizontal, and can carry a bias: ERLE copter's integrates
-    #: to 26 m of climb over 335 s in which the GPS altitude and the barometer moved 2 m
+    #: to 26 m of descent over 335 s in which the GPS altitude and the barometer moved 2 m
     vel_vertical_ratio: float = 1.5
     #: bias of the receiver's down velocity [m/s], subtracted before it is fused
     vel_down_bias: float = 0.0

@@ -8,9 +8,6 @@ from pathlib import Path
 
 import numpy as np
 
-#: a vertical-velocity bias at least this large gets a note [m/s] (ERLE copter: 0.073)
-VD_NOTE_MPS = 0.03
-
 HELP = "describe a log: format, vehicle, sensors and their rates, GPS fix quality, onboard estimates"
 
 
@@ -34,7 +31,9 @@ def _gaps(t_us: np.ndarray) -> str:
 
 
 def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
-    from ..ekf.aiding.gps import vertical_velocity_bias
+    from ..ekf.aiding.gps import DOWN_BIAS_MIN, vertical_velocity_bias
+    from ..params import FilterParams
+    from ..pipeline.profile import log_down_bias
 
     meta = log.meta
     notes: list[str] = []
@@ -90,10 +89,13 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
                 bias, used = vd
                 lines.append(f"  GPS vertical velocity against the GPS altitude: {100 * bias:+.1f} cm/s "
                              f"(down positive, over {used:.0f} s)")
-                if abs(bias) >= VD_NOTE_MPS:
+                if abs(bias) >= DOWN_BIAS_MIN:
+                    removed = log_down_bias(log, FilterParams()) is not None
                     notes.append(f"the receiver's vertical velocity and altitude disagree by {bias:+.2f} m/s "
-                                 f"({abs(bias) * used:.0f} m over the log): with a tight gps.vel_scale the height "
-                                 "follows the velocity; gps.vel_vertical_ratio de-weights it")
+                                 f"({abs(bias) * used:.0f} m over the log): "
+                                 + ("the barometer agrees, so replay removes it (gps.vel_down_bias_auto)" if removed
+                                    else "not confirmed by a barometer, so replay leaves it in; "
+                                    "gps.vel_down_bias or gps.vel_vertical_ratio handle it"))
         alt_ref = meta.get("gps_alt_ref", g.alt_ref)
         lines.append(f"  altitude reference (alt_m in the output): {alt_ref}")
     if log.reference:

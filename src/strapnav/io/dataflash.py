@@ -652,8 +652,7 @@ def _mags(log: _Log) -> list[MagSamples]:
             continue
         # MagX..Z are logged after the offsets OfsX..Z; offsets that are all zero are an
         # uncalibrated compass, not a calibrated one
-        ofs = _xyz(m, "OfsX", "OfsY", "OfsZ") if m.has("OfsX", "OfsY", "OfsZ") else np.zeros((0, 3))
-        calibrated = bool(np.any(np.nan_to_num(ofs) != 0.0))
+        calibrated = m.has("OfsX", "OfsY", "OfsZ") and bool(np.any(np.nan_to_num(_xyz(m, "OfsX", "OfsY", "OfsZ"))))
         out.append(
             _sorted(MagSamples(
                 t_us=m.t_us(),

@@ -90,9 +90,17 @@ def log_down_bias(log: SensorLog, params: FilterParams) -> float | None:
     return measured_down_bias(log.gps, b.t_us, b.alt_m, params.gps.min_fix)
 
 
+def log_facts(log: SensorLog, params: FilterParams) -> dict[str, object]:
+    """What a log says about its own sensors, as :func:`apply_profile`'s keyword
+    arguments (also the :class:`~strapnav.pipeline.stream.Navigator`'s, when it replays
+    a log): the autopilot's GPS delay, whether the compass offsets are calibrated, the
+    receiver's down-velocity bias."""
+    return {"autopilot_gps_delay_s": log.meta.get("autopilot_gps_delay_s"),
+            "mag_calibrated": log.mag is not None and log.mag.calibrated,
+            "gps_down_bias": log_down_bias(log, params)}
+
+
 def log_specific(params: FilterParams, log: SensorLog) -> FilterParams:
     """:func:`apply_profile` for a whole log."""
     imu = log.imu
-    return apply_profile(params, imu.t_us, imu.gyro, imu.accel, log.meta.get("autopilot_gps_delay_s"),
-                         mag_calibrated=log.mag is not None and log.mag.calibrated,
-                         gps_down_bias=log_down_bias(log, params))
+    return apply_profile(params, imu.t_us, imu.gyro, imu.accel, **log_facts(log, params))

@@ -40,7 +40,7 @@ from ..params import FilterParams
 from ..sensors import GpsSamples, SensorLog
 from .epochs import output_due
 from .order import BARO, GPS, IMU, MAG, merged_order
-from .profile import PROFILE_SAMPLES, apply_profile, log_down_bias
+from .profile import PROFILE_SAMPLES, apply_profile, log_facts
 from .solution import OutputRow, Solution
 
 ProgressFn = Callable[[float], None]
@@ -375,10 +375,7 @@ def replay_stream(log: SensorLog, params: FilterParams, rate_hz: float,
     from ..geomag import log_year
 
     nav = Navigator(params, rate_hz, origin_llh, use_mag=params.mag.use and log.mag is not None,
-                    year=log_year(log), max_wait_s=float("inf"),
-                    autopilot_gps_delay_s=log.meta.get("autopilot_gps_delay_s"),
-                    mag_calibrated=log.mag is not None and log.mag.calibrated,
-                    gps_down_bias=log_down_bias(log, params))
+                    year=log_year(log), max_wait_s=float("inf"), **log_facts(log, params))
     sid, ix = merged_order(log)
     averaged = averaged_mask(log.imu)
     gps = log.gps

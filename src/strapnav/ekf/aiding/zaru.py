@@ -56,6 +56,7 @@ MIN_SAMPLES = 10
 #: under STILL_SPEED: :mod:`strapnav.ekf.rest`)
 BLOCKS = 5
 
+
 def window_events(gyro: np.ndarray, accel: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray,
                                                                                   np.ndarray]:
     """(at rest, mean rate, variance of the mean per axis) of the windows of ``gyro`` /
