@@ -456,6 +456,32 @@ def test_erle_copter_yaw_within_3_deg_of_the_dcm() -> None:
     assert value <= 3.0, f"ERLE yaw RMS {value:.2f} deg"
 
 
+def test_a_burst_of_rejected_velocity_fixes_is_not_a_wrong_heading() -> None:
+    """With the velocity sigma ``tune`` fits on ERLE copter (``gps.vel_scale`` 0.19), its
+    GPS velocity disagrees with the filter for about 3 s at 360-364 s (NIS per dof 7-59,
+    most fixes rejected) while the filter's yaw is within 2 deg of the autopilot's and
+    the GSF's 11 deg away. The GPS-velocity detector used to take that for a wrong
+    heading (3 emergency resets, the compass dropped after the first, yaw vs ATT 3.56 deg
+    RMS); it now needs PX4 EKF2's 25 deg between the GSF and the filter."""
+    from strapnav.compare import compare
+    from strapnav.ekf.state import K_GPS_VEL
+    from strapnav.io import open_log
+    from strapnav.params import FilterParams
+    from strapnav.pipeline import replay
+
+    name = "ERLE_pxf_copter_5-12-2014_218.BIN"
+    log = open_log(shared_log(name), quiet=True)
+    p = FilterParams()
+    p.gps.vel_scale = 0.1921
+    sol = replay(log, p)
+    inn = sol.innovations
+    t = inn.t_us * 1e-6
+    burst = (inn.kind == K_GPS_VEL) & (t > 360.5) & (t < 363.5)
+    assert np.count_nonzero(~inn.accepted[burst]) >= 10  # the burst is there
+    assert sol.yaw_resets == 0
+    yaw = compare(sol, log, skip_s=30.0).stats()["yaw_deg"][0]
+    assert yaw <= 3.3, f"yaw vs ATT {yaw:.2f} deg RMS"
+
 def test_after_a_crash_sigma_and_flags_tell_the_truth() -> None:
     """DKLA tumbles at 239.1 s (|gyro| > 10 rad/s, |accel| ~108 m/s^2) and lies on the
     ground after it. The solution must not run away from GPS while claiming metres:

@@ -244,7 +244,8 @@ class GsfParams:
     reset_angle: float = 0.2
     #: ... the GSF yaw 1-sigma is below this [rad] ...
     reset_sd: float = 0.15
-    #: ... and the filter's GPS-velocity NIS per dof (low-passed, 1 s) has stayed above
+    #: ... and, with the two yaws over 25 deg apart (PX4 EKF2's yaw-failure angle), the
+    #: filter's GPS-velocity NIS per dof (low-passed, 1 s) has stayed above
     #: ``reset_nis`` (or the fixes were rejected) for this long [s]
     reset_after_s: float = 1.0
     reset_nis: float = 3.0

@@ -163,6 +163,14 @@ MAG_BAD_NIS = 1.0
 #: at least MAG_FAR_MIN [rad]
 MAG_FAR_K = 2.0
 MAG_FAR_MIN = math.radians(5.0)
+#: the GPS-velocity detector (1) resets only when the GSF and the filter are this far
+#: apart: PX4 EKF2's yaw-failure angle (``Ekf::isYawFailure``, 25 deg, with the
+#: horizontal velocity fusion timed out). Below it, a burst of velocity innovations is
+#: more likely the GPS or the vehicle (ERLE copter at 360-364 s, with the velocity
+#: sigma ``tune`` fits: the filter within 1 deg of the autopilot, the GSF 11 deg away,
+#: every fix rejected for 3 s) than a wrong heading; detectors 2-4 see smaller errors
+#: with evidence of their own
+VEL_FAIL_ANGLE = math.radians(25.0)
 #: the magnetometer-step detector: the 3-axis NIS per dof, low-passed over ~1 s, over
 #: MAG_STEP_NIS and MAG_STEP_RATIO times its usual level. The level follows the NIS down
 #: over MAG_BASE_DOWN_S and up over MAG_BASE_UP_S, so a sudden rise stays well above it
@@ -375,7 +383,7 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
 
     1. the filter's GPS-velocity NIS per dof, low-passed (``VEL_NIS_TAU_S``; a rejected
        fix counts as twice the threshold), stays above ``P_YAW_RESET_NIS`` for
-       ``P_YAW_RESET_AFTER`` seconds;
+       ``P_YAW_RESET_AFTER`` seconds, with the GSF over ``VEL_FAIL_ANGLE`` away;
     2. the GSF and the filter's yaw disagree by more than ``P_YAW_RESET_ANGLE`` for
        ``P_YAW_RESET_DISAGREE`` seconds while the GPS velocity disagrees with the
        filter too (NIS per dof over ``DISAGREE_MIN_NIS``): the GPS velocity has pulled
@@ -393,7 +401,7 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
        cannot disagree yet; the step itself is the evidence.
 
     Detectors 1-3, with the GSF ready, its 1-sigma below ``P_YAW_RESET_SD`` and its yaw
-    at least detector 3's angle from the filter's, and detector 4 with the GSF ready and
+    at least detector 3's angle from the filter's (1: ``VEL_FAIL_ANGLE``), and detector 4 with the GSF ready and
     its 1-sigma below ``P_YAW_RESET_SD`` (at any angle), reset the yaw (:func:`reset_yaw`,
     variance from the GSF, the gyro bias from the bank's) and the horizontal velocity
     (:func:`reset_horizontal_velocity`). The magnetometer, which the reset has shown
@@ -421,7 +429,7 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
                 and w[W_MAG_NIS] > MAG_STEP_RATIO * w[W_MAG_NIS_BASE])
     if p[P_YAW_RESET] == 0.0 or not (far_mag or mag_step):
         return False
-    vel_bad = held_for(w, W_VEL_BAD_SINCE, t_s, p[P_YAW_RESET_AFTER])
+    vel_bad = good and abs(d) > VEL_FAIL_ANGLE and held_for(w, W_VEL_BAD_SINCE, t_s, p[P_YAW_RESET_AFTER])
     dis = held_for(w, W_YAW_DIS_SINCE, t_s, p[P_YAW_RESET_DISAGREE]) and w[W_VEL_NIS] > DISAGREE_MIN_NIS
     # 3. the magnetometer itself: its 3-axis innovations stay large (a heading step, a
     #    new interference) while the GSF disagrees with the filter's yaw
