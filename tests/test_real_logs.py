@@ -456,6 +456,43 @@ def test_erle_copter_yaw_within_3_deg_of_the_dcm() -> None:
     assert value <= 3.0, f"ERLE yaw RMS {value:.2f} deg"
 
 
+#: ``strapnav tune ALD_log_0036_mechanical_failure.bin -j 2`` (the fit of 2026-12-18:
+#: 783 evaluations, NLL -1077.5 -> -8664.4, no value on a bound; the motion terms set to
+#: 0 as tune does; ``gps.bias_sigma_v`` not determined, kept at its default)
+ALD_TUNED = {"imu.accel_noise": 0.08634, "imu.gyro_noise": 0.002395, "imu.accel_bias_walk": 0.007973,
+             "imu.gyro_bias_walk": 0.0002224, "imu.accel_motion": 0.0, "imu.gyro_motion": 0.0,
+             "gps.pos_scale": 0.001409, "gps.vel_scale": 0.3006, "gps.bias_sigma_h": 0.6247,
+             "gps.bias_tau_s": 2490.0, "mag.heading_sigma": 0.02444, "baro.sigma": 0.2342,
+             "gps.delay_s": 0.0333}
+
+
+def test_ald_yaw_within_2_deg_of_ekf2_after_tune() -> None:
+    """Issue 9's gate for ALD_0036 (yaw vs NKF1 <= 2 deg RMS over docs/compare.md's
+    window) holds with the parameters ``strapnav tune`` fits on the log: 1.58 deg, 2.83
+    with the defaults. Most of it is the GPS delay: the fit puts it at 33 ms (1-sigma
+    2 ms; 220 ms, the autopilot's u-blox lag that replay takes by default, is worse by
+    delta NLL 2040), and in a turn a delay error turns the velocity like a heading
+    error. Measured one at a time: the delay alone 2.03 deg, the motion terms at 0 alone
+    2.26. Horizontal position stays within 0.5 m of the autopilot's."""
+    from strapnav.compare import compare, comparison_window
+    from strapnav.io import open_log
+    from strapnav.params import FilterParams
+    from strapnav.pipeline import replay
+    from strapnav.tuning.fit import set_param
+
+    log = open_log(shared_log("ALD_log_0036_mechanical_failure.bin"), quiet=True)
+    p = FilterParams()
+    for k, v in ALD_TUNED.items():
+        p = set_param(p, k, v)
+    p.gps.delay_auto = False  # as tune writes it: the fitted delay, not the autopilot's
+    sol = replay(log, p)
+    w = comparison_window(sol, log)
+    st = compare(sol, log, skip_s=w.skip_s, until_s=w.until_s).stats()
+    assert st["yaw_deg"][3] > 1000
+    assert st["yaw_deg"][0] <= 2.0, f"ALD yaw vs NKF1 {st['yaw_deg'][0]:.2f} deg RMS after tune"
+    assert st["horiz_m"][0] <= 0.5
+
+
 def test_a_burst_of_rejected_velocity_fixes_is_not_a_wrong_heading() -> None:
     """With the velocity sigma ``tune`` fits on ERLE copter (``gps.vel_scale`` 0.19), its
     GPS velocity disagrees with the filter for about 3 s at 360-364 s (NIS per dof 7-59,
