@@ -234,6 +234,40 @@ def test_cli_tune_writes_params_that_replay_accepts(sim_tlogs: list, tmp_path, c
     assert csv.stat().st_size > 0
 
 
+def test_replay_gps_delay_auto_fits_the_simulated_delay(sim_tlogs: list, tmp_path, capsys) -> None:  # noqa: ANN001
+    """``replay --gps-delay auto``: the delay the log's own innovations say (the receiver
+    stamps its fixes 80 ms late), found before the run and used for it."""
+    import re
+
+    csv = tmp_path / "sol.csv"
+    assert main(["replay", str(sim_tlogs[0]), "--gps-delay", "auto", "-o", str(csv)]) == 0
+    err = capsys.readouterr().err
+    m = re.search(r"GPS delay from this log: ([0-9.]+) ms \(1-sigma ([0-9.]+) ms", err)
+    assert m, err
+    # measured: 82.1 ms, 1-sigma 33 ms (the curvature of a 40-s flight's profile)
+    assert abs(float(m.group(1)) - 80.0) < 20.0 and float(m.group(2)) < 50.0
+    assert "the parameters' 0 ms is less likely" in err  # a sim log has no autopilot delay
+    assert len(csv.read_text().splitlines()) > 100
+
+
+@pytest.mark.parametrize("cmd", [["tune", "-q"], ["live", "udpin:127.0.0.1:9", "-q"], ["replay", "-q"]])
+def test_gps_delay_auto_only_where_it_can_be_fitted(cmd: list, sim_tlogs: list, tmp_path, capsys) -> None:  # noqa: ANN001
+    """Only replay fits the delay from the log; elsewhere ``auto`` (and a non-number) is
+    a one-line error, exit 2, before any work."""
+    if cmd[0] == "replay":
+        args = [cmd[0], str(sim_tlogs[0]), "--gps-delay", "soon", "-o", str(tmp_path / "x.csv"), *cmd[1:]]
+    else:
+        args = [cmd[0], *([str(sim_tlogs[0])] if cmd[0] == "tune" else cmd[1:2]), "--gps-delay", "auto", *cmd[-1:]]
+    try:
+        rc = main(args)
+    except SystemExit as exc:  # argparse refuses a non-number
+        rc = exc.code
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and ("auto" in err or "soon" in err), err
+    assert not (tmp_path / "x.csv").exists()
+
+
 @pytest.mark.parametrize("extra", [["--delay-max", "5"], ["--fit", "imu.nonsense"], ["--jobs", "0"],
                                    ["--sources", "lidar"]])
 def test_cli_tune_bad_arguments(sim_tlogs: list, tmp_path, capsys, extra) -> None:  # noqa: ANN001

@@ -28,11 +28,24 @@ def add_filter_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="output rate (default 50)")
     p.add_argument("--no-mag", action="store_true", help="do not use the magnetometer")
     p.add_argument("--no-baro", action="store_true", help="do not use the barometer")
-    p.add_argument("--gps-delay", type=float, metavar="S", help="GPS measurement delay [s]")
+    p.add_argument("--gps-delay", type=_gps_delay, metavar="S",
+                   help="GPS measurement delay [s] (default: the one the autopilot was configured with, "
+                        "else 0); replay also takes 'auto': the delay the log's own GPS innovations "
+                        "say, fitted before the run (about 25 filter runs)")
     p.add_argument("--earth-rate", action="store_true",
                    help="add earth rate and Coriolis terms (the seed omits them)")
     p.add_argument("--origin", metavar="LAT,LON,ALT",
                    help="NED origin in degrees and metres (default: the first good GPS fix)")
+
+
+def _gps_delay(text: str) -> float | str:
+    """``--gps-delay`` value: seconds, or ``auto``."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds or 'auto', got {text!r}") from None
 
 
 def params_path(text: str) -> Path:
@@ -47,7 +60,9 @@ def params_path(text: str) -> Path:
     return p
 
 
-def load_params(args: argparse.Namespace):  # noqa: ANN201 - FilterParams
+def load_params(args: argparse.Namespace, delay_from_log: bool = False):  # noqa: ANN201 - FilterParams
+    """The filter parameters of the options. ``--gps-delay auto`` is for the caller to
+    handle when ``delay_from_log`` (replay: :func:`fit_gps_delay`), refused otherwise."""
     from ..params import FilterParams
 
     params = FilterParams.load(params_path(args.params)) if args.params else FilterParams()
@@ -55,7 +70,11 @@ def load_params(args: argparse.Namespace):  # noqa: ANN201 - FilterParams
         params.mag.use = False
     if args.no_baro:
         params.baro.use = False
-    if args.gps_delay is not None:
+    if args.gps_delay == "auto":
+        if not delay_from_log:
+            raise InputError("--gps-delay auto: only replay fits the delay from the log before it runs "
+                             "(tune fits it anyway; live cannot look ahead); give seconds")
+    elif args.gps_delay is not None:
         if not (0.0 <= args.gps_delay <= 2.0):
             raise InputError(f"--gps-delay must be within 0..2 s, got {args.gps_delay}")
         params.gps.delay_s = float(args.gps_delay)
@@ -65,6 +84,40 @@ def load_params(args: argparse.Namespace):  # noqa: ANN201 - FilterParams
     if not (0.0 < args.rate <= 1000.0):
         raise InputError(f"--rate must be within (0, 1000] Hz, got {args.rate}")
     return params.validate()
+
+
+def fit_gps_delay(log, params, quiet: bool = False):  # noqa: ANN001, ANN201 - SensorLog, FilterParams
+    """``--gps-delay auto``: ``params`` with the GPS delay this log's innovations say
+    (:func:`strapnav.tuning.fit.estimate_gps_delay`, every other parameter held), or
+    the configured one when the log does not determine it; one line on stderr says
+    which."""
+    from ..pipeline.profile import log_specific
+    from ..progress import note
+    from ..tuning.fit import LR_95, default_jobs, estimate_gps_delay
+
+    configured = log_specific(params, log).gps.delay_s
+    src = "the autopilot's" if params.gps.delay_auto and log.meta.get("autopilot_gps_delay_s") is not None \
+        else "the parameters'"
+    note("fitting the GPS delay to this log (--gps-delay auto) ...", quiet)
+    prof = estimate_gps_delay(log, params, jobs=min(default_jobs(), 4))
+    params.gps.delay_auto = False
+    if not math.isfinite(prof.sigma_s) or prof.at_edge:
+        params.gps.delay_s = configured
+        why = (f"best at {1e3 * prof.best_s:.0f} ms, an end of the 0-400 ms search" if prof.at_edge
+               else "flat likelihood")
+        note(f"GPS delay: this log does not determine it ({why}); kept {src} {1e3 * configured:.0f} ms", quiet)
+        return params
+    worse = float(np.interp(configured, prof.delays_s, prof.nll) - prof.best_nll)
+    found = (f"GPS delay from this log: {1e3 * prof.best_s:.1f} ms (1-sigma {1e3 * prof.sigma_s:.1f} ms, "
+             f"{prof.n_evals} filter runs)")
+    if worse <= LR_95:  # inside the 95 % likelihood interval: no reason to move
+        params.gps.delay_s = configured
+        note(f"{found}; kept {src} {1e3 * configured:.0f} ms, within its 95 % interval "
+             f"(delta NLL {worse:.1f})", quiet)
+        return params
+    params.gps.delay_s = float(prof.best_s)
+    note(f"{found}; {src} {1e3 * configured:.0f} ms is less likely by delta NLL {worse:.1f}", quiet)
+    return params
 
 
 def parse_origin(text: str | None) -> np.ndarray | None:
@@ -105,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
     from ..pipeline import replay
     from ..progress import Progress, note
 
-    params = load_params(args)
+    params = load_params(args, delay_from_log=True)
     origin = parse_origin(args.origin)
     log_path = Path(args.log) if args.log else demo_log_path()
     if not args.log and not log_path.exists():
@@ -143,6 +196,8 @@ def run(args: argparse.Namespace) -> int:
 
     if will_compile(run_kernel if args.engine == "kernel" else fuse):
         note(COMPILE_NOTICE, args.quiet)
+    if args.gps_delay == "auto":
+        params = fit_gps_delay(log, params, args.quiet)
     with Progress("filtering", 1.0, quiet=args.quiet) as prog:
         sol = replay(log, params, rate_hz=args.rate, engine=args.engine, origin_llh=origin,
                      progress=prog.update, smooth=args.smooth)

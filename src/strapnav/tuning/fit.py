@@ -1067,3 +1067,32 @@ def default_jobs() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover
         return max(1, os.cpu_count() or 1)
+
+
+def estimate_gps_delay(
+    log: LogSource,
+    params: FilterParams | None = None,
+    *,
+    sources: Sequence[str] = DEFAULT_SOURCES,
+    delay_max_s: float = 0.4,
+    delay_step_s: float = 0.02,
+    jobs: int = 1,
+    skip_s: float = 5.0,
+    imu: int | None = None,
+    gps: int | None = None,
+) -> DelayProfile:
+    """The GPS delay one log says it has, with every other parameter as in ``params``:
+    the profile of the innovation likelihood of ``sources`` over 0..``delay_max_s``
+    (:func:`strapnav.tuning.delay.profile_delay`), as ``tune`` runs it for the delay
+    but with nothing else fitted and the IMU motion terms held (``fit_view`` with
+    ``motion="hold"``), so the delay is the one for these parameters. A flat profile
+    (``sigma_s`` infinite) or a minimum at an end of the grid (``at_edge``) means the
+    log does not determine it (no accelerations to time the fixes by)."""
+    p = (params or FilterParams()).validate()
+    src = [SOURCES.index(s) for s in sources]
+    base = fit_view(p, motion="hold")
+    with Evaluator([log], jobs=jobs, imu=imu, gps=gps, skip_s=skip_s, delay_max_s=delay_max_s) as ev:
+        return profile_delay(
+            lambda ds: [e.nll(src) for e in ev.evaluate_many([set_param(base, "gps.delay_s", float(d))
+                                                              for d in ds])],
+            delay_grid(delay_max_s, delay_step_s))
