@@ -49,6 +49,9 @@ class Row:
     error: str = ""
     notes: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    #: ``replay --gps-delay auto`` on this log: the choice, and horiz/yaw RMS with it
+    delay: object = None
+    delay_stats: dict[str, float] = field(default_factory=dict)
 
 
 def _fmt3(st: dict, key: str, digits: int = 2) -> str:
@@ -253,8 +256,44 @@ def analyse(path: Path, skip_s: float) -> Row:
     if by_arrival:
         notes.append(f"{', '.join(by_arrival)} is timed by tlog arrival (wall clock), not by the autopilot's boot "
                      "clock: a transport delay of a few 100 ms becomes a position difference at speed")
+    # -- the GPS delay the log's own innovations say (`replay --gps-delay auto`) ------------
+    if log.imu.rate_hz >= 20.0:
+        from strapnav.tuning.fit import choose_gps_delay
+
+        row.delay = ch = choose_gps_delay(log, FilterParams(), jobs=2)
+        if ch.fitted:
+            q = FilterParams()
+            q.gps.delay_auto, q.gps.delay_s = False, ch.delay_s
+            st2 = compare(replay(log, q), log, skip_s=skip, until_s=until).stats()
+            row.delay_stats = {k: st2[k][0] for k in ("horiz_m", "yaw_deg") if k in st2}
     row.seconds = time.perf_counter() - t_start
     return row
+
+
+def delay_lines(rows: list[Row]) -> list[str]:
+    out = ["| log | configured [ms] | from the log [ms] (1σ) | ΔNLL of the configured | replay uses "
+           "| horiz [m] | yaw [deg] |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ch = r.delay
+        if ch is None:
+            continue
+        prof = ch.profile
+        fit = (f"{1e3 * prof.best_s:.0f} ({1e3 * prof.sigma_s:.0f})" if np.isfinite(prof.sigma_s) and not prof.at_edge
+               else "not determined")
+        dn = f"{ch.delta_nll:.1f}" if np.isfinite(ch.delta_nll) else "-"
+        use = f"{1e3 * ch.delay_s:.0f} ms ({'fitted' if ch.fitted else 'configured'})"
+
+        who = "autopilot" if "autopilot" in ch.source else "parameters"
+        out.append(f"| {r.name} | {1e3 * ch.configured_s:.0f} ({who}) | {fit} | {dn} | {use} "
+                   f"| {_moved(r, 'horiz_m')} | {_moved(r, 'yaw_deg')} |")
+    return out
+
+
+def _moved(r: Row, key: str) -> str:
+    if key not in r.stats:
+        return "-"
+    a = r.stats[key][0]
+    return f"{a:.2f} → {r.delay_stats[key]:.2f}" if key in r.delay_stats else f"{a:.2f} (same)"
 
 
 def gate_lines(rows: list[Row]) -> list[str]:
@@ -332,6 +371,17 @@ def markdown(rows: list[Row], skip_s: float, logs_dir: Path) -> str:
         "\"velocity <= 0.5 m/s\".",
         "",
         *gate_lines(rows),
+        "",
+        "## GPS delay from each log (`replay --gps-delay auto`)",
+        "",
+        "The delay the log's own innovations say (`strapnav.tuning.fit.choose_gps_delay`: the innovation "
+        "likelihood profiled over 0-400 ms with the default parameters), against the one the default replay "
+        "takes (the autopilot's configured delay when the log records it, else the parameters' 0). Replay "
+        "uses the fit when the configured delay lies outside its 95 % interval (ΔNLL > 1.92); the last two "
+        "columns are the default replay's RMS differences from the onboard estimate, then with the fitted "
+        "delay. Logs with IMU below 20 Hz are left out.",
+        "",
+        *delay_lines(rows),
         "",
         "## Notes per log (from the log's own data)",
         "",

@@ -87,36 +87,17 @@ def load_params(args: argparse.Namespace, delay_from_log: bool = False):  # noqa
 
 
 def fit_gps_delay(log, params, quiet: bool = False):  # noqa: ANN001, ANN201 - SensorLog, FilterParams
-    """``--gps-delay auto``: ``params`` with the GPS delay this log's innovations say
-    (:func:`strapnav.tuning.fit.estimate_gps_delay`, every other parameter held), or
-    the configured one when the log does not determine it; one line on stderr says
-    which."""
-    from ..pipeline.profile import log_specific
+    """``--gps-delay auto``: ``params`` with the delay :func:`strapnav.tuning.fit.choose_gps_delay`
+    picks for this log (its innovations' fit, or the configured one when the log does not
+    call for another); one line on stderr says which."""
     from ..progress import note
-    from ..tuning.fit import LR_95, default_jobs, estimate_gps_delay
+    from ..tuning.fit import choose_gps_delay, default_jobs
 
-    configured = log_specific(params, log).gps.delay_s
-    src = "the autopilot's" if params.gps.delay_auto and log.meta.get("autopilot_gps_delay_s") is not None \
-        else "the parameters'"
     note("fitting the GPS delay to this log (--gps-delay auto) ...", quiet)
-    prof = estimate_gps_delay(log, params, jobs=min(default_jobs(), 4))
+    choice = choose_gps_delay(log, params, jobs=min(default_jobs(), 4))
+    note(choice.message, quiet)
     params.gps.delay_auto = False
-    if not math.isfinite(prof.sigma_s) or prof.at_edge:
-        params.gps.delay_s = configured
-        why = (f"best at {1e3 * prof.best_s:.0f} ms, an end of the 0-400 ms search" if prof.at_edge
-               else "flat likelihood")
-        note(f"GPS delay: this log does not determine it ({why}); kept {src} {1e3 * configured:.0f} ms", quiet)
-        return params
-    worse = float(np.interp(configured, prof.delays_s, prof.nll) - prof.best_nll)
-    found = (f"GPS delay from this log: {1e3 * prof.best_s:.1f} ms (1-sigma {1e3 * prof.sigma_s:.1f} ms, "
-             f"{prof.n_evals} filter runs)")
-    if worse <= LR_95:  # inside the 95 % likelihood interval: no reason to move
-        params.gps.delay_s = configured
-        note(f"{found}; kept {src} {1e3 * configured:.0f} ms, within its 95 % interval "
-             f"(delta NLL {worse:.1f})", quiet)
-        return params
-    params.gps.delay_s = float(prof.best_s)
-    note(f"{found}; {src} {1e3 * configured:.0f} ms is less likely by delta NLL {worse:.1f}", quiet)
+    params.gps.delay_s = choice.delay_s
     return params
 
 

@@ -1096,3 +1096,46 @@ def estimate_gps_delay(
             lambda ds: [e.nll(src) for e in ev.evaluate_many([set_param(base, "gps.delay_s", float(d))
                                                               for d in ds])],
             delay_grid(delay_max_s, delay_step_s))
+
+
+@dataclass(frozen=True)
+class DelayChoice:
+    """What :func:`choose_gps_delay` decided for one log."""
+
+    delay_s: float  #: the delay to run with [s]
+    configured_s: float  #: the one the run would use otherwise [s]
+    source: str  #: whose that is: "the autopilot's" or "the parameters'"
+    profile: DelayProfile
+    fitted: bool  #: ``delay_s`` is the fit's (else the configured one was kept)
+    delta_nll: float  #: NLL at the configured delay minus the best (nan: undetermined)
+    message: str  #: one line for the user
+
+
+def choose_gps_delay(log: SensorLog, params: FilterParams | None = None, jobs: int = 1) -> DelayChoice:
+    """The GPS delay to replay ``log`` with (``replay --gps-delay auto``): the fit of
+    :func:`estimate_gps_delay` when the log determines it (finite curvature, minimum
+    inside the 0-400 ms search) and the configured delay -- the autopilot's when the log
+    records it and ``gps.delay_auto``, else ``gps.delay_s`` -- lies outside the fit's
+    95 % likelihood interval (delta NLL over :data:`LR_95`); else the configured one."""
+    from ..pipeline.profile import log_specific
+
+    p = (params or FilterParams()).validate()
+    configured = float(log_specific(p, log).gps.delay_s)
+    auto = p.gps.delay_auto and log.meta.get("autopilot_gps_delay_s") is not None
+    src = "the autopilot's" if auto else "the parameters'"
+    prof = estimate_gps_delay(log, p, jobs=jobs)
+    kept = f"kept {src} {1e3 * configured:.0f} ms"
+    if not math.isfinite(prof.sigma_s) or prof.at_edge:
+        why = (f"best at {1e3 * prof.best_s:.0f} ms, an end of the 0-400 ms search" if prof.at_edge
+               else "flat likelihood")
+        return DelayChoice(configured, configured, src, prof, False, math.nan,
+                           f"GPS delay: this log does not determine it ({why}); {kept}")
+    f = np.where(np.isfinite(prof.nll), prof.nll, np.nanmax(prof.nll))
+    worse = float(np.interp(configured, prof.delays_s, f) - prof.best_nll)
+    found = (f"GPS delay from this log: {1e3 * prof.best_s:.1f} ms (1-sigma {1e3 * prof.sigma_s:.1f} ms, "
+             f"{prof.n_evals} filter runs)")
+    if worse <= LR_95:  # inside the 95 % likelihood interval: no reason to move
+        return DelayChoice(configured, configured, src, prof, False, worse,
+                           f"{found}; {kept}, within its 95 % interval (delta NLL {worse:.1f})")
+    return DelayChoice(float(prof.best_s), configured, src, prof, True, worse,
+                       f"{found}; {src} {1e3 * configured:.0f} ms is less likely by delta NLL {worse:.1f}")
