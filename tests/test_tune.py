@@ -250,14 +250,16 @@ def test_replay_gps_delay_auto_fits_the_simulated_delay(sim_tlogs: list, tmp_pat
     assert len(csv.read_text().splitlines()) > 100
 
 
-@pytest.mark.parametrize("cmd", [["tune", "-q"], ["live", "udpin:127.0.0.1:9", "-q"], ["replay", "-q"]])
+@pytest.mark.parametrize("cmd", [["tune", "-q"], ["batch", "-q"], ["live", "udpin:127.0.0.1:9", "-q"],
+                                 ["replay", "-q"]])
 def test_gps_delay_auto_only_where_it_can_be_fitted(cmd: list, sim_tlogs: list, tmp_path, capsys) -> None:  # noqa: ANN001
-    """Only replay fits the delay from the log; elsewhere ``auto`` (and a non-number) is
-    a one-line error, exit 2, before any work."""
+    """Only replay (and report, export) fit the delay from the log; elsewhere ``auto``
+    (and a non-number anywhere) is a one-line error, exit 2, before any work."""
     if cmd[0] == "replay":
         args = [cmd[0], str(sim_tlogs[0]), "--gps-delay", "soon", "-o", str(tmp_path / "x.csv"), *cmd[1:]]
     else:
-        args = [cmd[0], *([str(sim_tlogs[0])] if cmd[0] == "tune" else cmd[1:2]), "--gps-delay", "auto", *cmd[-1:]]
+        args = [cmd[0], *([str(sim_tlogs[0])] if cmd[0] in ("tune", "batch") else cmd[1:2]), "--gps-delay", "auto",
+                *cmd[-1:]]
     try:
         rc = main(args)
     except SystemExit as exc:  # argparse refuses a non-number

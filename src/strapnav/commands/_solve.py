@@ -28,13 +28,15 @@ def solve(args: argparse.Namespace) -> Any:
     """(log, solution) for the command's LOG and filter options."""
     from .. import api
     from ..progress import Progress, note
-    from .replay import load_params, parse_origin
+    from .replay import fit_gps_delay, load_params, parse_origin
 
-    params = load_params(args)
+    params = load_params(args, delay_from_log=True)
     origin = parse_origin(args.origin)
     log = api.open_log(args.log, imu=args.imu, gps=args.gps, quiet=args.quiet)
     for w in log.warnings:
         note(f"warning: {w}", args.quiet)
+    if args.gps_delay == "auto":
+        params = fit_gps_delay(log, params, args.quiet)
     with Progress("filtering", 1.0, quiet=args.quiet) as prog:
         sol = api.replay(log, params, smooth=args.smooth, rate_hz=args.rate, origin_llh=origin,
                          progress=prog.update)

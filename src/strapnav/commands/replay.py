@@ -30,8 +30,8 @@ def add_filter_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-baro", action="store_true", help="do not use the barometer")
     p.add_argument("--gps-delay", type=_gps_delay, metavar="S",
                    help="GPS measurement delay [s] (default: the one the autopilot was configured with, "
-                        "else 0); replay also takes 'auto': the delay the log's own GPS innovations "
-                        "say, fitted before the run (about 25 filter runs)")
+                        "else 0); replay, report and export also take 'auto': the delay the log's own "
+                        "GPS innovations say, fitted before the run (about 25 filter runs)")
     p.add_argument("--earth-rate", action="store_true",
                    help="add earth rate and Coriolis terms (the seed omits them)")
     p.add_argument("--origin", metavar="LAT,LON,ALT",
@@ -72,8 +72,8 @@ def load_params(args: argparse.Namespace, delay_from_log: bool = False):  # noqa
         params.baro.use = False
     if args.gps_delay == "auto":
         if not delay_from_log:
-            raise InputError("--gps-delay auto: only replay fits the delay from the log before it runs "
-                             "(tune fits it anyway; live cannot look ahead); give seconds")
+            raise InputError("--gps-delay auto: only replay, report and export fit the delay from the log "
+                             "before they run (tune fits it anyway; live cannot look ahead); give seconds")
     elif args.gps_delay is not None:
         if not (0.0 <= args.gps_delay <= 2.0):
             raise InputError(f"--gps-delay must be within 0..2 s, got {args.gps_delay}")
