@@ -168,6 +168,16 @@ def test_info_demo() -> None:
     assert res.returncode == 0, res.stderr
     assert "tlog" in res.stdout
     assert "IMU" in res.stdout and "GPS" in res.stdout
+    # the simulator's tlog records no autopilot GPS delay
+    assert "GPS delay: not in the log (replay uses gps.delay_s, 0)" in res.stdout
+
+
+def test_info_says_the_autopilot_gps_delay() -> None:
+    """ALD_0036's autopilot was configured with the u-blox 220 ms lag (its own fit says 54 ms,
+    docs/compare.md): info says what replay takes and how to fit it."""
+    res = run_cli_in_process("info", str(shared_log("ALD_log_0036_mechanical_failure.bin")))
+    assert res.returncode == 0, res.stderr
+    assert "GPS delay: 220 ms configured in the autopilot (replay uses it); replay --gps-delay auto" in res.stdout
 
 
 # -- bad input: exit 2, one line, no traceback ---------------------------------------------

@@ -96,6 +96,10 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
                                  + ("the barometer agrees, so replay removes it (gps.vel_down_bias_auto)" if removed
                                     else "not confirmed by a barometer, so replay leaves it in; "
                                     "gps.vel_down_bias or gps.vel_vertical_ratio handle it"))
+        d = meta.get("autopilot_gps_delay_s")
+        lines.append("  GPS delay: " + (f"{1e3 * d:.0f} ms configured in the autopilot (replay uses it)"
+                                        if isinstance(d, float) else "not in the log (replay uses gps.delay_s, 0)")
+                     + "; replay --gps-delay auto fits it to this log")
         alt_ref = meta.get("gps_alt_ref", g.alt_ref)
         lines.append(f"  altitude reference (alt_m in the output): {alt_ref}")
     if log.reference:
