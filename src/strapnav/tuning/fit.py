@@ -1123,8 +1123,13 @@ def choose_gps_delay(log: SensorLog, params: FilterParams | None = None, jobs: i
     configured = float(log_specific(p, log).gps.delay_s)
     auto = p.gps.delay_auto and log.meta.get("autopilot_gps_delay_s") is not None
     src = "the autopilot's" if auto else "the parameters'"
-    prof = estimate_gps_delay(log, p, jobs=jobs)
     kept = f"kept {src} {1e3 * configured:.0f} ms"
+    try:
+        prof = estimate_gps_delay(log, p, jobs=jobs)
+    except RuntimeError:  # every run of the profile failed; the replay itself will say why
+        empty = DelayProfile(np.zeros(0), np.zeros(0), configured, math.nan, math.inf, False, 0)
+        return DelayChoice(configured, configured, src, empty, False, math.nan,
+                           f"GPS delay: no filter run of the fit succeeded; {kept}")
     if not math.isfinite(prof.sigma_s) or prof.at_edge:
         why = (f"best at {1e3 * prof.best_s:.0f} ms, an end of the 0-400 ms search" if prof.at_edge
                else "flat likelihood")
