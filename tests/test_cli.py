@@ -172,12 +172,17 @@ def test_info_demo() -> None:
     assert "GPS delay: not in the log (replay uses gps.delay_s, 0)" in res.stdout
 
 
-def test_info_says_the_autopilot_gps_delay() -> None:
-    """ALD_0036's autopilot was configured with the u-blox 220 ms lag (its own fit says 54 ms,
-    docs/compare.md): info says what replay takes and how to fit it."""
-    res = run_cli_in_process("info", str(shared_log("ALD_log_0036_mechanical_failure.bin")))
+@pytest.mark.parametrize(("name", "says"), [
+    ("ALD_log_0036_mechanical_failure.bin", "220 ms, the autopilot's (EK2_GPS_DELAY; replay uses it)"),
+    ("PFC_test_log_centre_position.BIN",
+     "120 ms, the autopilot's (GPS_DELAY_MS = 0: the u-blox driver's lag (HW 00080000); replay uses it)")])
+def test_info_says_the_autopilot_gps_delay(name: str, says: str) -> None:
+    """info says which GPS delay replay takes and how to fit it: ALD_0036's EKF2 parameter
+    (its own fit says 54 ms, docs/compare.md), PFC's u-blox M8 driver lag, which
+    ArduPilot applies when GPS_DELAY_MS is 0 (the log's text messages name the hardware)."""
+    res = run_cli_in_process("info", str(shared_log(name)))
     assert res.returncode == 0, res.stderr
-    assert "GPS delay: 220 ms configured in the autopilot (replay uses it); replay --gps-delay auto" in res.stdout
+    assert f"GPS delay: {says}; replay --gps-delay auto fits it" in res.stdout
 
 
 # -- bad input: exit 2, one line, no traceback ---------------------------------------------

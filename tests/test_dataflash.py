@@ -457,3 +457,25 @@ def test_uncompiled_scan_source_matches_compiled(synth) -> None:  # noqa: ANN001
     np.testing.assert_array_equal(fast[1], slow[1])  # record lengths
     assert fast[2:] == slow[2:]
     assert fast[3] > 0 and fast[6] >= 0  # the garbage and the cut tail were seen
+
+
+@pytest.mark.parametrize(("params", "messages", "expected"), [
+    ({"GPS_DELAY_MS": 150.0, "GPS_TYPE": 1.0}, [], (0.15, "GPS_DELAY_MS")),
+    # 0: the driver's lag, by the u-blox generation it reports (AP_GPS_UBLOX::get_lag)
+    ({"GPS_DELAY_MS": 0.0, "GPS_TYPE": 1.0}, ["u-blox 1 HW: 00080000 SW: EXT CORE 3.01 (107900)"], 0.12),
+    ({"GPS_DELAY_MS": 0.0, "GPS_TYPE": 2.0}, ["u-blox 1 HW: 00040007 SW: 7.03 (45969)"], 0.22),
+    ({"GPS_DELAY_MS": 0.0, "GPS_TYPE": 1.0}, ["GPS 1: detected as u-blox at 115200 baud"], 0.22),
+    ({"GPS_DELAY_MS": 0.0, "GPS_TYPE": 1.0}, [], None),  # not known which receiver
+    ({"GPS_DELAY_MS": 0.0, "GPS_TYPE": 5.0}, ["u-blox 1 HW: 00080000"], None),  # NMEA: another driver
+    ({"EK2_GPS_DELAY": 220.0}, [], (0.22, "EK2_GPS_DELAY")),  # before GPS_DELAY_MS
+    ({"EKF_POS_DELAY": 200.0, "EKF_VEL_DELAY": 200.0}, [], (0.2, "EKF_POS_DELAY")),
+    ({}, ["u-blox 1 HW: 00080000"], None),
+])
+def test_autopilot_gps_delay_from_params_and_messages(params: dict, messages: list, expected: object) -> None:
+    from strapnav.io.dataflash import autopilot_gps_delay
+
+    got = autopilot_gps_delay(params, messages)
+    if expected is None or isinstance(expected, tuple):
+        assert got == (pytest.approx(expected[0]), expected[1]) if expected else got is None
+    else:
+        assert got is not None and got[0] == pytest.approx(expected) and "u-blox" in got[1]

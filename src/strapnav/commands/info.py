@@ -97,7 +97,8 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
                                     else "not confirmed by a barometer, so replay leaves it in; "
                                     "gps.vel_down_bias or gps.vel_vertical_ratio handle it"))
         d = meta.get("autopilot_gps_delay_s")
-        lines.append("  GPS delay: " + (f"{1e3 * d:.0f} ms configured in the autopilot (replay uses it)"
+        lines.append("  GPS delay: " + (f"{1e3 * d:.0f} ms, the autopilot's ({meta.get('autopilot_gps_delay_param')}; "
+                                        "replay uses it)"
                                         if isinstance(d, float) else "not in the log (replay uses gps.delay_s, 0)")
                      + "; replay --gps-delay auto fits it to this log")
         alt_ref = meta.get("gps_alt_ref", g.alt_ref)
