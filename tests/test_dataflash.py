@@ -472,7 +472,7 @@ def test_uncompiled_scan_source_matches_compiled(synth) -> None:  # noqa: ANN001
     ({}, ["u-blox 1 HW: 00080000"], None),
 ])
 def test_autopilot_gps_delay_from_params_and_messages(params: dict, messages: list, expected: object) -> None:
-    from strapnav.io.dataflash import autopilot_gps_delay
+    from strapnav.io.ardupilot import autopilot_gps_delay
 
     got = autopilot_gps_delay(params, messages)
     if expected is None or isinstance(expected, tuple):

@@ -644,3 +644,32 @@ def test_round_trip_with_project_tlog_writer(tmp_path: Path) -> None:
     np.testing.assert_array_equal(back.baro.t_us, baro.t_us)
     np.testing.assert_allclose(back.baro.pressure_pa, 95_500.0, rtol=1e-6)
     assert not back.warnings
+
+
+@pytest.mark.parametrize(("autopilot", "params", "text", "expected"), [
+    # ArduPilot with GPS_DELAY_MS 0: its u-blox driver's lag, by the hardware it reports
+    (3, {"GPS_DELAY_MS": 0.0, "GPS_TYPE": 1.0}, "u-blox 1 HW: 00080000 SW: EXT CORE 3.01 (107900)", 0.12),
+    (3, {"GPS_DELAY_MS": 180.0, "GPS_TYPE": 1.0}, "", 0.18),
+    (12, {"EKF2_GPS_DELAY": 110.0}, "", 0.11),  # PX4
+    (3, {"SERIAL1_BAUD": 57.0}, "", None),  # parameters, but nothing about the delay
+])
+def test_parameters_and_the_autopilot_gps_delay_from_a_tlog(tmp_path: Path, autopilot: int, params: dict,
+                                                              text: str, expected: float | None) -> None:
+    """A GCS fetches the parameters at connect (PARAM_VALUE) and the autopilot says what
+    it found (STATUSTEXT): the tlog reader keeps both and works out the GPS delay the
+    autopilot applied (``info`` says it). Replay does not apply it to a tlog, so that a
+    tlog replays as the same stream does live (which sees no parameters)."""
+    w = TlogWriter()
+    t0 = UNIX0 + GCS_SKEW + 100_000_000 - 450_000
+    w.add(t0, mav2.MAVLink_heartbeat_message(**{**HB_QUAD, "autopilot": autopilot}))
+    for i, (k, v) in enumerate(params.items()):
+        w.add(t0 + 1000 * (i + 1), mav2.MAVLink_param_value_message(k.encode(), v, 9, len(params), i))
+    if text:
+        w.add(t0 + 50_000, mav2.MAVLink_statustext_message(6, text.encode()))
+    synthetic_flight(w, gcs_noise=False)
+    log = read_tlog(w.write(tmp_path / "p.tlog"))
+    assert ("PX4" in log.meta["autopilot"]) == (autopilot == 12)
+    assert log.meta["params"] == pytest.approx(params)
+    got = log.meta.get("autopilot_gps_delay_link_s")
+    assert got == pytest.approx(expected) if expected is not None else got is None
+    assert "autopilot_gps_delay_s" not in log.meta  # not applied

@@ -97,10 +97,16 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
                                     else "not confirmed by a barometer, so replay leaves it in; "
                                     "gps.vel_down_bias or gps.vel_vertical_ratio handle it"))
         d = meta.get("autopilot_gps_delay_s")
-        lines.append("  GPS delay: " + (f"{1e3 * d:.0f} ms, the autopilot's ({meta.get('autopilot_gps_delay_param')}; "
-                                        "replay uses it)"
-                                        if isinstance(d, float) else "not in the log (replay uses gps.delay_s, 0)")
-                     + "; replay --gps-delay auto fits it to this log")
+        dl = meta.get("autopilot_gps_delay_link_s")
+        src = meta.get("autopilot_gps_delay_param")
+        if isinstance(d, float):
+            said = f"{1e3 * d:.0f} ms, the autopilot's ({src}; replay uses it)"
+        elif isinstance(dl, float):
+            said = (f"{1e3 * dl:.0f} ms, the autopilot's ({src}), not applied to a telemetry log (replay "
+                    "uses gps.delay_s, 0, as live does; give --gps-delay)")
+        else:
+            said = "not in the log (replay uses gps.delay_s, 0)"
+        lines.append(f"  GPS delay: {said}; replay --gps-delay auto fits it to this log")
         alt_ref = meta.get("gps_alt_ref", g.alt_ref)
         lines.append(f"  altitude reference (alt_m in the output): {alt_ref}")
     if log.reference:

@@ -65,6 +65,7 @@ from strapnav.earth import geodetic_to_ned, ned_to_geodetic
 from strapnav.errors import InputError
 from strapnav.frames import wrap_pi
 from strapnav.io._common import describe_instances, pick_instance, report_progress
+from strapnav.io.ardupilot import autopilot_gps_delay
 from strapnav.sensors import (
     BaroSamples,
     GpsSamples,
@@ -799,43 +800,6 @@ def _references(log: _Log, gps: GpsSamples | None, meta: dict[str, Any]) -> dict
 # --------------------------------------------------------------------------- public
 
 
-
-
-#: ArduPilot's u-blox driver lag by the hardware version the driver logs ("u-blox 1 HW:
-#: 00080000 ..."), used when GPS_DELAY_MS is 0 (``AP_GPS_UBLOX::get_lag``): 0.22 s for
-#: u-blox 5 and 6 and an unknown generation, 0.12 s for the 7, M8, F9 and later ("based
-#: on flight logs the 7 and 8 series seem to produce about 120ms lag")
-UBLOX_LAG_S = {"00040005": 0.22, "00040007": 0.22, "00070000": 0.12, "00080000": 0.12,
-               "00190000": 0.12, "000A0000": 0.12, "000A0001": 0.12}
-
-
-def autopilot_gps_delay(params: dict[str, float], messages: list[str]) -> tuple[float, str] | None:
-    """(delay [s], where it came from) of the GPS delay the autopilot's EKF applied, from
-    the log's parameters and text messages, or None when the log does not say.
-
-    ``GPS_DELAY_MS`` (ArduPilot 3.6 on) when it is set; when it is 0 the driver's own
-    lag, known here for u-blox receivers (:data:`UBLOX_LAG_S`, by the hardware version
-    the driver reports in a text message). Older firmware set it per EKF:
-    ``EK3_GPS_DELAY``, ``EK2_GPS_DELAY``, ``EKF_POS_DELAY`` [ms]."""
-    if "GPS_DELAY_MS" in params:
-        ms = float(params["GPS_DELAY_MS"])
-        if ms > 0:
-            return ms * 1e-3, "GPS_DELAY_MS"
-        if int(params.get("GPS_TYPE", 1)) not in (1, 2):  # 1 auto, 2 u-blox
-            return None
-        hw = None
-        for m in messages:
-            if "u-blox" in m and " HW: " in m:
-                hw = m.split(" HW: ", 1)[1][:8].upper()
-                break
-        if hw is None and not any("detected as u-blox" in m for m in messages):
-            return None
-        lag = UBLOX_LAG_S.get(hw or "", 0.22)
-        return lag, f"GPS_DELAY_MS = 0: the u-blox driver's lag (HW {hw or 'unknown'})"
-    for key in ("EK3_GPS_DELAY", "EK2_GPS_DELAY", "EKF_POS_DELAY"):
-        if key in params and params[key] > 0:
-            return float(params[key]) * 1e-3, key
-    return None
 
 
 def _messages_text(log: _Log) -> list[str]:

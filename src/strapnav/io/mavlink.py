@@ -77,6 +77,7 @@ import numpy as np
 from strapnav.earth import geodetic_to_ned, ned_to_geodetic
 from strapnav.errors import InputError
 from strapnav.frames import wrap_pi
+from strapnav.io.ardupilot import autopilot_gps_delay, px4_gps_delay
 from strapnav.sensors import (
     ACCEL_MAX,
     ALT_MAX,
@@ -386,6 +387,8 @@ class _System:
     counts: Counter = field(default_factory=Counter)
     heartbeat: tuple[int, int] | None = None  # (type, autopilot)
     statustext: list[str] = field(default_factory=list)
+    #: PARAM_VALUE: the autopilot's parameters, as the GCS fetched them
+    params: dict[str, float] = field(default_factory=dict)
     version: Any = None
     origin: tuple[int, float, float, float] | None = None  # arrival, lat, lon, alt
     origins: list[tuple[int, float, float, float]] = field(default_factory=list)  # seq, llh
@@ -446,6 +449,7 @@ class MavlinkSensorMapper:
             "HEARTBEAT": self._heartbeat,
             "AUTOPILOT_VERSION": self._version,
             "STATUSTEXT": self._statustext,
+            "PARAM_VALUE": self._param,
         }
 
     # ------------------------------------------------------------------ feeding
@@ -500,6 +504,15 @@ class MavlinkSensorMapper:
             if isinstance(txt, bytes):
                 txt = txt.decode("ascii", "replace")
             s.statustext.append(str(txt).rstrip("\x00").strip())
+
+    def _param(self, s: _System, t: str, m: Any, ta: int) -> None:
+        name = m.param_id
+        if isinstance(name, bytes):
+            name = name.decode("ascii", "replace")
+        name = str(name).rstrip("\x00").strip()
+        v = float(m.param_value)
+        if name and len(s.params) < 5000 and math.isfinite(v):
+            s.params[name] = v
 
     def _rows(self, s: _System, t: str, m: Any, ta: int) -> None:
         """Sensor and reference messages: the shared per-message conversion."""
@@ -1027,6 +1040,16 @@ class _Builder:
             meta["timed_by_arrival"] = dict(self.arrival_mapped)
         if self.s.statustext:
             meta["statustext"] = self.s.statustext[:50]
+        if self.s.params:
+            meta["params"] = dict(self.s.params)
+            ap = self.s.heartbeat[1] if self.s.heartbeat else None
+            # PX4 sends integer parameters bytewise in the float: only its float EKF2_GPS_DELAY is read
+            delay = (autopilot_gps_delay(self.s.params, self.s.statustext) if ap == 3  # ARDUPILOTMEGA
+                     else px4_gps_delay(self.s.params) if ap == 12 else None)  # PX4
+            if delay is not None:
+                # said by info, not applied: live cannot know it before the parameters
+                # arrive, and a tlog replays as the same stream does live
+                meta["autopilot_gps_delay_link_s"], meta["autopilot_gps_delay_param"] = delay
         return meta
 
 

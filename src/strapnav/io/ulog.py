@@ -60,6 +60,7 @@ from strapnav.earth import ned_to_geodetic
 from strapnav.errors import InputError
 from strapnav.frames import euler_from_C_b_nv
 from strapnav.io._common import describe_instances, pick_instance, report_progress
+from strapnav.io.ardupilot import px4_gps_delay
 from strapnav.sensors import (
     BaroSamples,
     GpsSamples,
@@ -551,10 +552,9 @@ def read_ulog(
         notes.append(f"pyulog: {printed[0]}" + (f" (+{len(printed) - 1} more)" if len(printed) > 1 else ""))
     if notes:
         warnings.append(f"{p}: " + "; ".join(notes))
-    gdel = meta.get("params", {}).get("EKF2_GPS_DELAY")
-    if gdel is not None and gdel > 0:
-        meta["autopilot_gps_delay_s"] = float(gdel) * 1e-3
-        meta["autopilot_gps_delay_param"] = "EKF2_GPS_DELAY"
+    gdel = px4_gps_delay(meta.get("params", {}))
+    if gdel is not None:
+        meta["autopilot_gps_delay_s"], meta["autopilot_gps_delay_param"] = gdel
     refs = _references(topics)
     report_progress(progress, 1.0, size)
     return SensorLog(
