@@ -250,23 +250,21 @@ def test_replay_gps_delay_auto_fits_the_simulated_delay(sim_tlogs: list, tmp_pat
     assert len(csv.read_text().splitlines()) > 100
 
 
-@pytest.mark.parametrize("cmd", [["tune", "-q"], ["batch", "-q"], ["live", "udpin:127.0.0.1:9", "-q"],
-                                 ["replay", "-q"]])
-def test_gps_delay_auto_only_where_it_can_be_fitted(cmd: list, sim_tlogs: list, tmp_path, capsys) -> None:  # noqa: ANN001
+@pytest.mark.parametrize(("cmd", "value"), [("tune", "auto"), ("batch", "auto"), ("live", "auto"),
+                                            ("replay", "soon")])
+def test_gps_delay_auto_only_where_it_can_be_fitted(cmd: str, value: str, sim_tlogs: list, tmp_path,  # noqa: ANN001
+                                                    capsys) -> None:  # noqa: ANN001
     """Only replay (and report, export) fit the delay from the log; elsewhere ``auto``
     (and a non-number anywhere) is a one-line error, exit 2, before any work."""
-    if cmd[0] == "replay":
-        args = [cmd[0], str(sim_tlogs[0]), "--gps-delay", "soon", "-o", str(tmp_path / "x.csv"), *cmd[1:]]
-    else:
-        args = [cmd[0], *([str(sim_tlogs[0])] if cmd[0] in ("tune", "batch") else cmd[1:2]), "--gps-delay", "auto",
-                *cmd[-1:]]
+    source = "udpin:127.0.0.1:9" if cmd == "live" else str(sim_tlogs[0])
+    out = ["-o", str(tmp_path / "x.csv")] if cmd == "replay" else []
     try:
-        rc = main(args)
+        rc = main([cmd, source, "--gps-delay", value, *out, "-q"])
     except SystemExit as exc:  # argparse refuses a non-number
         rc = exc.code
     assert rc == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and ("auto" in err or "soon" in err), err
+    assert len(err.splitlines()) == 1 and value in err, err
     assert not (tmp_path / "x.csv").exists()
 
 

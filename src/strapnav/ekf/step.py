@@ -429,7 +429,7 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
                 and w[W_MAG_NIS] > MAG_STEP_RATIO * w[W_MAG_NIS_BASE])
     if p[P_YAW_RESET] == 0.0 or not (far_mag or mag_step):
         return False
-    vel_bad = good and abs(d) > VEL_FAIL_ANGLE and held_for(w, W_VEL_BAD_SINCE, t_s, p[P_YAW_RESET_AFTER])
+    vel_bad = abs(d) > VEL_FAIL_ANGLE and held_for(w, W_VEL_BAD_SINCE, t_s, p[P_YAW_RESET_AFTER])  # (GSF good)
     dis = held_for(w, W_YAW_DIS_SINCE, t_s, p[P_YAW_RESET_DISAGREE]) and w[W_VEL_NIS] > DISAGREE_MIN_NIS
     # 3. the magnetometer itself: its 3-axis innovations stay large (a heading step, a
     #    new interference) while the GSF disagrees with the filter's yaw

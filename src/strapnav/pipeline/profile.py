@@ -38,6 +38,15 @@ PROFILE_SAMPLES = 32
 MIN_PROFILE_SAMPLES = 11
 
 
+def configured_gps_delay(params: FilterParams, autopilot_gps_delay_s: object = None) -> tuple[float, bool]:
+    """(the GPS delay a run takes [s], whether it is the autopilot's): the autopilot's
+    when the log records one in 0..1 s and ``gps.delay_auto``, else ``gps.delay_s``."""
+    d = autopilot_gps_delay_s
+    if params.gps.delay_auto and isinstance(d, float) and 0.0 <= d <= 1.0:
+        return d, True
+    return float(params.gps.delay_s), False
+
+
 def apply_profile(params: FilterParams, t_us: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
                   autopilot_gps_delay_s: object = None, mag_calibrated: bool = False,
                   gps_down_bias: float | None = None) -> FilterParams:
@@ -48,9 +57,7 @@ def apply_profile(params: FilterParams, t_us: np.ndarray, gyro: np.ndarray, acce
     measured over the whole log (:func:`~strapnav.ekf.aiding.gps.measured_down_bias`),
     None when it was not (or could not be) measured."""
     params = copy.deepcopy(params).validate()
-    d = autopilot_gps_delay_s
-    if params.gps.delay_auto and isinstance(d, float) and 0.0 <= d <= 1.0:
-        params.gps.delay_s = d
+    params.gps.delay_s = configured_gps_delay(params, autopilot_gps_delay_s)[0]
     if params.gps.vel_down_bias_auto and gps_down_bias is not None:
         params.gps.vel_down_bias = float(gps_down_bias)
     if mag_calibrated:

@@ -1117,11 +1117,10 @@ def choose_gps_delay(log: SensorLog, params: FilterParams | None = None, jobs: i
     inside the 0-400 ms search) and the configured delay -- the autopilot's when the log
     records it and ``gps.delay_auto``, else ``gps.delay_s`` -- lies outside the fit's
     95 % likelihood interval (delta NLL over :data:`LR_95`); else the configured one."""
-    from ..pipeline.profile import log_specific
+    from ..pipeline.profile import configured_gps_delay
 
     p = (params or FilterParams()).validate()
-    configured = float(log_specific(p, log).gps.delay_s)
-    auto = p.gps.delay_auto and log.meta.get("autopilot_gps_delay_s") is not None
+    configured, auto = configured_gps_delay(p, log.meta.get("autopilot_gps_delay_s"))
     src = "the autopilot's" if auto else "the parameters'"
     kept = f"kept {src} {1e3 * configured:.0f} ms"
     try:
@@ -1131,8 +1130,8 @@ def choose_gps_delay(log: SensorLog, params: FilterParams | None = None, jobs: i
         return DelayChoice(configured, configured, src, empty, False, math.nan,
                            f"GPS delay: no filter run of the fit succeeded; {kept}")
     if not math.isfinite(prof.sigma_s) or prof.at_edge:
-        why = (f"best at {1e3 * prof.best_s:.0f} ms, an end of the 0-400 ms search" if prof.at_edge
-               else "flat likelihood")
+        why = (f"best at {1e3 * prof.best_s:.0f} ms, an end of the {1e3 * prof.delays_s[0]:.0f}-"
+               f"{1e3 * prof.delays_s[-1]:.0f} ms search" if prof.at_edge else "flat likelihood")
         return DelayChoice(configured, configured, src, prof, False, math.nan,
                            f"GPS delay: this log does not determine it ({why}); {kept}")
     f = np.where(np.isfinite(prof.nll), prof.nll, np.nanmax(prof.nll))
