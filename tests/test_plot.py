@@ -51,7 +51,9 @@ def _read_png(path: Path) -> np.ndarray:
     img = mpimg.imread(path)
     assert img.ndim == 3 and img.shape[2] in (3, 4)
     # not a blank page: plenty of distinct pixel values
-    assert np.unique(img[..., :3].reshape(-1, 3), axis=0).shape[0] > 50
+    rgb = img[..., :3] if img.dtype == np.uint8 else np.round(img[..., :3] * 255.0).astype(np.uint8)
+    packed = (rgb[..., 0].astype(np.uint32) << 16) | (rgb[..., 1].astype(np.uint32) << 8) | rgb[..., 2]
+    assert np.unique(packed).size > 50  # one integer per colour (np.unique on rows is slow)
     return img
 
 
