@@ -23,15 +23,20 @@ def pytest_configure(config: pytest.Config) -> None:
     """Fill the numba cache once, before the xdist workers start (see ``_warm.py``)."""
     if hasattr(config, "workerinput") or os.environ.get("STRAPNAV_NO_NUMBA") or os.environ.get("STRAPNAV_NO_WARM"):
         return  # a worker (the controller warmed up), or nothing to compile
+    import tempfile
+
     t0 = time.monotonic()
-    # the installed strapnav, as the tests import it
-    procs = [subprocess.Popen([sys.executable, str(ROOT / "tests" / "_warm.py"), part],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-             for part in ("kernel", "engine")]
-    for p in procs:
-        out, _ = p.communicate()
-        if p.returncode != 0:  # the tests that compile will show the error where it matters
-            print(f"strapnav warm-up {p.args[-1]} failed:\n{out}", file=sys.stderr)
+    with tempfile.TemporaryDirectory() as tmp:
+        mark = str(Path(tmp) / "fuse-compiled")  # the engine part's signal to the kernel part
+        # the installed strapnav, as the tests import it
+        procs = [subprocess.Popen([sys.executable, str(ROOT / "tests" / "_warm.py"), part, mark],
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                 for part in ("engine", "kernel")]
+        for p in procs:  # the engine part first: should it fail, the kernel part must not wait
+            out, _ = p.communicate()
+            if p.returncode != 0:  # the tests that compile will show the error where it matters
+                print(f"strapnav warm-up {p.args[-2]} failed:\n{out}", file=sys.stderr)
+                Path(mark).touch()
     dt = time.monotonic() - t0
     if dt > 20.0:
         print(f"\nstrapnav: compiled the numba kernels into the cache in {dt:.0f} s", file=sys.stderr)

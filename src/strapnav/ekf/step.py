@@ -524,7 +524,7 @@ def flush(x: np.ndarray, P: np.ndarray, w: np.ndarray, p: np.ndarray, smooth: bo
     w[W_COV_ACC] = 0.0
 
 
-@jit_inline
+@jit
 def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_t: np.ndarray,
              hist_x: np.ndarray, t_us: int, dt: float, gyro: np.ndarray, accel: np.ndarray,
              p: np.ndarray, smooth: bool, phi_acc: np.ndarray) -> None:
@@ -594,7 +594,7 @@ def violent(gyro: np.ndarray, accel: np.ndarray, p: np.ndarray) -> bool:
     return g2 > p[P_VIOLENT_GYRO] ** 2 or a2 > p[P_VIOLENT_ACCEL] ** 2
 
 
-@jit_inline
+@jit
 def fuse(
     x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_t: np.ndarray, hist_x: np.ndarray,
     t_us: int, kind: int, t_valid: int, z_in: np.ndarray, r_in: np.ndarray, dim: int,
