@@ -269,8 +269,10 @@ def test_unwritable_output_proc(tmp_path: Path) -> None:
 
 def test_unwritable_plot(tmp_path: Path) -> None:
     res = run_cli_in_process("replay", "-q", "-o", str(tmp_path / "x.csv"), "--plot", "/proc/xyz.png")
-    # the CSV is written first ("wrote ..." on stdout); the failed plot is one line on stderr
+    # refused before the log is read: nothing is computed that the failed plot would lose
     assert_one_line_error(res, "/proc/xyz.png")
+    assert "cannot write in /proc" in res.stderr
+    assert not (tmp_path / "x.csv").exists()
 
 
 @pytest.mark.parametrize("where", ["file", "proc"])
@@ -281,7 +283,23 @@ def test_unwritable_output_directory(tmp_path: Path, where: str) -> None:
         out = str(tmp_path / "afile" / "x.csv")  # parent is a regular file
     else:
         out = "/proc/strapnav_no_such_dir/x.csv"  # cannot mkdir in /proc
-    assert_one_line_error(run_cli_in_process("replay", "-o", out), "x.csv")
+    res = run_cli_in_process("replay", "-o", out)
+    assert_one_line_error(res, "x.csv")
+    assert "solution:" not in res.stderr  # refused before the work (no summary)
+
+
+@pytest.mark.parametrize("argv", [
+    ("report", "DEMO", "-o", "/proc/strapnav.html"),
+    ("export", "DEMO", "--kml", "/proc/strapnav.kml"),
+    ("tune", "DEMO", "-o", "/proc/strapnav.toml"),
+    ("sim", "-o", "/proc/strapnav.tlog"),
+    ("allan", "DEMO", "--plot", "/proc/strapnav.png"),
+], ids=lambda a: a[0])
+def test_every_command_refuses_an_unwritable_output_before_the_work(argv: tuple[str, ...]) -> None:
+    """A file that cannot be created in an existing folder (/proc) is refused up front, in
+    one line, not after minutes of tuning or filtering whose result would then be lost."""
+    res = run_cli_in_process(*(str(DEMO) if a == "DEMO" else a for a in argv))
+    assert_one_line_error(res, "cannot write in /proc")
 
 
 # -- help and usage ------------------------------------------------------------------------

@@ -273,6 +273,9 @@ def run_batch(inputs: Iterable[str | Path], outdir: str | Path, opts: BatchOptio
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"-o {out}: cannot create folder ({exc.strerror})") from None
+    from .paths import check_writable
+
+    check_writable([("-o", out / "summary.csv")])  # before the first log, not after the last
     suffix = ".parquet" if opts.out_format == "parquet" else ".csv"
     names = output_names(logs, suffix)
     inputs_resolved = {p.resolve() for p in logs}

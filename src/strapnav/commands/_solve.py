@@ -51,6 +51,9 @@ def check_output(path: str, log_path: str, suffixes: tuple[str, ...], option: st
         raise InputError(f"{option} {path}: expected a {' or '.join(suffixes)} file name")
     if p.exists() and p.resolve() == Path(log_path).resolve():
         raise InputError(f"{option} {path}: refusing to overwrite the input log")
+    from ..paths import check_writable
+
+    check_writable([(option, p)])
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
