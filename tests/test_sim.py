@@ -622,3 +622,30 @@ def test_multirotor_thrust_along_body_z(short_multirotor):  # noqa: ANN001
     flying = tau > 19.0  # after the ground tilt has faded
     assert np.abs(tr.specific_force[flying, :2]).max() < 1e-9
     assert tr.specific_force[flying, 2].max() < -7.0
+
+
+def test_step_profiles_windowed_sums_are_the_plain_sums_bit_for_bit() -> None:
+    """StepProfile evaluates each smooth step only over its own span on (sorted) arrays of
+    64 samples or more; the result must be the plain all-samples sums' to the last bit,
+    for sorted, shuffled and 2-D times, every derivative and the integral (a short array
+    takes the plain loops: the reference here, 50 samples at a time)."""
+    from strapnav.sim.profiles import StepProfile
+
+    rng = np.random.default_rng(4)
+    prof = StepProfile(x0=-0.7)
+    for _ in range(40):
+        prof.add(float(rng.uniform(0, 290)), float(rng.uniform(0.05, 12.0)), float(rng.normal(0, 3)))
+    t = np.concatenate([np.linspace(0.0, 300.0, 1501), np.full(7, 150.0), [0.0, 300.0]])
+    t.sort()
+    shuffled = rng.permutation(t)
+    nodes = t[::5, None] + np.linspace(-0.3, 0.3, 10)[None, :]  # rows overlap: not sorted when flat
+    for times in (t, shuffled, nodes):
+        flat = times.reshape(-1)
+        for fn in ([lambda x, d=d: prof(x, d) for d in range(5)] + [prof.integral]):
+            ref = np.concatenate([fn(flat[i:i + 50]) for i in range(0, flat.size, 50)])
+            got = fn(times)
+            assert got.shape == times.shape
+            assert got.reshape(-1).tobytes() == ref.tobytes()
+    with_nan = t.copy()
+    with_nan[100] = np.nan  # NaN takes the plain loops, whose value it always had
+    assert prof(with_nan)[100] == prof(np.array([np.nan]))[0]

@@ -17,6 +17,7 @@ rate ``2.461 dx / T``. ``integral_0^1 S = 1/2``: after a velocity step of ``dv``
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -74,6 +75,9 @@ class StepProfile:
     def __call__(self, t: ArrayLike, deriv: int = 0) -> NDArray[np.float64]:
         """Value (``deriv`` = 0) or ``deriv``-th time derivative at times ``t`` [s]."""
         t = np.asarray(t, dtype=np.float64)
+        fast = _on_sorted(t, lambda ts: self._call_sorted(ts, deriv)) if t.size >= _FAST_MIN else None
+        if fast is not None:
+            return fast
         out = np.full(t.shape, self.x0 if deriv == 0 else 0.0)
         for ts, dur, dx in self.steps:
             if deriv == 0:
@@ -85,13 +89,74 @@ class StepProfile:
     def integral(self, t: ArrayLike) -> NDArray[np.float64]:
         """``integral_0^t x(s) ds`` (exact)."""
         t = np.asarray(t, dtype=np.float64)
+        fast = _on_sorted(t, self._integral_sorted) if t.size >= _FAST_MIN else None
+        if fast is not None:
+            return fast
         out = self.x0 * t
         for ts, dur, dx in self.steps:
-            u = (t - ts) / dur
-            inside = (u > 0.0) & (u < 1.0)
-            j = np.zeros_like(u)
-            j[inside] = P.polyval(u[inside], _S_INT)
-            after = u >= 1.0
-            j[after] = 0.5 + (u[after] - 1.0)
-            out = out + dx * dur * j
+            out = out + dx * dur * _integral_unit((t - ts) / dur)
         return out
+
+    # The same sums on non-decreasing 1-D times, each step's polynomial evaluated only on
+    # its own span (:func:`_window`): element by element the very operations of the loops
+    # above (so the same bits), without a dozen passes over every sample per step.
+    def _call_sorted(self, t: NDArray[np.float64], deriv: int) -> NDArray[np.float64]:
+        out = np.full(t.shape, self.x0 if deriv == 0 else 0.0)
+        for ts, dur, dx in self.steps:
+            c = dx if deriv == 0 else dx / dur**deriv
+            i0, i1 = _window(t, ts, dur)
+            out[:i0] += c * 0.0
+            out[i0:i1] += c * smoothstep((t[i0:i1] - ts) / dur, deriv)
+            out[i1:] += c * (1.0 if deriv == 0 else 0.0)
+        return out
+
+    def _integral_sorted(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
+        out = self.x0 * t
+        for ts, dur, dx in self.steps:
+            c = dx * dur
+            i0, i1 = _window(t, ts, dur)
+            out[:i0] += c * 0.0
+            out[i0:i1] += c * _integral_unit((t[i0:i1] - ts) / dur)
+            out[i1:] += c * (0.5 + ((t[i1:] - ts) / dur - 1.0))
+        return out
+
+
+#: below this many samples the plain loops are as fast
+_FAST_MIN = 64
+
+
+def _on_sorted(t: NDArray[np.float64],
+               fn: Callable[[NDArray[np.float64]], NDArray[np.float64]]) -> NDArray[np.float64] | None:
+    """``fn`` (elementwise in its times, which it needs non-decreasing and 1-D) applied to
+    ``t`` of any shape and order: sorted first when it is not (a time grid is; the
+    quadrature nodes of a fixed-wing position are not), the results put back in place.
+    None when ``t`` holds NaN (the plain loops give it the value they always did)."""
+    flat = t.reshape(-1)
+    if bool(np.all(flat[1:] >= flat[:-1])):
+        return fn(flat).reshape(t.shape)
+    if np.isnan(flat).any():
+        return None
+    order = np.argsort(flat, kind="stable")
+    out = np.empty(flat.shape)
+    out[order] = fn(flat[order])
+    return out.reshape(t.shape)
+
+
+def _integral_unit(u: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``integral_0^u S``: 0 before the step, 1/2 + (u - 1) after it."""
+    inside = (u > 0.0) & (u < 1.0)
+    j = np.zeros_like(u)
+    j[inside] = P.polyval(u[inside], _S_INT)
+    after = u >= 1.0
+    j[after] = 0.5 + (u[after] - 1.0)
+    return j
+
+
+def _window(flat: NDArray[np.float64], ts: float, dur: float) -> tuple[int, int]:
+    """``[i0, i1)`` of sorted ``flat``: the samples that may lie in a step's span
+    ``(ts, ts + dur)`` (a 600-s 200-Hz flight simulates 2-3x faster for it). Before
+    ``i0`` the step's ``u = (t - ts) / dur`` is negative; from ``i1`` on it is >= 1 however
+    the division rounds (the margin is far above rounding at any time of day)."""
+    i0 = int(np.searchsorted(flat, ts, side="left"))
+    end = ts + dur * (1.0 + 1e-9) + 1e-12 * abs(ts)
+    return i0, int(np.searchsorted(flat, end, side="right"))
