@@ -86,9 +86,12 @@ def compile_without_fuse() -> None:
 def kernel(mark: str | None = None) -> None:
     from strapnav.params import FilterParams
     from strapnav.pipeline import replay
+    from strapnav.pipeline.replay import align_log
     from strapnav.sim import simulate
 
     compile_without_fuse()
+    nomag = simulate("multirotor", seed=0, duration_s=20.0, imu_rate_hz=50.0, with_mag=False).log
+    align_log(nomag, FilterParams())  # no magnetometer: the aligner's EKF-GSF, called from Python
     if mark is not None:  # the engine part compiles fuse into the cache meanwhile
         t_end = time.monotonic() + 600.0
         while not os.path.exists(mark) and time.monotonic() < t_end:
@@ -96,8 +99,7 @@ def kernel(mark: str | None = None) -> None:
     log = simulate("multirotor", seed=0, duration_s=20.0, imu_rate_hz=50.0).log
     replay(log, FilterParams(), rate_hz=1.0)
     replay(log, FilterParams(), rate_hz=1.0, smooth=True)
-    # no magnetometer: the aligner's EKF-GSF, called from Python
-    replay(simulate("multirotor", seed=0, duration_s=20.0, imu_rate_hz=50.0, with_mag=False).log)
+    replay(nomag)
 
 
 def feed(nav: Any, log: Any, after_imu: Callable[[int], None] | None = None) -> None:
