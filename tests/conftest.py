@@ -45,6 +45,8 @@ def pytest_configure(config: pytest.Config) -> None:
 #: Modules that hold the suite's longest tests (10-25 s each on a 2-core machine, most of
 #: it CPU), run first so that no worker is left with one of them at the end while the
 #: other has nothing to do. Order within a module, and of every other module, is kept.
+#: (pyproject's ``--dist worksteal`` does the rest: an idle worker takes tests queued on
+#: the other; with xdist's default ``load`` one worker finished 18 s before the other.)
 RUN_FIRST = ("test_tune.py", "test_nees.py", "test_live.py", "test_batch.py", "test_tune_gps.py")
 
 
