@@ -11,8 +11,11 @@ filterpy engine and the replay kernel call it, so it is compiled once:
 * ``engine`` compiles ``fuse`` first, touches ``MARK``, then runs the filterpy engine on
   a short flight (loading ``fuse`` and the IMU step from the cache);
 * ``kernel`` meanwhile compiles what does not need ``fuse`` (the IMU step, the
-  smoother's backward pass, the DataFlash scanners), waits for ``MARK``, then runs the
-  replay kernel, which links the cached ``fuse``.
+  smoother's backward pass, the DataFlash scanners, the no-magnetometer aligner), waits
+  for ``MARK``, then runs the replay kernel, which links the cached ``fuse``.
+
+``tests/test_engine_kernel.py`` checks that the dummy arguments have the types the
+engine and the kernel pass (else ``fuse`` would be compiled twice, silently).
 
 Without ``MARK`` (run by hand) ``kernel`` does not wait. With a warm cache each part
 takes a few seconds (import and load).
@@ -59,7 +62,6 @@ def compile_without_fuse() -> None:
     """The kernels that do not call ``fuse``: the IMU step and an output row (through the
     engine's constructor), the smoother's backward pass, the DataFlash scanners."""
     import tempfile
-    from pathlib import Path
 
     import numpy as np
 

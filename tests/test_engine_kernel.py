@@ -45,6 +45,29 @@ def test_filterpy_engine_matches_kernel() -> None:
     np.testing.assert_array_equal(ik.accepted[sel], jf.accepted[jf.used])
 
 
+def test_the_warm_up_compiles_the_step_the_engine_calls() -> None:
+    """The test warm-up (tests/_warm.py) compiles ``fuse`` ahead of the filterpy engine
+    and the replay kernel from dummy arguments; they must have the engine's types, or
+    every fresh checkout compiles ``fuse`` (20 s) twice. Both steps end with one
+    signature. (The kernel's calls, compiled into the cached kernel, do not show up in
+    ``signatures``: that they match too was measured, the cold kernel compile falling from
+    36 to 10 s with ``fuse`` in the cache.)"""
+    from strapnav._jit import HAVE_NUMBA
+    from strapnav.ekf.step import fuse, imu_step
+
+    if not HAVE_NUMBA:
+        pytest.skip("numba not in use (STRAPNAV_NO_NUMBA)")
+    import _warm
+
+    _warm.compile_fuse()
+    r = simulate("multirotor", seed=2, duration_s=20.0, imu_rate_hz=50.0)
+    k = replay(r.log, FilterParams(), engine="kernel")
+    f = replay(r.log, FilterParams(), engine="filterpy")
+    assert len(k) == len(f) > 10
+    assert len(fuse.signatures) == 1, fuse.signatures
+    assert len(imu_step.signatures) == 1, imu_step.signatures
+
+
 def test_engine_is_a_filterpy_ekf() -> None:
     from filterpy.kalman import ExtendedKalmanFilter
 
