@@ -268,12 +268,16 @@ CONVERTED_TYPES = frozenset(_CONVERTERS)
 
 
 def _finite_within(vals: tuple[float, ...], limit: float) -> bool:
-    return all(math.isfinite(v) and abs(v) <= limit for v in vals)
+    """Every value finite and within +-``limit`` (finite): NaN and inf fail the comparison."""
+    for v in vals:
+        if not abs(v) <= limit:
+            return False
+    return True
 
 
 def _row_ok(key: str, row: tuple[float, ...]) -> bool:
     """A row's measurement is finite and plausible (limits: :mod:`strapnav.sensors`)."""
-    kind = key.split(":", 1)[0]
+    kind = key.partition(":")[0]
     if kind == "IMU":
         return (_finite_within(row[0:3], ACCEL_MAX) and _finite_within(row[3:6], GYRO_MAX)
                 and not math.isinf(row[6]))
