@@ -302,6 +302,14 @@ def test_every_command_refuses_an_unwritable_output_before_the_work(argv: tuple[
     assert_one_line_error(res, "cannot write in /proc")
 
 
+def test_an_existing_device_is_a_writable_output(tmp_path: Path) -> None:
+    """The up-front check does not probe /dev for a new file when the output exists
+    (``-o /dev/null``, ``/dev/stdout``): it is opened in place."""
+    res = run_cli_in_process("sim", "-o", "/dev/null", "--truth", str(tmp_path / "t.csv"), "--duration", "5")
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "t.csv").stat().st_size > 100
+
+
 # -- help and usage ------------------------------------------------------------------------
 
 

@@ -43,15 +43,20 @@ def refuse_overwrite(inputs: Iterable[tuple[str, str | os.PathLike[str] | None]]
 
 def check_writable(outputs: Iterable[tuple[str, str | os.PathLike[str] | None]]) -> None:
     """Raise :class:`InputError` (one line) for an output that could not be written, before
-    any work is done: its folder, or the nearest folder above it that exists, must be a
-    folder where a file can be created (probed with a temporary file, removed at once;
-    no folder is created here). ``outputs`` as for :func:`refuse_overwrite`."""
+    any work is done. An existing file (or device: ``/dev/stdout``) must be writable; for
+    a new one, its folder, or the nearest folder above it that exists, must be a folder
+    where a file can be created (probed with a temporary file, removed at once; no folder
+    is created here). ``outputs`` as for :func:`refuse_overwrite`."""
     for what, path in outputs:
         if not path:
             continue
         p = Path(path)
         if p.is_dir():
             raise InputError(f"{what} {p}: is a folder; give a file name")
+        if p.exists():  # opened in place (a file to replace, /dev/stdout): its own permission
+            if not os.access(p, os.W_OK):
+                raise InputError(f"{what} {p}: cannot write to it (permission denied)")
+            continue
         d = p.parent
         while not d.exists() and d != d.parent:
             d = d.parent
