@@ -302,9 +302,25 @@ def test_every_command_refuses_an_unwritable_output_before_the_work(argv: tuple[
     assert_one_line_error(res, "cannot write in /proc")
 
 
-def test_an_existing_device_is_a_writable_output(tmp_path: Path) -> None:
-    """The up-front check does not probe /dev for a new file when the output exists
-    (``-o /dev/null``, ``/dev/stdout``): it is opened in place."""
+def test_an_existing_output_is_checked_itself_not_its_folder(tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """The up-front check probes the folder only for a file still to be created: an
+    existing output (a file to replace, ``/dev/null``, ``/dev/stdout``) is opened in place,
+    so a folder where this user cannot create files (``/dev``) must not refuse it. The
+    folder probe is made to fail here as it would for a non-root user."""
+    import strapnav.paths as paths
+    from strapnav.errors import InputError
+
+    def no_new_files(*args: object, **kwargs: object) -> None:
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(paths.tempfile, "TemporaryFile", no_new_files)
+    existing = tmp_path / "old.csv"
+    existing.write_text("x")
+    paths.check_writable([("-o", existing), ("-o", "/dev/null")])  # no error
+    with pytest.raises(InputError, match="cannot write in"):
+        paths.check_writable([("-o", tmp_path / "new.csv")])
+    monkeypatch.undo()
     res = run_cli_in_process("sim", "-o", "/dev/null", "--truth", str(tmp_path / "t.csv"), "--duration", "5")
     assert res.returncode == 0, res.stderr
     assert (tmp_path / "t.csv").stat().st_size > 100
