@@ -10,14 +10,25 @@ Where numba cannot write its cache next to the sources or in the user's cache fo
 ("cannot cache function ...: no locator available"). Then the cache goes to a private
 folder under the system temp dir (``$TMPDIR/strapnav-numba-<uid>``); when even that is
 impossible the kernels are compiled for this run only. Either is said once on stderr.
+
+numba keys a cached function on its own source file only, so a compiled function that
+calls one in another module, or reads its constants, would load its stale cached code
+after that module changed (an edited ``aiding/baro.py`` left both the replay kernel and
+the filterpy engine running the old measurement). strapnav's functions are therefore
+cached under a stamp of every module with compiled code and every strapnav module those
+import (:func:`compiled_sources`): a change to any of them recompiles them all.
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
+import re
 import sys
 import tempfile
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -34,6 +45,94 @@ except ImportError:  # pragma: no cover
 
 #: None while numba caches where it likes; else the temp folder the cache went to ("" = nowhere)
 _FALLBACK: str | None = None
+
+_PACKAGE = Path(__file__).resolve().parent
+
+
+_IMPORT = re.compile(r"^from[ \t]+(\.*)([\w.]*)[ \t]+import[ \t]+\(?([\w, \t]*)", re.M)
+_COMPILED = re.compile(r"^@jit|njit_cached\(", re.M)
+
+
+def _imported_modules(path: Path, root: Path) -> set[Path]:
+    """The modules of the package at ``root`` that module ``path`` imports at module level
+    (``from`` imports, relative or by the package's name: the only kind this package
+    uses). Imports inside functions are left out: compiled code sees only module globals."""
+    package = list(path.relative_to(root.parent).parts[:-1])  # the module's package
+    out: set[Path] = set()
+    for dots, module, names in _IMPORT.findall(path.read_text(encoding="utf-8")):
+        if dots:
+            base = package[: len(package) - len(dots) + 1] + (module.split(".") if module else [])
+        elif module.split(".")[0] == root.name:
+            base = module.split(".")
+        else:
+            continue
+        for mod in [base] + [base + [n.strip()] for n in names.split(",") if n.strip()]:
+            f = root.parent.joinpath(*mod)
+            for cand in (f / "__init__.py", f.with_suffix(".py")):
+                if cand.is_file():
+                    out.add(cand)
+                    break
+    return out
+
+
+def compiled_sources(root: Path = _PACKAGE) -> list[Path]:
+    """The modules of the package at ``root`` that define compiled functions (``@jit``,
+    ``njit_cached(...)``) and every module of the package they import, directly or not:
+    the sources a compiled function's machine code can depend on."""
+    todo = [f for f in root.rglob("*.py") if f.name != "_jit.py" and _COMPILED.search(f.read_text(encoding="utf-8"))]
+    seen = set(todo)
+    while todo:
+        for g in _imported_modules(todo.pop(), root):
+            if g not in seen:
+                seen.add(g)
+                todo.append(g)
+    return sorted(seen)
+
+
+@functools.cache
+def package_stamp(root: Path = _PACKAGE) -> str:
+    """sha256 over the names and contents of :func:`compiled_sources`."""
+    h = hashlib.sha256()
+    for f in compiled_sources(root):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def _install_package_stamp() -> None:
+    """Put a locator before each of numba's file-backed ones in its list that caches
+    strapnav's functions as that one does, but stamped with :func:`package_stamp` too.
+    Where numba's cache internals are not what this expects, numba's own per-file stamps
+    stay."""
+    try:
+        from numba.core import caching as nc
+
+        bases = (nc.UserProvidedCacheLocator, nc.InTreeCacheLocator, nc.UserWideCacheLocator)
+        locators = nc.CacheImpl._locator_classes
+    except (ImportError, AttributeError):  # pragma: no cover - another numba
+        return
+    if any(getattr(c, "_strapnav", False) for c in locators):
+        return
+    prefix = str(_PACKAGE) + os.sep
+
+    def stamped(base: type) -> type:
+        class Locator(base):  # type: ignore[misc, valid-type]
+            _strapnav = True
+
+            @classmethod
+            def from_function(cls, py_func: Any, py_file: str) -> Any:
+                if not os.path.realpath(py_file).startswith(prefix):
+                    return None  # not strapnav's: numba's own locators
+                return super().from_function(py_func, py_file)
+
+            def get_source_stamp(self) -> Any:
+                return (super().get_source_stamp(), package_stamp())
+
+        Locator.__name__ = Locator.__qualname__ = f"Strapnav{base.__name__}"
+        return Locator
+
+    # each before the numba locator it extends, where that one is in the list (functions
+    # from elsewhere still find numba's own)
+    locators[:] = [c for base in locators for c in ((stamped(base), base) if base in bases else (base,))]
 
 
 def _say(text: str) -> None:
@@ -61,6 +160,7 @@ def njit_cached(func: F, **options: Any) -> F:
     global _FALLBACK
     import numba as nb  # also when STRAPNAV_NO_NUMBA is set: a caller that asks wants it compiled
 
+    _install_package_stamp()
     if _FALLBACK == "":  # no cache anywhere: do not try again for every function
         return nb.njit(cache=False, **options)(func)  # type: ignore[return-value]
     try:
