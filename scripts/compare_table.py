@@ -278,12 +278,10 @@ def delay_lines(rows: list[Row]) -> list[str]:
         if ch is None:
             continue
         prof = ch.profile
-        fit = (f"{1e3 * prof.best_s:.0f} ({1e3 * prof.sigma_s:.0f})" if np.isfinite(prof.sigma_s) and not prof.at_edge
-               else "not determined")
+        fit = f"{1e3 * prof.best_s:.0f} ({1e3 * prof.sigma_s:.0f})" if prof.determined else "not determined"
         dn = f"{ch.delta_nll:.1f}" if np.isfinite(ch.delta_nll) else "-"
         use = f"{1e3 * ch.delay_s:.0f} ms ({'fitted' if ch.fitted else 'configured'})"
-
-        who = "autopilot" if "autopilot" in ch.source else "parameters"
+        who = "autopilot" if ch.from_autopilot else "parameters"
         out.append(f"| {r.name} | {1e3 * ch.configured_s:.0f} ({who}) | {fit} | {dn} | {use} "
                    f"| {_moved(r, 'horiz_m')} | {_moved(r, 'yaw_deg')} |")
     return out

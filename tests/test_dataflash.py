@@ -475,7 +475,9 @@ def test_autopilot_gps_delay_from_params_and_messages(params: dict, messages: li
     from strapnav.io.ardupilot import autopilot_gps_delay
 
     got = autopilot_gps_delay(params, messages)
-    if expected is None or isinstance(expected, tuple):
-        assert got == (pytest.approx(expected[0]), expected[1]) if expected else got is None
-    else:
+    if expected is None:
+        assert got is None
+    elif isinstance(expected, tuple):
+        assert got == (pytest.approx(expected[0]), expected[1])
+    else:  # the driver's lag: the source names the receiver
         assert got is not None and got[0] == pytest.approx(expected) and "u-blox" in got[1]

@@ -53,13 +53,14 @@ _IMPORT = re.compile(r"^from[ \t]+(\.*)([\w.]*)[ \t]+import[ \t]+\(?([\w, \t]*)"
 _COMPILED = re.compile(r"^@jit|njit_cached\(", re.M)
 
 
-def _imported_modules(path: Path, root: Path) -> set[Path]:
-    """The modules of the package at ``root`` that module ``path`` imports at module level
-    (``from`` imports, relative or by the package's name: the only kind this package
-    uses). Imports inside functions are left out: compiled code sees only module globals."""
+def _imported_modules(path: Path, text: str, root: Path, modules: dict[Path, str]) -> set[Path]:
+    """The modules (keys of ``modules``) that module ``path`` (source ``text``) imports at
+    module level (``from`` imports, relative or by the package's name: the only kind this
+    package uses). Imports inside functions are left out: compiled code sees only module
+    globals."""
     package = list(path.relative_to(root.parent).parts[:-1])  # the module's package
     out: set[Path] = set()
-    for dots, module, names in _IMPORT.findall(path.read_text(encoding="utf-8")):
+    for dots, module, names in _IMPORT.findall(text):
         if dots:
             base = package[: len(package) - len(dots) + 1] + (module.split(".") if module else [])
         elif module.split(".")[0] == root.name:
@@ -69,32 +70,39 @@ def _imported_modules(path: Path, root: Path) -> set[Path]:
         for mod in [base] + [base + [n.strip()] for n in names.split(",") if n.strip()]:
             f = root.parent.joinpath(*mod)
             for cand in (f / "__init__.py", f.with_suffix(".py")):
-                if cand.is_file():
+                if cand in modules:
                     out.add(cand)
                     break
     return out
+
+
+def _compiled_texts(root: Path) -> dict[Path, str]:
+    """:func:`compiled_sources` with their sources, each file read once."""
+    texts = {f: f.read_text(encoding="utf-8") for f in root.rglob("*.py")}
+    todo = [f for f, text in texts.items() if f.name != "_jit.py" and _COMPILED.search(text)]
+    seen = set(todo)
+    while todo:
+        f = todo.pop()
+        for g in _imported_modules(f, texts[f], root, texts):
+            if g not in seen:
+                seen.add(g)
+                todo.append(g)
+    return {f: texts[f] for f in sorted(seen)}
 
 
 def compiled_sources(root: Path = _PACKAGE) -> list[Path]:
     """The modules of the package at ``root`` that define compiled functions (``@jit``,
     ``njit_cached(...)``) and every module of the package they import, directly or not:
     the sources a compiled function's machine code can depend on."""
-    todo = [f for f in root.rglob("*.py") if f.name != "_jit.py" and _COMPILED.search(f.read_text(encoding="utf-8"))]
-    seen = set(todo)
-    while todo:
-        for g in _imported_modules(todo.pop(), root):
-            if g not in seen:
-                seen.add(g)
-                todo.append(g)
-    return sorted(seen)
+    return list(_compiled_texts(root))
 
 
 @functools.cache
 def package_stamp(root: Path = _PACKAGE) -> str:
     """sha256 over the names and contents of :func:`compiled_sources`."""
     h = hashlib.sha256()
-    for f in compiled_sources(root):
-        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    for f, text in _compiled_texts(root).items():
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + text.encode() + b"\0")
     return h.hexdigest()
 
 

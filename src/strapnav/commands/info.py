@@ -96,6 +96,7 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
                                  + ("the barometer agrees, so replay removes it (gps.vel_down_bias_auto)" if removed
                                     else "not confirmed by a barometer, so replay leaves it in; "
                                     "gps.vel_down_bias or gps.vel_vertical_ratio handle it"))
+        default_delay = f"{FilterParams().gps.delay_s:g}"
         d = meta.get("autopilot_gps_delay_s")
         dl = meta.get("autopilot_gps_delay_link_s")
         src = meta.get("autopilot_gps_delay_param")
@@ -103,9 +104,9 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
             said = f"{1e3 * d:.0f} ms, the autopilot's ({src}; replay uses it)"
         elif isinstance(dl, float):
             said = (f"{1e3 * dl:.0f} ms, the autopilot's ({src}), not applied to a telemetry log (replay "
-                    "uses gps.delay_s, 0, as live does; give --gps-delay)")
+                    f"uses gps.delay_s, {default_delay}, as live does; give --gps-delay)")
         else:
-            said = "not in the log (replay uses gps.delay_s, 0)"
+            said = f"not in the log (replay uses gps.delay_s, {default_delay})"
         lines.append(f"  GPS delay: {said}; replay --gps-delay auto fits it to this log")
         alt_ref = meta.get("gps_alt_ref", g.alt_ref)
         lines.append(f"  altitude reference (alt_m in the output): {alt_ref}")

@@ -115,6 +115,7 @@ _U32 = 1 << 32
 
 MAV_AUTOPILOT_INVALID = 8
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+MAV_AUTOPILOT_PX4 = 12
 MAV_TYPE_GCS = 6
 # types that are not vehicles (GCS, onboard controller, gimbal, ADSB, camera, radio...)
 _NON_VEHICLE_TYPES = {6, 18, 26, 27, 30, 31, 32, 33, 34, 35, 36}
@@ -1048,8 +1049,8 @@ class _Builder:
             meta["params"] = dict(self.s.params)
             ap = self.s.heartbeat[1] if self.s.heartbeat else None
             # PX4 sends integer parameters bytewise in the float: only its float EKF2_GPS_DELAY is read
-            delay = (autopilot_gps_delay(self.s.params, self.s.statustext) if ap == 3  # ARDUPILOTMEGA
-                     else px4_gps_delay(self.s.params) if ap == 12 else None)  # PX4
+            delay = (autopilot_gps_delay(self.s.params, self.s.statustext) if ap == MAV_AUTOPILOT_ARDUPILOTMEGA
+                     else px4_gps_delay(self.s.params) if ap == MAV_AUTOPILOT_PX4 else None)
             if delay is not None:
                 # said by info, not applied: live cannot know it before the parameters
                 # arrive, and a tlog replays as the same stream does live

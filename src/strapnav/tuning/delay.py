@@ -40,6 +40,11 @@ class DelayProfile:
     at_edge: bool  # the grid minimum is at an end of the range: the delay may lie outside
     n_evals: int
 
+    @property
+    def determined(self) -> bool:
+        """The log determines the delay: a curved profile with its minimum inside the range."""
+        return math.isfinite(self.sigma_s) and not self.at_edge
+
     def lines(self) -> list[str]:
         """Short text description (one line per item)."""
         sig = f"{1e3 * self.sigma_s:.1f} ms" if math.isfinite(self.sigma_s) else "undetermined (flat profile)"

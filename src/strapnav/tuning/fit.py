@@ -1104,11 +1104,20 @@ class DelayChoice:
 
     delay_s: float  #: the delay to run with [s]
     configured_s: float  #: the one the run would use otherwise [s]
-    source: str  #: whose that is: "the autopilot's" or "the parameters'"
+    from_autopilot: bool  #: that one is the autopilot's (else the parameters')
     profile: DelayProfile
     fitted: bool  #: ``delay_s`` is the fit's (else the configured one was kept)
     delta_nll: float  #: NLL at the configured delay minus the best (nan: undetermined)
     message: str  #: one line for the user
+
+    @property
+    def source(self) -> str:
+        """Whose the configured delay is, for the user."""
+        return _whose_delay(self.from_autopilot)
+
+
+def _whose_delay(from_autopilot: bool) -> str:
+    return "the autopilot's" if from_autopilot else "the parameters'"
 
 
 def choose_gps_delay(log: SensorLog, params: FilterParams | None = None, jobs: int = 1) -> DelayChoice:
@@ -1121,25 +1130,25 @@ def choose_gps_delay(log: SensorLog, params: FilterParams | None = None, jobs: i
 
     p = (params or FilterParams()).validate()
     configured, auto = configured_gps_delay(p, log.meta.get("autopilot_gps_delay_s"))
-    src = "the autopilot's" if auto else "the parameters'"
+    src = _whose_delay(auto)
     kept = f"kept {src} {1e3 * configured:.0f} ms"
     try:
         prof = estimate_gps_delay(log, p, jobs=jobs)
     except RuntimeError:  # every run of the profile failed; the replay itself will say why
         empty = DelayProfile(np.zeros(0), np.zeros(0), configured, math.nan, math.inf, False, 0)
-        return DelayChoice(configured, configured, src, empty, False, math.nan,
+        return DelayChoice(configured, configured, auto, empty, False, math.nan,
                            f"GPS delay: no filter run of the fit succeeded; {kept}")
-    if not math.isfinite(prof.sigma_s) or prof.at_edge:
+    if not prof.determined:
         why = (f"best at {1e3 * prof.best_s:.0f} ms, an end of the {1e3 * prof.delays_s[0]:.0f}-"
                f"{1e3 * prof.delays_s[-1]:.0f} ms search" if prof.at_edge else "flat likelihood")
-        return DelayChoice(configured, configured, src, prof, False, math.nan,
+        return DelayChoice(configured, configured, auto, prof, False, math.nan,
                            f"GPS delay: this log does not determine it ({why}); {kept}")
     f = np.where(np.isfinite(prof.nll), prof.nll, np.nanmax(prof.nll))
     worse = float(np.interp(configured, prof.delays_s, f) - prof.best_nll)
     found = (f"GPS delay from this log: {1e3 * prof.best_s:.1f} ms (1-sigma {1e3 * prof.sigma_s:.1f} ms, "
              f"{prof.n_evals} filter runs)")
     if worse <= LR_95:  # inside the 95 % likelihood interval: no reason to move
-        return DelayChoice(configured, configured, src, prof, False, worse,
+        return DelayChoice(configured, configured, auto, prof, False, worse,
                            f"{found}; {kept}, within its 95 % interval (delta NLL {worse:.1f})")
-    return DelayChoice(float(prof.best_s), configured, src, prof, True, worse,
+    return DelayChoice(float(prof.best_s), configured, auto, prof, True, worse,
                        f"{found}; {src} {1e3 * configured:.0f} ms is less likely by delta NLL {worse:.1f}")
