@@ -43,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mg.add_argument("--mag-failure", type=float, nargs=2, default=None, metavar=("TIME", "DEG"),
                     help="magnetometer failure: from TIME seconds on the sensor reads as if "
                          "rotated by DEG about body z (a persisting heading step)")  # fmt: skip
+    mg.add_argument("--mag-lag", type=float, default=0.0, metavar="S",
+                    help="magnetometer latency: each sample is stamped S seconds (0-0.5) after "
+                         "the attitude it was taken at, as ArduPilot's compass records are")  # fmt: skip
     mg.add_argument("--wind", type=float, nargs=2, default=None, metavar=("NORTH", "EAST"),
                     help="wind (air-mass velocity) in m/s, fixed wing only; the aircraft crabs "
                          "into it once airborne")  # fmt: skip
@@ -96,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
         with_baro=not args.no_baro,
         errors=errors,
         wind_ne=tuple(args.wind) if args.wind else (0.0, 0.0),
+        mag_lag_s=args.mag_lag,
     )
     try:
         nbytes = res.write_tlog(out)

@@ -447,6 +447,7 @@ def simulate(
     origin_llh: tuple[float, float, float] = DEFAULT_ORIGIN_LLH,
     gps_delay_s: float = 0.0,
     wind_ne: tuple[float, float] = (0.0, 0.0),
+    mag_lag_s: float = 0.0,
 ) -> SimResult:
     """Simulate one flight; see the module docstring for the physics and error models.
 
@@ -464,7 +465,10 @@ def simulate(
     to the air, so its heading differs from its course by the crab angle (on the
     runway it keeps the runway heading; the crab fades in at lift-off). Magnetometer
     errors (hard and soft iron, disturbance, failure) are set in ``errors``
-    (:class:`SimErrors`).
+    (:class:`SimErrors`). ``mag_lag_s`` (0-0.5 s): magnetometer latency, each sample is
+    stamped that long (rounded to whole IMU steps) after the attitude it was taken at,
+    as ArduPilot's compass records are (:data:`strapnav.io.ardupilot.MAG_LAG_S`); the
+    samples whose stamp would fall after the flight are dropped.
     """
     if scenario not in SCENARIOS:
         raise InputError(f"sim: unknown scenario {scenario!r} (choose from {', '.join(SCENARIOS)})")
@@ -476,6 +480,7 @@ def simulate(
     _check("mag rate", mag_rate_hz, 1.0, imu_rate_hz)
     _check("baro rate", baro_rate_hz, 1.0, imu_rate_hz)
     _check("GPS delay", gps_delay_s, 0.0, 2.0)
+    _check("magnetometer lag", mag_lag_s, 0.0, 0.5)
     errors.validate()
     wind = np.asarray(wind_ne, dtype=np.float64)
     if wind.shape != (2,) or not np.all(np.isfinite(wind)) or np.hypot(*wind) > 12.0:
@@ -587,7 +592,9 @@ def simulate(
             # sensor axes turned by +r about body z: it reads Rz(r)^T m_b = C_int1_nv(r) m_b
             mb = _mv(frames.C_int1_nv(rot[im]), mb)
         mb = mb + errors.mag_noise * r_mag.standard_normal((im.size, 3))
-        mag = MagSamples(t_us=t_us[im], field_b=quantize_f32(mb), source="sim")
+        lag = int(round(mag_lag_s * imu_rate_hz))  # in IMU steps
+        keep = im + lag < n
+        mag = MagSamples(t_us=t_us[im[keep] + lag], field_b=quantize_f32(mb[keep]), source="sim")
 
     # ---- barometer --------------------------------------------------------------
     ib = np.arange(0, n, max(1, round(imu_rate_hz / baro_rate_hz)))
@@ -616,6 +623,7 @@ def simulate(
         "errors": asdict(errors),
         "gps_alt_ref": "ellipsoid",
         "gps_delay_s": float(gps_delay_s),
+        "mag_lag_sim_s": float(mag_lag_s),
         "wind_ne": (float(wind[0]), float(wind[1])),
     }
     log = SensorLog(imu=imu, gps=gps, mag=mag, baro=baro, imus=[imu], gpss=[gps],
