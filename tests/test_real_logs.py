@@ -463,17 +463,18 @@ ALD_TUNED = {"imu.accel_noise": 0.08634, "imu.gyro_noise": 0.002395, "imu.accel_
              "imu.gyro_bias_walk": 0.0002224, "imu.accel_motion": 0.0, "imu.gyro_motion": 0.0,
              "gps.pos_scale": 0.001409, "gps.vel_scale": 0.3006, "gps.bias_sigma_h": 0.6247,
              "gps.bias_tau_s": 2490.0, "mag.heading_sigma": 0.02444, "baro.sigma": 0.2342,
-             "gps.delay_s": 0.0333}
+             "gps.delay_s": 0.0333, "mag.delay_s": 0.0647}
 
 
 def test_ald_yaw_within_2_deg_of_ekf2_after_tune() -> None:
     """Issue 9's gate for ALD_0036 (yaw vs NKF1 <= 2 deg RMS over docs/compare.md's
-    window) holds with the parameters ``strapnav tune`` fits on the log: 1.58 deg, 2.83
+    window) holds with the parameters ``strapnav tune`` fits on the log: 1.53 deg, 2.73
     with the defaults. Most of it is the GPS delay: the fit puts it at 33 ms (1-sigma
     2 ms; 220 ms, the autopilot's u-blox lag that replay takes by default, is worse by
     delta NLL 2040), and in a turn a delay error turns the velocity like a heading
-    error. Measured one at a time: the delay alone 2.03 deg, the motion terms at 0 alone
-    2.26. Horizontal position stays within 0.5 m of the autopilot's."""
+    error. Measured one at a time (before the compass lag was compensated): the delay
+    alone 2.03 deg, the motion terms at 0 alone 2.26. Horizontal position stays within
+    0.5 m of the autopilot's. The fit measures the compass lag at 64.7 ms."""
     from strapnav.compare import compare, comparison_window
     from strapnav.io import open_log
     from strapnav.params import FilterParams
@@ -485,6 +486,7 @@ def test_ald_yaw_within_2_deg_of_ekf2_after_tune() -> None:
     for k, v in ALD_TUNED.items():
         p = set_param(p, k, v)
     p.gps.delay_auto = False  # as tune writes it: the fitted delay, not the autopilot's
+    p.mag.delay_auto = False  # and the measured compass lag, not the reader's
     sol = replay(log, p)
     w = comparison_window(sol, log)
     st = compare(sol, log, skip_s=w.skip_s, until_s=w.until_s).stats()

@@ -145,6 +145,14 @@ class MagParams:
     declination_sigma: float = 0.02
     #: fuse heading at most this often: magnetometer errors are correlated in time [Hz]
     max_rate_hz: float = 1.0
+    #: the field a sample holds is this much older than its time stamp [s]; each sample
+    #: is turned forward through the body rotation over that time before it is fused
+    #: (:func:`strapnav.ekf.aiding.mag.compensate_lag`). ``strapnav tune`` measures it
+    #: from the 3-axis innovations (:func:`strapnav.ekf.aiding.mag.measured_lag`)
+    delay_s: float = 0.0
+    #: use the lag the reader reports for the log's magnetometer instead of ``delay_s``
+    #: (ArduPilot DataFlash ``MAG``: :data:`strapnav.io.ardupilot.MAG_LAG_S`)
+    delay_auto: bool = True
     # --- 3-axis fusion (strapnav.ekf.aiding.mag). Defaults follow PX4 EKF2 where it has
     # one (EKF2_MAG_TYPE auto, EKF2_MAG_CHK_STR 0.2 gauss, EKF2_MAG_CHK_INC 20 deg).
     #: fuse the body field as a 3-axis measurement once airborne (heading-only before
@@ -329,6 +337,11 @@ class FilterParams:
         return self
 
 
+#: the longest magnetometer lag a parameter file may set [s]: the compensation turns a
+#: sample through the body rotation at one body rate (the latest IMU sample's), which
+#: is meant for the tens of milliseconds a compass driver's averaging and logging add
+MAX_MAG_DELAY_S = 0.5
+
 _BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto", "delay_auto", "sparse",
                    "fusion_3d", "reset", "max_resets", "zaru", "vel_down_bias_auto"}
 _PROBABILITIES = {"gate_pos", "gate_vel", "gate", "gate_3d", "zaru_gate"}
@@ -387,6 +400,9 @@ def _validate(obj: Any, where: str, prefix: str = "") -> None:
         elif f.name == "vel_down_bias":
             if abs(v) > 5.0:
                 raise InputError(f"{where}: '{name}' must be within +-5 m/s, got {v}")
+        elif name == "mag.delay_s":
+            if not 0.0 <= v <= MAX_MAG_DELAY_S:
+                raise InputError(f"{where}: '{name}' must be within [0, {MAX_MAG_DELAY_S:g}] s, got {v}")
         elif f.name in _MAY_BE_ZERO:
             if v < 0:
                 raise InputError(f"{where}: '{name}' must be >= 0, got {v}")

@@ -108,6 +108,12 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
         else:
             said = f"not in the log (replay uses gps.delay_s, {default_delay})"
         lines.append(f"  GPS delay: {said}; replay --gps-delay auto fits it to this log")
+    if log.mag is not None and len(log.mag):
+        lag = meta.get("mag_lag_s")
+        said = (f"{1e3 * lag:.0f} ms behind its stamps, compensated (the ArduPilot compass record's; "
+                "mag.delay_auto)" if isinstance(lag, float)
+                else f"none known for this log (replay uses mag.delay_s, {FilterParams().mag.delay_s:g})")
+        lines.append(f"  magnetometer lag: {said}; strapnav tune measures it")
         alt_ref = meta.get("gps_alt_ref", g.alt_ref)
         lines.append(f"  altitude reference (alt_m in the output): {alt_ref}")
     if log.reference:

@@ -11,6 +11,17 @@ UBLOX_LAG_S = {"00040005": 0.22, "00040007": 0.22, "00070000": 0.12, "00080000":
                "00190000": 0.12, "000A0000": 0.12, "000A0001": 0.12}
 
 
+#: how much older than its time stamp the field in an ArduPilot DataFlash ``MAG`` record
+#: is [s]. The driver averages the samples it gathered since its last read, and the
+#: record is stamped when it is written. Measured by
+#: :func:`strapnav.ekf.aiding.mag.measured_lag` (the 3-axis innovations against the body
+#: rate, replayed without compensation) on the four shared real ArduPilot logs with a
+#: compass: 35 ms (ERLE copter), 44 ms (DKLA), 50 ms (PFC), 64 ms (ALD_0036).
+#: ArduPilot's own EKF2 and EKF3 fuse the compass 60 ms behind its stamp
+#: (``magDelay_ms``). A legacy PX4 log measured -5 ms.
+MAG_LAG_S = 0.05
+
+
 def autopilot_gps_delay(params: dict[str, float], messages: list[str]) -> tuple[float, str] | None:
     """(delay [s], where it came from) of the GPS delay the autopilot's EKF applied, from
     the log's parameters and text messages, or None when the log does not say.

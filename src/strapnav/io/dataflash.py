@@ -65,7 +65,7 @@ from strapnav.earth import geodetic_to_ned, ned_to_geodetic
 from strapnav.errors import InputError
 from strapnav.frames import wrap_pi
 from strapnav.io._common import describe_instances, pick_instance, report_progress
-from strapnav.io.ardupilot import autopilot_gps_delay
+from strapnav.io.ardupilot import MAG_LAG_S, autopilot_gps_delay
 from strapnav.sensors import (
     BaroSamples,
     GpsSamples,
@@ -888,6 +888,7 @@ def read_dataflash(
         fw = [s for s in meta["messages"] if any(k in s for k in ("Copter", "Plane", "Rover", "Sub", "APM:"))]
         if fw:
             meta["firmware"] = fw[0]
+            meta["mag_lag_s"] = MAG_LAG_S  # an ArduPilot log (not a synthetic one)
         params = _params(log)
         if params:
             meta["params"] = params

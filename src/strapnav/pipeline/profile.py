@@ -16,6 +16,9 @@ live link both have before the filter starts, so both derive the same parameters
   integration, a level prior; velocity a random walk that covers manoeuvring);
 * where the log says the autopilot's calibrated compass offsets are already applied
   (``MagSamples.calibrated``), the body-bias prior is ``mag.bias_sigma_frac_calibrated``;
+* the magnetometer's lag behind its time stamps, where the reader knows it for the
+  log's autopilot (``mag.delay_auto``; ArduPilot DataFlash ``MAG``:
+  :data:`strapnav.io.ardupilot.MAG_LAG_S`), replaces ``mag.delay_s``;
 * offline only (it needs the whole log): a bias of the receiver's down velocity that
   the GPS altitude and the barometer both show (``gps.vel_down_bias_auto``) is removed
   before it is fused. The filterpy engine's replay of a log is given the same value.
@@ -27,7 +30,7 @@ import copy
 
 import numpy as np
 
-from ..params import FilterParams
+from ..params import MAX_MAG_DELAY_S, FilterParams
 from ..sensors import SensorLog
 
 #: below this IMU rate the between-sample motion terms are raised from the data
@@ -47,17 +50,28 @@ def configured_gps_delay(params: FilterParams, autopilot_gps_delay_s: object = N
     return float(params.gps.delay_s), False
 
 
+def configured_mag_delay(params: FilterParams, mag_lag_s: object = None) -> float:
+    """The magnetometer lag a run compensates [s]: the one the reader reports for the
+    log (``mag_lag_s``, within 0..:data:`~strapnav.params.MAX_MAG_DELAY_S`) with
+    ``mag.delay_auto``, else ``mag.delay_s``."""
+    if params.mag.delay_auto and isinstance(mag_lag_s, float) and 0.0 <= mag_lag_s <= MAX_MAG_DELAY_S:
+        return mag_lag_s
+    return float(params.mag.delay_s)
+
+
 def apply_profile(params: FilterParams, t_us: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
                   autopilot_gps_delay_s: object = None, mag_calibrated: bool = False,
-                  gps_down_bias: float | None = None) -> FilterParams:
+                  gps_down_bias: float | None = None, mag_lag_s: object = None) -> FilterParams:
     """A copy of ``params`` with the data's profile applied (see the module docstring):
     ``t_us``/``gyro``/``accel`` are the first IMU samples (at most :data:`PROFILE_SAMPLES`
     are used); ``mag_calibrated``: the magnetometer's calibrated offsets are applied
     (``MagSamples.calibrated``); ``gps_down_bias``: the receiver's down-velocity bias
     measured over the whole log (:func:`~strapnav.ekf.aiding.gps.measured_down_bias`),
-    None when it was not (or could not be) measured."""
+    None when it was not (or could not be) measured; ``mag_lag_s``: the lag the reader
+    reports for the magnetometer (:func:`configured_mag_delay`)."""
     params = copy.deepcopy(params).validate()
     params.gps.delay_s = configured_gps_delay(params, autopilot_gps_delay_s)[0]
+    params.mag.delay_s = configured_mag_delay(params, mag_lag_s)
     if params.gps.vel_down_bias_auto and gps_down_bias is not None:
         params.gps.vel_down_bias = float(gps_down_bias)
     if mag_calibrated:
@@ -101,10 +115,11 @@ def log_facts(log: SensorLog, params: FilterParams) -> dict[str, object]:
     """What a log says about its own sensors, as :func:`apply_profile`'s keyword
     arguments (also the :class:`~strapnav.pipeline.stream.Navigator`'s, when it replays
     a log): the autopilot's GPS delay, whether the compass offsets are calibrated, the
-    receiver's down-velocity bias."""
+    receiver's down-velocity bias, the magnetometer's lag."""
     return {"autopilot_gps_delay_s": log.meta.get("autopilot_gps_delay_s"),
             "mag_calibrated": log.mag is not None and log.mag.calibrated,
-            "gps_down_bias": log_down_bias(log, params)}
+            "gps_down_bias": log_down_bias(log, params),
+            "mag_lag_s": log.meta.get("mag_lag_s")}
 
 
 def log_specific(params: FilterParams, log: SensorLog) -> FilterParams:

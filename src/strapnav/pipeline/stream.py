@@ -84,11 +84,12 @@ class Navigator:
                  year: float | Callable[[], float | None] | None = None,
                  max_wait_s: float = ONLINE_MAX_WAIT_S,
                  autopilot_gps_delay_s: float | None = None, mag_calibrated: bool = False,
-                 gps_down_bias: float | None = None) -> None:
+                 gps_down_bias: float | None = None, mag_lag_s: float | None = None) -> None:
         self.base_params = copy.deepcopy(params or FilterParams()).validate()
         self.autopilot_gps_delay_s = autopilot_gps_delay_s
         self.mag_calibrated = mag_calibrated
         self.gps_down_bias = gps_down_bias
+        self.mag_lag_s = mag_lag_s
         # the data's profile (strapnav.pipeline.profile) is measured on the first IMU
         # samples; until then every sample is held, then all of them are replayed
         self._held: list[tuple[str, tuple]] | None = []
@@ -180,7 +181,7 @@ class Navigator:
         g = np.array([s[1] for s in imu], dtype=np.float64).reshape(-1, 3)
         a = np.array([s[2] for s in imu], dtype=np.float64).reshape(-1, 3)
         self.params = apply_profile(self.base_params, t, g, a, self.autopilot_gps_delay_s, self.mag_calibrated,
-                                    self.gps_down_bias)
+                                    self.gps_down_bias, self.mag_lag_s)
         self.use_mag = self.use_mag and self.params.mag.use
         self.aligner = Aligner(self.params, self.origin_llh, max_wait_s=self.max_wait_s, year=self.year)
         out = None
@@ -338,7 +339,9 @@ class Navigator:
         if self.ekf is None:
             self.aligner.add_mag(int(t_us), field_b)
             return
-        self._queue(mag_source.events_at(int(t_us), field_b))
+        # the body rate of the latest IMU sample (at or before this one, as in replay)
+        gyro = self._prev[1] if self._prev is not None else np.zeros(3)
+        self._queue(mag_source.events_at(int(t_us), field_b, gyro, self.params.mag.delay_s))
 
     def push_baro(self, t_us: int, alt_m: float) -> None:
         if self._hold("push_baro", (t_us, alt_m)):

@@ -84,10 +84,12 @@ import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 from scipy.stats import chi2
 
+from ..ekf.aiding.mag import measured_lag
 from ..ekf.innovation import InnovationLog
 from ..ekf.state import K_GPS_POS, K_GPS_VEL, KIND_NAMES
 from ..errors import InputError
-from ..params import FilterParams
+from ..params import MAX_MAG_DELAY_S, FilterParams
+from ..pipeline.profile import configured_mag_delay
 from ..sensors import SensorLog
 from .delay import DelayProfile, delay_grid, profile_delay
 
@@ -294,6 +296,10 @@ class RunResult:
     stats: SourceStats
     window: tuple[int, int]
     error: str = ""
+    #: (the log's magnetometer lag [s], its 1-sigma): the lag this run compensated plus
+    #: what its 3-axis innovations still show (:func:`strapnav.ekf.aiding.mag.measured_lag`);
+    #: None when they cannot tell
+    mag_lag: tuple[float, float] | None = None
 
 
 def run_one(log: SensorLog, params: FilterParams, window: tuple[int, int] | None,
@@ -327,7 +333,9 @@ def run_one(log: SensorLog, params: FilterParams, window: tuple[int, int] | None
             t1 = int(log.imu.t_us[k]) - 1_000_000
         window = (t0, max(t0, t1))
     st = innovation_stats(sol.innovations, p.gps.delay_s, *window)
-    return RunResult(st, window)
+    left = measured_lag(sol.innovations, log.imu) if p.mag.use else None
+    lag = None if left is None else (configured_mag_delay(p, log.meta.get("mag_lag_s")) + left[0], left[1])
+    return RunResult(st, window, mag_lag=lag)
 
 
 def _task(i: int, params: FilterParams, window: tuple[int, int] | None, skip_s: float,
@@ -344,6 +352,7 @@ class Evaluation:
     stats: SourceStats
     per_log: list[SourceStats]
     errors: list[str]
+    mag_lags: list[tuple[float, float] | None] = field(default_factory=list)
 
     def nll(self, sources: Iterable[int]) -> float:
         v = float(sum(self.stats.nll[k] for k in sources))
@@ -418,7 +427,8 @@ class Evaluator:
             total = SourceStats.zeros()
             for r in per:
                 total = total + r.stats
-            out.append(Evaluation(total, [r.stats for r in per], [r.error for r in per if r.error]))
+            out.append(Evaluation(total, [r.stats for r in per], [r.error for r in per if r.error],
+                                  [r.mag_lag for r in per]))
         return out
 
     def evaluate(self, params: FilterParams) -> Evaluation:
@@ -463,6 +473,9 @@ class TuneResult:
     #: of those, the ones moved from the plateau to the value nearest their start within
     #: ``LR_95`` of the best (name -> the plateau value the fit had reached)
     nearest: dict[str, float] = field(default_factory=dict)
+    #: the magnetometer lag measured with the fitted set ([s], 1-sigma), written as
+    #: ``mag.delay_s``; None when the logs did not determine it
+    mag_lag: tuple[float, float] | None = None
 
     def determined(self, name: str) -> bool:
         """True when the logs pin the parameter to better than a factor ~3 (1-sigma)."""
@@ -505,6 +518,11 @@ class TuneResult:
             out.append(f"  {name:22s} {a:11.4g} -> {b:11.4g} {t.unit:16s} ({unc})")
         if self.delay is not None:
             out.append(f"  {'gps.delay_s':22s} {self.start.gps.delay_s:11.4g} -> {fitted.gps.delay_s:11.4g} s")
+        if self.mag_lag is not None:
+            was = "auto" if self.start.mag.delay_auto else f"{self.start.mag.delay_s:.4g}"
+            out.append(f"  {'mag.delay_s':22s} {was:>11s} -> {fitted.mag.delay_s:11.4g} s"
+                       f"{'':16s}  (measured {1e3 * self.mag_lag[0]:.1f} ms, 1-sigma "
+                       f"{1e3 * self.mag_lag[1]:.1f} ms: the 3-axis innovations against the body rate)")
         if self.motion == "zero":
             out.append("  imu.accel_motion, imu.gyro_motion set to 0: the noise densities above are the "
                        "effective ones at these logs' IMU rates")
@@ -742,8 +760,10 @@ def tune(
     scales with the magnetometer fused. With a Gauss-Markov term among the tunables,
     (5b) after (5): coarse scans of tau and sigma_h, then a simplex over the GPS error
     model (white scale, sigma h/v, tau) and (5) again with a small step. Then (11) the
-    determination tests and (12) the one-sided ones (module docstring), and the refusal
-    check.
+    determination tests and (12) the one-sided ones (module docstring), (13) the
+    magnetometer lag from the 3-axis innovations of runs with the fitted set
+    (:func:`strapnav.ekf.aiding.mag.measured_lag`, written as ``mag.delay_s``), and the
+    refusal check.
 
     Why the magnetometer is kept out of the process-noise fit (unless ``joint``): its
     error in real vehicles and in the simulator is mostly a hard-iron offset, a heading
@@ -1019,6 +1039,31 @@ def tune(
             out = set_param(out, "gps.delay_auto", False)
         if motion == "zero":
             out = replace(out, imu=replace(out.imu, accel_motion=0.0, gyro_motion=0.0))
+        # (13) the magnetometer's lag, measured from the 3-axis innovations of a run with
+        # the fitted set (not a likelihood fit: the objective leaves 3-axis fusion out).
+        # The filter absorbs part of a lag it does not compensate, so a run compensating
+        # the measured one is measured again (at most MAG_LAG_ROUNDS runs)
+        mag_lag: tuple[float, float] | None = None
+        if has_mag and out.mag.fusion_3d:
+            trial = out
+            for _ in range(MAG_LAG_ROUNDS):
+                got = pooled_lag(ev.evaluate(trial).mag_lags)
+                if got is None:
+                    break
+                mag_lag = got
+                d = round(min(max(got[0], 0.0), MAX_MAG_DELAY_S), 4)
+                moved = trial.mag.delay_auto or abs(d - trial.mag.delay_s) > max(2.0 * got[1], 1e-3)
+                trial = replace(trial, mag=replace(trial.mag, delay_s=d, delay_auto=False))
+                if not moved:
+                    break
+            if mag_lag is None:
+                say("mag.delay_s: the 3-axis innovations do not determine the magnetometer lag "
+                    "(too few, or too little rotation): kept")
+            else:
+                out = trial
+                say(f"mag.delay_s: the 3-axis innovations against the body rate give a lag of "
+                    f"{1e3 * mag_lag[0]:.1f} ms (1-sigma {1e3 * mag_lag[1]:.1f} ms)"
+                    + ("" if out.mag.delay_s == round(mag_lag[0], 4) else f"; set to {1e3 * out.mag.delay_s:.0f} ms"))
         out = out.validate()
         nll_end = fit.nll(fit_view(out, "hold"))
         at_bound = tuple(n for n in names if n not in held and (
@@ -1038,7 +1083,22 @@ def tune(
                       nll_start, nll_end, log_sigma, profile, n_evals,
                       time.monotonic() - t_start, names_logs, motion, history,
                       held=held, at_bound=at_bound, refused=refused, rejected=rejected,
-                      one_sided=one_sided, lr_cost=lr_cost, nearest=nearest)
+                      one_sided=one_sided, lr_cost=lr_cost, nearest=nearest, mag_lag=mag_lag)
+
+
+#: at most this many runs measure the magnetometer lag in ``tune`` (stage 13)
+MAG_LAG_ROUNDS = 3
+
+
+def pooled_lag(lags: Sequence[tuple[float, float] | None]) -> tuple[float, float] | None:
+    """The inverse-variance mean (and its 1-sigma) of the logs' magnetometer lags that
+    were determined; None when none was."""
+    got = [(v, s) for v, s in (g for g in lags if g is not None) if s > 0.0]
+    if not got:
+        return None
+    w = np.array([1.0 / (s * s) for _, s in got])
+    v = np.array([v for v, _ in got])
+    return float(w @ v / w.sum()), float(1.0 / math.sqrt(w.sum()))
 
 
 def marginal_log_sigma(H: np.ndarray) -> np.ndarray:

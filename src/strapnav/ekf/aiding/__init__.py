@@ -53,7 +53,8 @@ class Source:
 SOURCES: tuple[Source, ...] = (
     Source("gps", (K_GPS_POS, K_GPS_VEL), lambda log, o, p: gps.events(log.gps, o, p)),
     # one event per sample for each of heading and 3-axis fusion (the filter picks one)
-    Source("mag", (K_MAG, K_MAG3), lambda log, o, p: mag.events(log.mag) if p.mag.use else Events.empty()),
+    Source("mag", (K_MAG, K_MAG3), lambda log, o, p: mag.events(log.mag, log.imu, p.mag.delay_s) if p.mag.use
+           else Events.empty()),
     Source("baro", (K_BARO,), lambda log, o, p: baro.events(log.baro) if p.baro.use else Events.empty()),
     Source("level", (K_LEVEL,), lambda log, o, p: level.events(log.imu.t_us, log.imu.accel, p)),
     Source("zaru", (K_ZARU,), lambda log, o, p: zaru.events(log.imu, p)),

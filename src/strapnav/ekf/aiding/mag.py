@@ -24,6 +24,11 @@ deg of the expected field).
   ``EKF2_MAG_NOISE`` = 0.05 gauss and a 0.01 gauss floor; ArduPilot ``EK3_MAG_M_NSE``
   = 0.05 gauss). H covers roll, pitch, yaw,
   the earth field (R_b/nv) and the bias (identity).
+* Lag: a sample holds the field of ``mag.delay_s`` before its stamp (ArduPilot's
+  compass records: :data:`strapnav.io.ardupilot.MAG_LAG_S`); :func:`events` turns each
+  sample forward over it at the body rate (:func:`compensate_lag`) before either
+  source takes it, and :func:`measured_lag` reads what lag is left from a run's
+  3-axis innovations (``strapnav tune``).
 * Gate: chi-square with 3 dof at probability ``mag.gate_3d``.
 * Used when: the vehicle has taken off (speed once above ``mag.takeoff_speed``,
   latched in ``aux[A_AIRBORNE]``) and the bias-corrected field agrees with the
@@ -60,7 +65,7 @@ import math
 
 import numpy as np
 
-from ...sensors import MagSamples
+from ...sensors import ImuSamples, MagSamples
 from .._jit import jit
 from ..events import Events
 from ..model import C_nv_b, angle_first_residual, wrap
@@ -120,19 +125,62 @@ def usable_field(field_b: np.ndarray) -> bool:
             and math.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]) > MIN_FIELD_NORM)
 
 
-def events(mag: MagSamples | None) -> Events:
+# ------------------------------------------------------------------ lag
+def compensate_lag(field_b: np.ndarray, gyro: np.ndarray, delay_s: float) -> np.ndarray:
+    """Body-field samples ``field_b`` (n, 3) that are ``delay_s`` older than their time
+    stamps, turned to the body attitude at the stamp, at body rates ``gyro`` (n, 3)
+    [rad/s].
+
+    The field is fixed in the earth, so in the body frame it turns against the body:
+    dm_b/dt = -omega x m_b. Over the lag at a constant rate that is the rotation by the
+    vector -omega * delay (Rodrigues' formula); to first order m + delay * (m x omega).
+    The hard-iron bias turns with the body and should not be turned; it is a few
+    percent of the field, so the error that leaves (delay * |omega| * |b|) is under
+    1 mgauss at 1 rad/s. With ``delay_s`` 0 the samples are returned unchanged."""
+    m = np.asarray(field_b, np.float64).reshape(-1, 3)
+    if delay_s == 0.0:
+        return m
+    phi = -np.asarray(gyro, np.float64).reshape(-1, 3) * delay_s
+    phi = np.where(np.isfinite(phi), phi, 0.0)
+    theta = np.linalg.norm(phi, axis=1, keepdims=True)
+    k = np.divide(phi, theta, out=np.zeros_like(phi), where=theta > 0.0)
+    c, s = np.cos(theta), np.sin(theta)
+    kxm = np.cross(k, m)
+    kdm = np.sum(k * m, axis=1, keepdims=True)
+    return m * c + kxm * s + k * kdm * (1.0 - c)
+
+
+def rate_at(imu: ImuSamples, t_us: np.ndarray) -> np.ndarray:
+    """The body rate of the latest IMU sample at or before each of ``t_us`` (zero
+    before the first): the rate the live link has when a sample arrives."""
+    j = np.searchsorted(imu.t_us, t_us, side="right") - 1
+    out = np.zeros((t_us.shape[0], 3))
+    ok = j >= 0
+    out[ok] = imu.gyro[j[ok]]
+    return out
+
+
+def events(mag: MagSamples | None, imu: ImuSamples | None = None, delay_s: float = 0.0) -> Events:
+    """The events of a log's samples, each turned forward over the lag ``delay_s``
+    (``mag.delay_s``) at the body rate of ``imu`` (:func:`compensate_lag`)."""
     if mag is None or len(mag) == 0:
         return Events.empty()
-    return events_from(mag.t_us, mag.field_b)
+    field_b = mag.field_b
+    if delay_s != 0.0 and imu is not None and len(imu):
+        field_b = compensate_lag(field_b, rate_at(imu, mag.t_us), delay_s)
+    return events_from(mag.t_us, field_b)
 
 
-def events_at(t_us: int, field_b: np.ndarray) -> Events:
+def events_at(t_us: int, field_b: np.ndarray, gyro: np.ndarray | None = None, delay_s: float = 0.0) -> Events:
     """The events of one streamed sample (empty if unusable): :func:`events_from`'s rows
     for one sample, built directly (its array passes cost 90 us a sample, a quarter of
-    a streamed IMU step at 50 Hz magnetometer rate)."""
+    a streamed IMU step at 50 Hz magnetometer rate), turned over the lag ``delay_s`` at
+    body rate ``gyro`` (the latest IMU sample's) as :func:`events` turns a log's."""
     if not usable_field(field_b):
         return Events.empty()
     m = np.asarray(field_b, np.float64).reshape(3)
+    if delay_s != 0.0 and gyro is not None:
+        m = compensate_lag(m, gyro, delay_s).reshape(3)
     t = np.full(2, t_us, np.int64)
     return Events(np.array([K_MAG, K_MAG3], np.int64), t, np.stack([m, m]), np.zeros((2, 3)),
                   np.array([1, 3], np.int64), t.copy())
@@ -382,3 +430,37 @@ def after3(
 ) -> bool:
     mark3(t_s, aux)
     return False
+
+
+# ------------------------------------------------------------ lag from a run
+#: :func:`measured_lag` needs at least this many accepted 3-axis updates ...
+LAG_MIN_UPDATES = 50
+#: ... and its lag's 1-sigma below this [s] (enough rotation to see it)
+LAG_MAX_SIGMA_S = 0.01
+
+
+def measured_lag(innovations, imu: ImuSamples) -> tuple[float, float] | None:  # noqa: ANN001
+    """(lag [s], its 1-sigma) that the 3-axis innovations of a run still show, or None
+    when the run has too few of them or too little rotation to tell.
+
+    A sample ``tau`` older than its stamp differs from the field predicted at the stamp
+    by about ``tau * (omega x m_pred)`` (:func:`compensate_lag`); the lag is the least-
+    squares fit of the innovations to that, over every accepted ``mag3d`` update, with
+    ``omega`` the latest IMU rate at the update. A run that already compensates a lag
+    shows what is left of it: the log's lag is the compensated one plus this."""
+    sel = (innovations.kind == K_MAG3) & innovations.used & innovations.accepted
+    if int(sel.sum()) < LAG_MIN_UPDATES or imu is None or len(imu) == 0:
+        return None
+    y = (innovations.z - innovations.z_pred)[sel]
+    a = np.cross(rate_at(imu, innovations.t_us[sel]), innovations.z_pred[sel])
+    ok = np.all(np.isfinite(y), axis=1) & np.all(np.isfinite(a), axis=1)
+    a, y = a[ok].ravel(), y[ok].ravel()
+    aa = float(a @ a)
+    if y.shape[0] < 3 * LAG_MIN_UPDATES or aa <= 0.0:
+        return None
+    tau = float(a @ y) / aa
+    resid = y - tau * a
+    sigma = math.sqrt(float(resid @ resid) / (y.shape[0] - 1) / aa)
+    if not sigma < LAG_MAX_SIGMA_S:
+        return None
+    return tau, sigma
