@@ -197,8 +197,10 @@ def analyse(path: Path, skip_s: float) -> Row:
         notes.append(f"the receiver's down velocity reads {100 * vdb:+.1f} cm/s off its altitude and the barometer: "
                      "removed before fusion (gps.vel_down_bias_auto)")
     if log.mag is not None and len(log.mag):
-        frac = log_specific(FilterParams(), log).mag.bias_sigma_frac
-        notes.append(f"magnetometer: {log.mag.source}, body-bias prior {100 * frac:.0f} % of the field")
+        mp = log_specific(FilterParams(), log).mag
+        lag = f", {1e3 * mp.delay_s:.0f} ms lag compensated" if mp.delay_s else ""
+        notes.append(f"magnetometer: {log.mag.source}, body-bias prior {100 * mp.bias_sigma_frac:.0f} % of "
+                     f"the field{lag}")
     t_fix = float(tg[0]) if tg.size else float("nan")
     if t_sol[0] - t_fix > 5.0:
         notes.append(f"the solution starts {t_sol[0] - t_fix:.0f} s after the first usable fix "
