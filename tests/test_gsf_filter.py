@@ -295,3 +295,25 @@ def test_gsf_heading_is_fused_only_while_the_yaw_sigma_is_above_the_floor() -> N
         else:
             np.testing.assert_array_equal(P, P0)
             np.testing.assert_array_equal(x, x0)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_the_bank_takes_delayed_gps_velocity_at_the_current_step(seed: int) -> None:
+    """Fixed-wing flights whose GPS fixes are stamped 0.3 s late, the filter told so. A
+    fix in a turn is 0.3 s of turn old; fused against the bank's current velocity it
+    reads as a heading error of the turn rate times the delay (measured before: the
+    bank's yaw 4.9-5.8 deg RMS from truth on these flights). Carried to the current
+    step by the filter's own velocity change, the bank's yaw stays within 1.5 deg RMS
+    of truth after 60 s (measured 0.56-0.67)."""
+    r = simulate("fixedwing", seed=seed, duration_s=150.0, imu_rate_hz=100.0, gps_delay_s=0.3)
+    p = FilterParams()
+    p.gps.delay_s = 0.3
+    sol = replay(r.log, p)
+    truth = r.truth
+    i = np.clip(np.searchsorted(truth.t_us, sol.t_us), 0, len(truth.t_us) - 1)
+    assert np.all(truth.t_us[i] == sol.t_us)
+    err = np.degrees(np.angle(np.exp(1j * (sol.gsf_yaw - truth.euler[i, 2]))))
+    late = np.isfinite(err) & ((sol.t_us - sol.t_us[0]) * 1e-6 > 60.0)
+    assert late.sum() > 1000
+    rms = float(np.sqrt(np.mean(err[late] ** 2)))
+    assert rms < 1.5, f"seed {seed}: GSF yaw {rms:.2f} deg RMS from truth"

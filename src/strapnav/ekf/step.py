@@ -634,8 +634,17 @@ def fuse(
     if kind == K_MAG3:
         mag_watch(w, t_s, nis / m)
     if kind == K_GPS_VEL and p[P_GSF_USE] != 0.0 and m >= 2:
-        gsf_fuse_velocity(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG], t_valid * 1e-6,
-                          z[0], z[1], R[0, 0])
+        # the bank's velocity states are at the current step, the fix is GPS-delay old:
+        # carried to now by the filter's own velocity change since its time of validity
+        # (x_eval, from the history). Fused as it is, a fix in a turn reads as a heading
+        # error of the turn rate times the delay (DKLA's 50 deg/s pirouette, 200 ms: the
+        # bank 10 deg behind the filter)
+        zn, ze, t_gsf = z[0], z[1], t_valid * 1e-6
+        if p[P_GPS_DELAY] > 0.0:
+            zn += x_before[I_VN] - x_eval[I_VN]
+            ze += x_before[I_VE] - x_eval[I_VE]
+            t_gsf = t_s
+        gsf_fuse_velocity(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG], t_gsf, zn, ze, R[0, 0])
         if yaw_watch(x, P, aux, w, p, t_s, nis / m, acc, z, R):
             f |= FLAG_YAW_RESET
         elif gsf_heading(x, P, aux, w, p, t_s):
