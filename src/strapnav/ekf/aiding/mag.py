@@ -68,6 +68,7 @@ import numpy as np
 from ...sensors import ImuSamples, MagSamples
 from .._jit import jit
 from ..events import Events
+from ..innovation import InnovationLog
 from ..model import C_nv_b, angle_first_residual, wrap
 from ..packing import (
     P_GATE_MAG,
@@ -439,7 +440,7 @@ LAG_MIN_UPDATES = 50
 LAG_MAX_SIGMA_S = 0.01
 
 
-def measured_lag(innovations, imu: ImuSamples) -> tuple[float, float] | None:  # noqa: ANN001
+def measured_lag(innovations: InnovationLog, imu: ImuSamples) -> tuple[float, float] | None:
     """(lag [s], its 1-sigma) that the 3-axis innovations of a run still show, or None
     when the run has too few of them or too little rotation to tell.
 
