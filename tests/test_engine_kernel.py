@@ -45,6 +45,19 @@ def test_filterpy_engine_matches_kernel() -> None:
     np.testing.assert_array_equal(ik.accepted[sel], jf.accepted[jf.used])
 
 
+def test_both_paths_turn_a_lagged_compass_at_the_same_rate() -> None:
+    """With a compass lag (``mag.delay_s``) each sample is turned at the rate of the IMU
+    sample whose step fuses it: replay when it builds its events, the live link (the
+    filterpy engine) when it fuses them, so a sample stamped with an IMU sample, which
+    the live link receives before that IMU sample, is turned at the same rate."""
+    r = simulate("multirotor", seed=4, duration_s=70.0, imu_rate_hz=100.0)
+    params = FilterParams()
+    params.mag.delay_s = 0.05
+    k = replay(r.log, params, engine="kernel")
+    _compare(k, replay(r.log, params, engine="filterpy"))
+    assert np.abs(k.euler - replay(r.log, FilterParams(), engine="kernel").euler).max() > 1e-4  # it turned
+
+
 def test_the_warm_up_compiles_the_step_the_engine_calls() -> None:
     """The test warm-up (tests/_warm.py) compiles ``fuse`` ahead of the filterpy engine
     and the replay kernel from dummy arguments; they must have the engine's types, or

@@ -13,7 +13,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from conftest import shared_log
-from strapnav.ekf.aiding.mag import compensate_lag, events, events_at, measured_lag
+from strapnav.ekf.aiding.mag import compensate_lag, measured_lag
 from strapnav.errors import InputError
 from strapnav.io import open_log
 from strapnav.io.ardupilot import MAG_LAG_S
@@ -22,7 +22,6 @@ from strapnav.params import FilterParams
 from strapnav.pipeline import replay
 from strapnav.pipeline.profile import log_specific
 from strapnav.sim import simulate
-from strapnav.sim.evaluate import score
 from strapnav.tuning.fit import pooled_lag, tune
 
 
@@ -48,22 +47,6 @@ def test_a_lagged_sample_is_turned_to_the_attitude_at_its_stamp() -> None:
     np.testing.assert_array_equal(compensate_lag(z, rng.normal(size=(4, 3)), 0.0), z)
 
 
-def test_the_live_link_turns_a_sample_as_replay_does() -> None:
-    """One streamed sample (the latest IMU rate) and a log's samples (the rate of the
-    latest IMU sample at or before each) give the same events."""
-    r = simulate("multirotor", seed=1, duration_s=20.0, imu_rate_hz=50.0)
-    log = r.log
-    ev = events(log.mag, log.imu, 0.05)
-    imu_t = log.imu.t_us
-    for i in (10, 200, 500, len(log.mag) - 1):
-        t = int(log.mag.t_us[i])
-        j = int(np.searchsorted(imu_t, t, side="right")) - 1
-        one = events_at(t, log.mag.field_b[i], log.imu.gyro[j], 0.05)
-        rows = np.flatnonzero(ev.t_us == t)
-        np.testing.assert_array_equal(ev.z[rows], one.z)
-        assert not np.array_equal(one.z[0], log.mag.field_b[i]) or np.all(log.imu.gyro[j] == 0)
-
-
 def test_a_simulated_lag_is_measured_and_its_compensation_removes_it() -> None:
     """A multirotor whose compass samples are stamped 50 ms late: without compensation
     the 3-axis innovations show a lag of 30-60 ms (the filter absorbs a little of it);
@@ -76,9 +59,9 @@ def test_a_simulated_lag_is_measured_and_its_compensation_removes_it() -> None:
         sol = replay(r.log, p)
         lag = measured_lag(sol.innovations, r.log.imu)
         assert lag is not None
-        runs[d] = (lag, sol.innovations.summary()["mag3d"]["mean_nis"], score(sol, r.truth, skip_s=30.0))
-    (lag0, _), nis0, _ = runs[0.0]
-    (lag5, sd5), nis5, _ = runs[0.05]
+        runs[d] = (lag, sol.innovations.summary()["mag3d"]["mean_nis"])
+    (lag0, _), nis0 = runs[0.0]
+    (lag5, sd5), nis5 = runs[0.05]
     assert 0.03 < lag0 < 0.06, lag0
     assert abs(lag5) < 0.01 and sd5 < 0.005, (lag5, sd5)
     assert nis5 < nis0

@@ -338,8 +338,9 @@ class FilterParams:
 
 
 #: the longest magnetometer lag a parameter file may set [s]: the compensation turns a
-#: sample through the body rotation at one body rate (the latest IMU sample's), which
-#: is meant for the tens of milliseconds a compass driver's averaging and logging add
+#: sample through the body rotation at one body rate (that of the IMU sample fusing
+#: it), which is meant for the tens of milliseconds a compass driver's averaging and
+#: logging add
 MAX_MAG_DELAY_S = 0.5
 
 _BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto", "delay_auto", "sparse",

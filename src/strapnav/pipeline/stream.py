@@ -234,6 +234,7 @@ class Navigator:
             if due:
                 self._pending = [e for e in self._pending if e[0] > t_us]
                 for _, t_valid, kind, _, z, r, dim in due:
+                    z = mag_source.at_step(kind, z, gyro, self.params.mag.delay_s)  # the compass lag
                     rec = ekf.process_event(kind, t_valid, z, r, dim)
                     if self.record_innovations:
                         self.innovations.append((kind, t_valid, rec))
@@ -339,9 +340,7 @@ class Navigator:
         if self.ekf is None:
             self.aligner.add_mag(int(t_us), field_b)
             return
-        # the body rate of the latest IMU sample (at or before this one, as in replay)
-        gyro = self._prev[1] if self._prev is not None else np.zeros(3)
-        self._queue(mag_source.events_at(int(t_us), field_b, gyro, self.params.mag.delay_s))
+        self._queue(mag_source.events_at(int(t_us), field_b))
 
     def push_baro(self, t_us: int, alt_m: float) -> None:
         if self._hold("push_baro", (t_us, alt_m)):

@@ -64,6 +64,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ...sensors import ImuSamples, MagSamples
 from .._jit import jit
@@ -134,31 +135,24 @@ def compensate_lag(field_b: np.ndarray, gyro: np.ndarray, delay_s: float) -> np.
 
     The field is fixed in the earth, so in the body frame it turns against the body:
     dm_b/dt = -omega x m_b. Over the lag at a constant rate that is the rotation by the
-    vector -omega * delay (Rodrigues' formula); to first order m + delay * (m x omega).
-    The hard-iron bias turns with the body and should not be turned; it is a few
-    percent of the field, so the error that leaves (delay * |omega| * |b|) is under
-    1 mgauss at 1 rad/s. With ``delay_s`` 0 the samples are returned unchanged."""
+    vector -omega * delay (scipy's ``Rotation.from_rotvec``); to first order
+    m + delay * (m x omega). The hard-iron bias turns with the body and should not be
+    turned; it is a few percent of the field, so the error that leaves
+    (delay * |omega| * |b|) is under 1 mgauss at 1 rad/s. With ``delay_s`` 0 the
+    samples are returned unchanged."""
     m = np.asarray(field_b, np.float64).reshape(-1, 3)
     if delay_s == 0.0:
         return m
     phi = -np.asarray(gyro, np.float64).reshape(-1, 3) * delay_s
-    phi = np.where(np.isfinite(phi), phi, 0.0)
-    theta = np.linalg.norm(phi, axis=1, keepdims=True)
-    k = np.divide(phi, theta, out=np.zeros_like(phi), where=theta > 0.0)
-    c, s = np.cos(theta), np.sin(theta)
-    kxm = np.cross(k, m)
-    kdm = np.sum(k * m, axis=1, keepdims=True)
-    return m * c + kxm * s + k * kdm * (1.0 - c)
+    return Rotation.from_rotvec(np.where(np.isfinite(phi), phi, 0.0)).apply(m).reshape(-1, 3)
 
 
 def rate_at(imu: ImuSamples, t_us: np.ndarray) -> np.ndarray:
-    """The body rate of the latest IMU sample at or before each of ``t_us`` (zero
-    before the first): the rate the live link has when a sample arrives."""
-    j = np.searchsorted(imu.t_us, t_us, side="right") - 1
-    out = np.zeros((t_us.shape[0], 3))
-    ok = j >= 0
-    out[ok] = imu.gyro[j[ok]]
-    return out
+    """The body rate of the IMU sample each of ``t_us`` is fused at: the first at or
+    after it (the step a replay or a live link processes it after; the last sample
+    for a stamp past the end)."""
+    j = np.minimum(np.searchsorted(imu.t_us, t_us, side="left"), len(imu) - 1)
+    return np.asarray(imu.gyro, np.float64)[j]
 
 
 def events(mag: MagSamples | None, imu: ImuSamples | None = None, delay_s: float = 0.0) -> Events:
@@ -172,19 +166,26 @@ def events(mag: MagSamples | None, imu: ImuSamples | None = None, delay_s: float
     return events_from(mag.t_us, field_b)
 
 
-def events_at(t_us: int, field_b: np.ndarray, gyro: np.ndarray | None = None, delay_s: float = 0.0) -> Events:
+def events_at(t_us: int, field_b: np.ndarray) -> Events:
     """The events of one streamed sample (empty if unusable): :func:`events_from`'s rows
     for one sample, built directly (its array passes cost 90 us a sample, a quarter of
-    a streamed IMU step at 50 Hz magnetometer rate), turned over the lag ``delay_s`` at
-    body rate ``gyro`` (the latest IMU sample's) as :func:`events` turns a log's."""
+    a streamed IMU step at 50 Hz magnetometer rate). The live link turns them over the
+    lag when it fuses them (:func:`at_step`), at the rate :func:`events` takes."""
     if not usable_field(field_b):
         return Events.empty()
     m = np.asarray(field_b, np.float64).reshape(3)
-    if delay_s != 0.0 and gyro is not None:
-        m = compensate_lag(m, gyro, delay_s).reshape(3)
     t = np.full(2, t_us, np.int64)
     return Events(np.array([K_MAG, K_MAG3], np.int64), t, np.stack([m, m]), np.zeros((2, 3)),
                   np.array([1, 3], np.int64), t.copy())
+
+
+def at_step(kind: int, z: np.ndarray, gyro: np.ndarray, delay_s: float) -> np.ndarray:
+    """A streamed event's measurement as the step fusing it takes it: a magnetometer
+    sample turned over the lag ``delay_s`` at ``gyro``, the rate of that step's IMU
+    sample (:func:`events` does the same for a log); any other event as it is."""
+    if delay_s == 0.0 or (kind != K_MAG and kind != K_MAG3):
+        return z
+    return compensate_lag(z, gyro, delay_s).reshape(np.shape(z))
 
 
 def events_from(t_us: np.ndarray, field_b: np.ndarray) -> Events:
@@ -447,8 +448,9 @@ def measured_lag(innovations: InnovationLog, imu: ImuSamples) -> tuple[float, fl
     A sample ``tau`` older than its stamp differs from the field predicted at the stamp
     by about ``tau * (omega x m_pred)`` (:func:`compensate_lag`); the lag is the least-
     squares fit of the innovations to that, over every accepted ``mag3d`` update, with
-    ``omega`` the latest IMU rate at the update. A run that already compensates a lag
-    shows what is left of it: the log's lag is the compensated one plus this."""
+    ``omega`` the rate of the IMU sample fusing it (:func:`rate_at`). A run that
+    already compensates a lag shows what is left of it: the log's lag is the
+    compensated one plus this."""
     sel = (innovations.kind == K_MAG3) & innovations.used & innovations.accepted
     if int(sel.sum()) < LAG_MIN_UPDATES or imu is None or len(imu) == 0:
         return None
