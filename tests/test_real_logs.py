@@ -459,22 +459,22 @@ def test_erle_copter_yaw_within_3_deg_of_the_dcm() -> None:
 #: ``strapnav tune ALD_log_0036_mechanical_failure.bin -j 2`` (the fit of 2026-12-18:
 #: 783 evaluations, NLL -1077.5 -> -8664.4, no value on a bound; the motion terms set to
 #: 0 as tune does; ``gps.bias_sigma_v`` not determined, kept at its default)
-ALD_TUNED = {"imu.accel_noise": 0.08634, "imu.gyro_noise": 0.002395, "imu.accel_bias_walk": 0.007973,
-             "imu.gyro_bias_walk": 0.0002224, "imu.accel_motion": 0.0, "imu.gyro_motion": 0.0,
-             "gps.pos_scale": 0.001409, "gps.vel_scale": 0.3006, "gps.bias_sigma_h": 0.6247,
-             "gps.bias_tau_s": 2490.0, "mag.heading_sigma": 0.02444, "baro.sigma": 0.2342,
-             "gps.delay_s": 0.0333, "mag.delay_s": 0.0647}
+ALD_TUNED = {"imu.accel_noise": 0.08506, "imu.gyro_noise": 0.002509, "imu.accel_bias_walk": 0.007811,
+             "imu.gyro_bias_walk": 0.000209, "imu.accel_motion": 0.0, "imu.gyro_motion": 0.0,
+             "gps.pos_scale": 0.00291, "gps.vel_scale": 0.3027, "gps.bias_sigma_h": 0.4799,
+             "gps.bias_sigma_v": 1.122, "gps.bias_tau_s": 1484.0, "mag.heading_sigma": 0.02435,
+             "baro.sigma": 0.2365, "gps.delay_s": 0.0334, "mag.delay_s": 0.0676}
 
 
 def test_ald_yaw_within_2_deg_of_ekf2_after_tune() -> None:
     """Issue 9's gate for ALD_0036 (yaw vs NKF1 <= 2 deg RMS over docs/compare.md's
-    window) holds with the parameters ``strapnav tune`` fits on the log: 1.53 deg, 2.73
+    window) holds with the parameters ``strapnav tune`` fits on the log: 1.49 deg, 2.73
     with the defaults. Most of it is the GPS delay: the fit puts it at 33 ms (1-sigma
     2 ms; 220 ms, the autopilot's u-blox lag that replay takes by default, is worse by
     delta NLL 2040), and in a turn a delay error turns the velocity like a heading
     error. Measured one at a time (before the compass lag was compensated): the delay
     alone 2.03 deg, the motion terms at 0 alone 2.26. Horizontal position stays within
-    0.5 m of the autopilot's. The fit measures the compass lag at 64.7 ms."""
+    0.5 m of the autopilot's. The fit measures the compass lag at 67.6 ms."""
     from strapnav.compare import compare, comparison_window
     from strapnav.io import open_log
     from strapnav.params import FilterParams

@@ -16,7 +16,7 @@ UBLOX_LAG_S = {"00040005": 0.22, "00040007": 0.22, "00070000": 0.12, "00080000":
 #: record is stamped when it is written. Measured by
 #: :func:`strapnav.ekf.aiding.mag.measured_lag` (the 3-axis innovations against the body
 #: rate, replayed without compensation) on the four shared real ArduPilot logs with a
-#: compass: 35 ms (ERLE copter), 44 ms (DKLA), 50 ms (PFC), 64 ms (ALD_0036).
+#: compass: 36 ms (ERLE copter), 38 ms (DKLA), 40 ms (PFC), 62 ms (ALD_0036).
 #: ArduPilot's own EKF2 and EKF3 fuse the compass 60 ms behind its stamp
 #: (``magDelay_ms``). A legacy PX4 log measured -5 ms.
 MAG_LAG_S = 0.05
