@@ -19,10 +19,34 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED_LOGS = Path(os.environ.get("STRAPNAV_SHARED_LOGS", ROOT.parent / "shared" / "data" / "logs"))
 
 
+def _share_bytecode(config: pytest.Config) -> None:
+    """Let the suite's processes share compiled bytecode, in a folder of the session's own.
+
+    Where ``PYTHONDONTWRITEBYTECODE`` is set (as on the CI machines), every process
+    the suite starts (two workers, about 45 ``strapnav`` commands and tuning pools)
+    would otherwise compile strapnav's sources again (0.2-0.5 s of CPU each) and each
+    worker would rewrite every test module's assertions (about 2 s). The bytecode goes
+    to a temporary ``PYTHONPYCACHEPREFIX`` (nothing is written into the checkout) that
+    is removed when the session ends; the workers and the processes they start inherit
+    the environment. Set ``STRAPNAV_KEEP_BYTECODE_ENV=1`` to leave the environment alone."""
+    if os.environ.get("STRAPNAV_KEEP_BYTECODE_ENV") == "1" or os.environ.get("PYTHONPYCACHEPREFIX"):
+        return
+    import shutil
+    import tempfile
+
+    prefix = tempfile.mkdtemp(prefix="strapnav-pyc-")
+    os.environ["PYTHONPYCACHEPREFIX"] = prefix
+    os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+    config.add_cleanup(lambda: shutil.rmtree(prefix, ignore_errors=True))
+
+
 def pytest_configure(config: pytest.Config) -> None:
     """Fill the numba cache once, before the xdist workers start (see ``_warm.py``)."""
-    if hasattr(config, "workerinput") or os.environ.get("STRAPNAV_NO_NUMBA") or os.environ.get("STRAPNAV_NO_WARM"):
-        return  # a worker (the controller warmed up), or nothing to compile
+    if hasattr(config, "workerinput"):
+        return  # a worker: the controller shared the bytecode and warmed up
+    _share_bytecode(config)
+    if os.environ.get("STRAPNAV_NO_NUMBA") or os.environ.get("STRAPNAV_NO_WARM"):
+        return  # nothing to compile
     import tempfile
 
     t0 = time.monotonic()

@@ -50,7 +50,7 @@ def test_batch_local_and_dask_agree_and_a_bad_log_is_a_row(shared_logs_dir: Path
     some = [p for p in logs if p.name.startswith(("PHX_", "PXRS_", "ERLE_pxf_plane"))]
     assert len(some) == 3
     t0 = time.perf_counter()
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster:
         t_up = time.perf_counter() - t0
         rc_dask = main(["batch", *map(str, some), str(bad), "--rate", "1", "-o", str(tmp_path / "dask"),

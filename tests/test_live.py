@@ -561,10 +561,11 @@ def test_udp_signed_link(flight, tmp_path: Path) -> None:  # noqa: ANN001
 
 
 def test_live_heartbeat_timeout_is_one_line() -> None:
+    """In this process: an interpreter start costs 3 s of CPU, and the link-loss tests
+    below run ``live`` as a process of its own."""
     port = _free_port()
     t0 = time.monotonic()
-    p = subprocess.run(_cli("live", f"udpin:{port}", "--heartbeat-timeout", "0.5", "-q"),
-                       capture_output=True, text=True, timeout=60)
+    p = run_cli_in_process("live", f"udpin:{port}", "--heartbeat-timeout", "0.5", "-q")
     assert p.returncode == 2
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "no heartbeat" in lines[0] and f"127.0.0.1:{port}" in lines[0]
@@ -759,8 +760,7 @@ def _free_tcp_port() -> int:
 
 
 def test_tcp_connect_refused_is_one_line() -> None:
-    p = subprocess.run(_cli("live", f"tcp:127.0.0.1:{_free_tcp_port()}", "-q"), capture_output=True, text=True,
-                       timeout=60)
+    p = run_cli_in_process("live", f"tcp:127.0.0.1:{_free_tcp_port()}", "-q")
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == 2 and len(lines) == 1 and "cannot open link" in lines[0]
 

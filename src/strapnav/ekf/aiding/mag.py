@@ -64,7 +64,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ...sensors import ImuSamples, MagSamples
 from .._jit import jit
@@ -143,6 +142,9 @@ def compensate_lag(field_b: np.ndarray, gyro: np.ndarray, delay_s: float) -> np.
     m = np.asarray(field_b, np.float64).reshape(-1, 3)
     if delay_s == 0.0:
         return m
+    # imported here: scipy.spatial costs 0.35 s at start-up, and only a lag needs it
+    from scipy.spatial.transform import Rotation
+
     phi = -np.asarray(gyro, np.float64).reshape(-1, 3) * delay_s
     return Rotation.from_rotvec(np.where(np.isfinite(phi), phi, 0.0)).apply(m).reshape(-1, 3)
 
