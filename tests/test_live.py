@@ -43,8 +43,11 @@ UNIX0 = 1_717_236_000_000_000  # the tlog writer's fixed epoch of boot time 0
 # ------------------------------------------------------------------------------ fixtures
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory: pytest.TempPathFactory):
-    """A simulated multirotor flight with motion, as a tlog, plus truth and replay."""
-    res = simulate("multirotor", seed=3, duration_s=SIM_SECONDS)
+    """A simulated multirotor flight with motion, as a tlog, plus truth and replay. The
+    IMU at 100 Hz (the simulator's default is 200): streamed at 20x that is still about
+    2,500 packets a second over loopback, and the suite's dozen fusions of this flight
+    take half the CPU."""
+    res = simulate("multirotor", seed=3, duration_s=SIM_SECONDS, imu_rate_hz=100.0)
     path = tmp_path_factory.mktemp("live") / "flight.tlog"
     res.write_tlog(path)
     sol = replay(read_tlog(path))
