@@ -15,6 +15,7 @@ from strapnav.ekf.state import (
     E_PITCH,
     E_ROLL,
     E_YAW,
+    FLAG_MAG_USED,
     FLAG_NAMES,
     FLAG_YAW_RESET,
     I_BAX,
@@ -317,3 +318,66 @@ def test_the_bank_takes_delayed_gps_velocity_at_the_current_step(seed: int) -> N
     assert late.sum() > 1000
     rms = float(np.sqrt(np.mean(err[late] ** 2)))
     assert rms < 1.5, f"seed {seed}: GSF yaw {rms:.2f} deg RMS from truth"
+
+
+def _mag_back_after(sol, t: np.ndarray, t_reset: float) -> float | None:  # noqa: ANN001
+    """When the magnetometer was fused again after the reset at ``t_reset`` (None: never)."""
+    used = ((sol.flags & FLAG_MAG_USED) != 0) & (t > t_reset + 0.5)
+    return float(t[np.argmax(used)]) if used.any() else None
+
+
+@pytest.mark.parametrize("seed", [0, 4])
+def test_a_passing_disturbance_gives_the_magnetometer_back(seed: int) -> None:
+    """The compass reads 45 deg off for 3 s at 60 s, then right again (a transient: motor
+    current in a pirouette, a parked car). The step detector resets the yaw from the GSF
+    and switches the magnetometer off; once its unfused 3-axis NIS has been back at its
+    usual level for 20 s while the heading turned a quarter turn, with the GSF agreeing,
+    it is fused again. Measured: back at 84.6-84.7 s on seeds 0-4, yaw RMS from 93 s to
+    the end 0.57 0.44 0.38 0.59 0.73 deg; kept off for the rest of the flight (as before,
+    and as PX4 EKF2 and ArduPilot EKF3 do) 1.62 0.59 0.53 0.67 1.67 deg."""
+    r = simulate("multirotor", seed=seed, imu_rate_hz=100.0,
+                 errors=SimErrors(mag_disturbance_deg=45.0, mag_disturbance_start_s=60.0,
+                                  mag_disturbance_duration_s=3.0))
+    sol = replay(r.log, FilterParams(), rate_hz=10.0)
+    t, err, _ = _yaw_err_deg(sol, r.truth)
+    flagged = (sol.flags & FLAG_YAW_RESET) != 0
+    assert sol.yaw_resets == 1
+    t_reset = float(t[np.argmax(flagged)])
+    assert 60.0 < t_reset <= 63.0
+    back = _mag_back_after(sol, t, t_reset)
+    assert back is not None and 80.0 <= back <= 100.0, back
+    late = t >= 93.0
+    assert np.sqrt(np.mean(err[late] ** 2)) <= 1.0
+    assert np.max(np.abs(err[t >= t_reset])) <= 10.0
+    assert any("magnetometer fused again from t=" in ln for ln in summary_lines(sol))
+
+
+def test_a_compass_that_stays_wrong_stays_off() -> None:
+    """The compass turns 45 deg at 60 s and stays so: after the reset its unfused
+    innovations stay large at every heading, and it is never fused again in the two
+    minutes left (the yaw rests on the GSF and the GPS velocity)."""
+    r = simulate("multirotor", seed=4, imu_rate_hz=100.0,
+                 errors=SimErrors(mag_failure_s=60.0, mag_failure_deg=45.0))
+    sol = replay(r.log, FilterParams(), rate_hz=10.0)
+    t, err, _ = _yaw_err_deg(sol, r.truth)
+    assert sol.yaw_resets == 1
+    t_reset = float(t[np.argmax((sol.flags & FLAG_YAW_RESET) != 0)])
+    assert 60.0 < t_reset <= 65.0 and t[-1] - t_reset > 100.0
+    assert _mag_back_after(sol, t, t_reset) is None
+    assert np.max(np.abs(err[t >= t_reset])) <= 10.0
+    assert any("magnetometer not fused after it" in ln for ln in summary_lines(sol))
+
+
+def test_both_paths_give_the_magnetometer_back_at_the_same_step() -> None:
+    """The way back runs in the shared measurement step: the compiled kernel and the
+    filterpy engine (the live path) fuse the magnetometer again on the same sample."""
+    r = simulate("multirotor", seed=0, duration_s=100.0, imu_rate_hz=50.0,
+                 errors=SimErrors(mag_disturbance_deg=45.0, mag_disturbance_start_s=60.0,
+                                  mag_disturbance_duration_s=3.0))
+    sol = replay(r.log, FilterParams(), rate_hz=10.0)
+    t, _, _ = _yaw_err_deg(sol, r.truth)
+    assert sol.yaw_resets == 1
+    assert _mag_back_after(sol, t, float(t[np.argmax((sol.flags & FLAG_YAW_RESET) != 0)])) is not None
+    s2 = replay(r.log, FilterParams(), rate_hz=10.0, engine="filterpy")
+    np.testing.assert_array_equal(s2.flags, sol.flags)
+    np.testing.assert_allclose(s2.x, sol.x, atol=1e-6)

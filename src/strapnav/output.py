@@ -19,6 +19,7 @@ from .ekf.state import (
     E_VEL,
     FLAG_GPS_COAST,
     FLAG_GPS_INFLATED,
+    FLAG_MAG_USED,
     FLAG_VIOLENT,
     FLAG_YAW_RESET,
     I_H,
@@ -167,8 +168,13 @@ def summary_lines(sol, log=None) -> list[str]:  # noqa: ANN001 - Solution / Sens
                      f"widen sigma at {n_infl} rows (flags 16 / 32)")
     n_yaw = int(np.count_nonzero(sol.flags & FLAG_YAW_RESET))
     if n_yaw:
-        lines.append(f"  yaw reset from the EKF-GSF {n_yaw} time(s) (flag yaw_reset; magnetometer no longer fused "
-                     "after it)")
+        # after a reset the magnetometer is off until it reads right again (ekf.step.mag_probation)
+        last = int(np.flatnonzero(sol.flags & FLAG_YAW_RESET)[-1])
+        back = np.flatnonzero(sol.flags[last + 1:] & FLAG_MAG_USED)
+        after = (f"magnetometer fused again from t={sol.t_us[last + 1 + back[0]] * 1e-6:.1f} s"
+                 if back.size else "magnetometer not fused after it")
+        lines.append(f"  yaw reset from the EKF-GSF {n_yaw} time(s) (flag yaw_reset; last at t="
+                     f"{sol.t_us[last] * 1e-6:.1f} s, {after})")
     vdb = float(sol.meta.get("gps_vel_down_bias") or 0.0)
     if vdb:
         lines.append(f"  GPS down velocity: a bias of {100 * vdb:+.1f} cm/s removed before fusion "

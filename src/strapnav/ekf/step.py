@@ -26,6 +26,7 @@ import numpy as np
 
 from . import aiding
 from ._jit import jit, jit_inline
+from .aiding.mag import nis3_unfused
 from .gsf import H_NSTILL as GSF_H_NSTILL
 from .gsf import H_SIZE as GSF_H_SIZE
 from .gsf import M_BG as GSF_M_BG
@@ -120,10 +121,16 @@ from .state import (
     W_HIST_I,
     W_HIST_N,
     W_LAST_YAW_RESET,
+    W_MAG_BACK_NIS,
+    W_MAG_BACK_SINCE,
+    W_MAG_BACK_T,
+    W_MAG_BACK_TURN,
+    W_MAG_BACK_YAW,
     W_MAG_DIS_SINCE,
     W_MAG_NIS,
     W_MAG_NIS_BASE,
     W_MAG_OFF,
+    W_MAG_OFF_BASE,
     W_MAG_T,
     W_VEL_BAD_SINCE,
     W_VEL_NIS,
@@ -183,6 +190,18 @@ MAG_STEP_NIS = 0.3
 MAG_STEP_RATIO = 25.0
 MAG_BASE_DOWN_S = 10.0
 MAG_BASE_UP_S = 120.0
+#: the way back for a magnetometer a reset switched off (:func:`mag_probation`): its
+#: 3-axis NIS per dof, computed but not fused and low-passed over ~1 s, under
+#: MAG_BACK_RATIO times its usual level before the reset (at least MAG_BACK_FLOOR), with
+#: the GSF agreeing with the filter's yaw, for MAG_BACK_S while the heading turns through
+#: MAG_BACK_TURN. A compass that turned or took a new offset had part of its error
+#: absorbed into the bias states before the reset, so it can look right at one heading;
+#: a quarter turn shows it again (a 30 deg turned compass then reads about 2 sin(15 deg)
+#: of the horizontal field off).
+MAG_BACK_RATIO = 3.0
+MAG_BACK_FLOOR = 0.3
+MAG_BACK_S = 20.0
+MAG_BACK_TURN = 0.5 * math.pi
 NO_TIME = -1e18
 
 
@@ -198,6 +217,8 @@ def new_memory(gsf0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, 
     w[W_LAST_YAW_RESET] = NO_TIME
     w[W_GSF_YAW_T] = NO_TIME
     w[W_MAG_T] = NO_TIME
+    w[W_MAG_BACK_T] = NO_TIME
+    w[W_MAG_BACK_SINCE] = -1.0
     w[W_GSF:W_GSF + GSF_SIZE] = gsf_new(GSF_MODELS) if gsf0 is None else np.asarray(gsf0, dtype=np.float64)
     return w, np.zeros(HIST_LEN, dtype=np.int64), np.zeros((HIST_LEN, N_POSVEL))
 
@@ -375,6 +396,47 @@ def mag_watch(w: np.ndarray, t_s: float, nis_dof: float) -> None:
 
 
 @jit
+def mag_probation(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: np.ndarray, t_s: float,
+                  z_in: np.ndarray) -> bool:
+    """A 3-axis sample while a reset has the magnetometer off: is it healthy again?
+
+    The sample's NIS per dof against the current state, not fused
+    (:func:`strapnav.ekf.aiding.mag.nis3_unfused`), low-passed; healthy while that is
+    under ``MAG_BACK_RATIO`` times the usual level before the reset (at least
+    ``MAG_BACK_FLOOR``) and a ready GSF (1-sigma below ``P_YAW_RESET_SD``) agrees with
+    the filter's yaw to the yaw watch's magnetometer angle. Healthy for ``MAG_BACK_S``
+    while the heading turned through ``MAG_BACK_TURN``: the magnetometer is fused again
+    (True). A disturbance that passes (motor current in a fast pirouette, a vehicle
+    parked beside the takeoff point) then costs a few seconds of it, not the rest of the
+    flight; a compass that stays wrong stays off. PX4 EKF2 and ArduPilot EKF3 keep it
+    off for the rest of the flight."""
+    v = nis3_unfused(x, P, aux, z_in, t_s, p)
+    if not math.isfinite(v):
+        return False  # on the ground or the field off the model: no evidence either way
+    low_pass_nis(w, W_MAG_BACK_NIS, W_MAG_BACK_T, t_s, v)
+    yaw, sd, ready = gsf_output(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG])
+    lim = min(p[P_YAW_RESET_ANGLE], max(MAG_FAR_MIN, MAG_FAR_K * math.sqrt(sd * sd + P[E_YAW, E_YAW])))
+    agree = ready and sd < p[P_YAW_RESET_SD] and abs(wrap(yaw - x[I_YAW])) <= lim
+    if not (agree and w[W_MAG_BACK_NIS] < max(MAG_BACK_RATIO * w[W_MAG_OFF_BASE], MAG_BACK_FLOOR)):
+        w[W_MAG_BACK_SINCE] = -1.0
+        return False
+    if w[W_MAG_BACK_SINCE] < 0.0:
+        w[W_MAG_BACK_SINCE] = t_s
+        w[W_MAG_BACK_TURN] = 0.0
+    else:
+        w[W_MAG_BACK_TURN] += abs(wrap(x[I_YAW] - w[W_MAG_BACK_YAW]))
+    w[W_MAG_BACK_YAW] = x[I_YAW]
+    if t_s - w[W_MAG_BACK_SINCE] < MAG_BACK_S or w[W_MAG_BACK_TURN] < MAG_BACK_TURN:
+        return False
+    w[W_MAG_OFF] = 0.0
+    w[W_MAG_NIS] = w[W_MAG_BACK_NIS]  # the detectors start from what it reads now
+    w[W_MAG_T] = t_s
+    w[W_MAG_DIS_SINCE] = -1.0
+    w[W_MAG_BACK_SINCE] = -1.0
+    return True
+
+
+@jit
 def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: np.ndarray, t_s: float,
               nis_dof: float, accepted: bool, z: np.ndarray, R: np.ndarray) -> bool:
     """After a GPS velocity: detect a wrong yaw and reset it from the GSF; True on a reset.
@@ -445,7 +507,11 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     reset_horizontal_velocity(x, P, z, R)
     w[W_YAW_RESETS] += 1.0
     w[W_LAST_YAW_RESET] = t_s
+    if w[W_MAG_OFF] == 0.0:
+        w[W_MAG_OFF_BASE] = w[W_MAG_NIS_BASE]
     w[W_MAG_OFF] = 1.0
+    w[W_MAG_BACK_SINCE] = -1.0
+    w[W_MAG_BACK_T] = NO_TIME
     w[W_VEL_BAD_SINCE] = -1.0
     w[W_YAW_DIS_SINCE] = -1.0
     w[W_MAG_DIS_SINCE] = -1.0
@@ -608,7 +674,16 @@ def fuse(
     """
     t_s = t_us * 1e-6
     S3 = np.zeros((M_MAX, M_MAX))
-    if not aiding.due(kind, t_s, aux, p) or ((kind == K_MAG or kind == K_MAG3) and w[W_MAG_OFF] != 0.0):
+    due = aiding.due(kind, t_s, aux, p)
+    off = (kind == K_MAG or kind == K_MAG3) and w[W_MAG_OFF] != 0.0
+    if due and off:
+        # a reset switched the magnetometer off: the sample is spent (its rate-limit clock
+        # ticks as the kernel's pre-pass counts it, so both engines take the same sample
+        # when it comes back), and a 3-axis one tells whether it is healthy again
+        aiding.mark(kind, t_s, aux)
+        if kind == K_MAG3:
+            mag_probation(x, P, aux, w, p, t_s, z_in)
+    if not due or off:
         return False, False, np.nan, 0, np.zeros(M_MAX), np.zeros(M_MAX), np.zeros((M_MAX, N_ERROR)), S3, S3
     flush(x, P, w, p, smooth, phi_acc)
     x_eval = history_state(x, t_valid, w, hist_t, hist_x)

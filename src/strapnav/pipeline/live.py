@@ -544,8 +544,8 @@ class LiveFusion:
             r = s.last_row
             lines.append(final_sigma_line(r.sd_pos_ned, r.sd_vel, r.sd_euler))
             if s.yaw_resets:
-                lines.append(f"  yaw reset from the EKF-GSF {s.yaw_resets} time(s) (flag yaw_reset; magnetometer "
-                             "no longer fused after it)")
+                lines.append(f"  yaw reset from the EKF-GSF {s.yaw_resets} time(s) (flag yaw_reset; the "
+                             "magnetometer off after it until it reads right again)")
             if s.rows_coast:
                 lines.append(f"  coasting without GPS position for {100.0 * s.rows_coast / s.rows:.1f} % of rows")
         else:

@@ -428,6 +428,24 @@ def measure3(
 
 
 @jit
+def nis3_unfused(x: np.ndarray, P: np.ndarray, aux: np.ndarray, z_in: np.ndarray, t_s: float,
+                 p: np.ndarray) -> float:
+    """NIS per dof of a sample the 3-axis source would take, against the current state,
+    without fusing it (nan when the automatic mode would not take it: on the ground, or
+    the field off the model). The yaw watch uses it to see whether a magnetometer it
+    switched off is healthy again (:func:`strapnav.ekf.step.mag_probation`)."""
+    if not use_3d(x, aux, z_in, t_s, p):
+        return math.nan
+    zp, H = field_model(x)
+    S = H[:3] @ P @ H[:3].T
+    y = np.zeros(3)
+    for i in range(3):
+        S[i, i] += p[P_MAG3_SIGMA] ** 2
+        y[i] = z_in[i] - zp[i]
+    return float(y @ np.linalg.solve(S, y)) / 3.0
+
+
+@jit
 def after3(
     accepted: bool, x: np.ndarray, P: np.ndarray, z: np.ndarray, z_in: np.ndarray, r_in: np.ndarray,
     dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray,
