@@ -467,7 +467,7 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     its 1-sigma below ``P_YAW_RESET_SD`` (at any angle), reset the yaw (:func:`reset_yaw`,
     variance from the GSF, the gyro bias from the bank's) and the horizontal velocity
     (:func:`reset_horizontal_velocity`). The magnetometer, which the reset has shown
-    to be wrong, is no longer fused after it."""
+    to be wrong, is not fused after it until :func:`mag_probation` finds it right again."""
     thr = p[P_YAW_RESET_NIS]
     v = nis_dof if math.isfinite(nis_dof) else 0.0
     if not accepted:
