@@ -381,3 +381,24 @@ def test_both_paths_give_the_magnetometer_back_at_the_same_step() -> None:
     s2 = replay(r.log, FilterParams(), rate_hz=10.0, engine="filterpy")
     np.testing.assert_array_equal(s2.flags, sol.flags)
     np.testing.assert_allclose(s2.x, sol.x, atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_a_disturbance_before_the_gsf_is_ready_is_not_learnt_for_good(seed: int) -> None:
+    """The compass reads 30 deg off from 5 to 25 s, while the multirotor stands and then
+    climbs straight up: 3-axis fusion starts in the climb and learns the disturbed field,
+    and no GSF can check it before the first manoeuvre (~30 s). When the disturbance
+    ends, the step in the magnetometer's innovations gives the bias and horizontal
+    earth field their prior variances back (step.mag_release), so the filter learns them
+    again. Measured, seeds 0-4 at 100 Hz: yaw RMS after 60 s 0.34 0.48 0.60 0.43 0.62 deg,
+    all within 3 sigma; without the release 2.95 2.92 3.25 3.06 2.18 deg with 92-97 %
+    within 3 sigma (errors up to 8.7 deg against a sigma of 1.5)."""
+    r = simulate("multirotor", seed=seed, imu_rate_hz=100.0,
+                 errors=SimErrors(mag_disturbance_deg=30.0, mag_disturbance_start_s=5.0,
+                                  mag_disturbance_duration_s=20.0))
+    sol = replay(r.log, FilterParams(), rate_hz=10.0)
+    t, err, _ = _yaw_err_deg(sol, r.truth)
+    late = t >= 60.0
+    assert np.sqrt(np.mean(err[late] ** 2)) <= 1.0
+    sd = np.degrees(sol.sd_euler[late, 2])
+    assert np.mean(np.abs(err[late]) <= 3.0 * sd) >= 0.99

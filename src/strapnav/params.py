@@ -181,6 +181,8 @@ class MagParams:
     #: chi-square gate probability (2 dof) of that test
     earth_gate: float = 0.999
     #: initial 1-sigma of each bias component, as a fraction of the field intensity
+    #: (also what a release at an unexplained magnetometer step gives back, with
+    #: ``earth_sigma``: :func:`strapnav.ekf.step.mag_release`)
     bias_sigma_frac: float = 0.05
     #: the same where the log says the autopilot's calibrated offsets are already applied
     #: (``MagSamples.calibrated``: DataFlash MAG with non-zero OfsX..Z, PX4's calibrated

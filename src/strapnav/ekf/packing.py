@@ -57,8 +57,12 @@ P_GSF_YAW_FLOOR = 63
 P_USE_ZARU, P_ZARU_SIGMA, P_GATE_ZARU = 64, 65, 66
 #: 1-sigma added to the gyro bias per axis at the first motion [rad/s]
 P_GYRO_BIAS_TAKEOFF = 67
+#: the magnetometer states' prior 1-sigmas, for their release at an unexplained step
+#: (:func:`strapnav.ekf.step.mag_release`): body bias as a fraction of the field
+#: (mag.bias_sigma_frac), earth field [gauss] (mag.earth_sigma)
+P_MAG_BIAS_FRAC, P_MAG_EARTH_SIGMA = 68, 69
 #: the GSF tuning array (:func:`strapnav.ekf.gsf.gsf_config`, N_CFG entries) from here
-P_GSF_CFG = 68
+P_GSF_CFG = 70
 N_P = P_GSF_CFG + N_CFG
 
 def pack(params: FilterParams) -> np.ndarray:
@@ -111,6 +115,8 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_MAG_CHK_STR] = mp.check_strength
     p[P_MAG_CHK_INC] = mp.check_inclination
     p[P_TAKEOFF_SPEED] = mp.takeoff_speed
+    p[P_MAG_BIAS_FRAC] = mp.bias_sigma_frac
+    p[P_MAG_EARTH_SIGMA] = mp.earth_sigma
     sp = params.gsf
     p[P_GSF_USE] = 1.0 if sp.use else 0.0
     p[P_GSF_MIN_DT] = sp.min_dt_s

@@ -46,6 +46,8 @@ from .packing import (
     P_GSF_YAW_PERIOD,
     P_GSF_YAW_SCALE,
     P_GYRO_BIAS_TAKEOFF,
+    P_MAG_BIAS_FRAC,
+    P_MAG_EARTH_SIGMA,
     P_MAG_STEP_RESET,
     P_MAX_GAP,
     P_SPARSE,
@@ -77,6 +79,8 @@ from .state import (
     E_BAX,
     E_BAY,
     E_BG0,
+    E_MB0,
+    E_MF0,
     E_N,
     E_PITCH,
     E_ROLL,
@@ -97,6 +101,7 @@ from .state import (
     I_BAX,
     I_BAY,
     I_BG0,
+    I_MF0,
     I_PITCH,
     I_VD,
     I_VE,
@@ -131,6 +136,7 @@ from .state import (
     W_MAG_NIS_BASE,
     W_MAG_OFF,
     W_MAG_OFF_BASE,
+    W_MAG_RELEASE_T,
     W_MAG_T,
     W_VEL_BAD_SINCE,
     W_VEL_NIS,
@@ -219,6 +225,7 @@ def new_memory(gsf0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, 
     w[W_MAG_T] = NO_TIME
     w[W_MAG_BACK_T] = NO_TIME
     w[W_MAG_BACK_SINCE] = -1.0
+    w[W_MAG_RELEASE_T] = NO_TIME
     w[W_GSF:W_GSF + GSF_SIZE] = gsf_new(GSF_MODELS) if gsf0 is None else np.asarray(gsf0, dtype=np.float64)
     return w, np.zeros(HIST_LEN, dtype=np.int64), np.zeros((HIST_LEN, N_POSVEL))
 
@@ -393,6 +400,43 @@ def mag_watch(w: np.ndarray, t_s: float, nis_dof: float) -> None:
     tau = MAG_BASE_DOWN_S if v < w[W_MAG_NIS_BASE] else MAG_BASE_UP_S
     w[W_MAG_NIS_BASE] += low_pass_gain(w[W_MAG_T], t_s, tau) * (v - w[W_MAG_NIS_BASE])
     low_pass_nis(w, W_MAG_NIS, W_MAG_T, t_s, v)
+
+
+#: the release of the magnetometer states at a step no GSF can check (:func:`mag_release`):
+#: the low-passed 3-axis NIS per dof at least MAG_RELEASE_NIS and MAG_RELEASE_RATIO times
+#: its usual level, the sample at least MAG_RELEASE_GAUSS off its prediction, at most
+#: once every MAG_RELEASE_SPACING_S
+MAG_RELEASE_NIS = 0.5
+MAG_RELEASE_RATIO = 3.0
+MAG_RELEASE_GAUSS = 0.06
+MAG_RELEASE_SPACING_S = 30.0
+
+
+@jit
+def mag_release(P: np.ndarray, x: np.ndarray, w: np.ndarray, p: np.ndarray, t_s: float, y_norm: float) -> bool:
+    """After a 3-axis update: a step in the magnetometer's innovations that no ready GSF
+    can check (on the ground, in a vertical climb, before the first manoeuvre) means the
+    field and bias the filter learnt before it no longer hold (a disturbance that ended,
+    or one that began). The body bias and the horizontal earth field get their prior
+    variances back (``mag.bias_sigma_frac`` of the field, ``mag.earth_sigma``), their
+    cross-covariances zeroed, so that the filter learns them again instead of turning
+    the yaw to fit what it learnt. True when released."""
+    if w[W_MAG_OFF] != 0.0 or y_norm < MAG_RELEASE_GAUSS:
+        return False
+    if w[W_MAG_NIS] < MAG_RELEASE_NIS or w[W_MAG_NIS] < MAG_RELEASE_RATIO * w[W_MAG_NIS_BASE]:
+        return False
+    if t_s - w[W_MAG_RELEASE_T] < MAG_RELEASE_SPACING_S:
+        return False
+    _, sd, ready = gsf_output(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG])
+    if ready and sd < p[P_YAW_RESET_SD]:
+        return False  # the yaw watch decides with the GSF
+    w[W_MAG_RELEASE_T] = t_s
+    f = max(math.sqrt(x[I_MF0] ** 2 + x[I_MF0 + 1] ** 2 + x[I_MF0 + 2] ** 2), 0.25)
+    for i in range(3):
+        replace_variance(P, E_MB0 + i, (p[P_MAG_BIAS_FRAC] * f) ** 2)
+    for i in range(2):
+        replace_variance(P, E_MF0 + i, p[P_MAG_EARTH_SIGMA] ** 2)
+    return True
 
 
 @jit
@@ -708,6 +752,7 @@ def fuse(
         aux[A_INFLATED] = 0.0
     if kind == K_MAG3:
         mag_watch(w, t_s, nis / m)
+        mag_release(P, x, w, p, t_s, math.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2]))
     if kind == K_GPS_VEL and p[P_GSF_USE] != 0.0 and m >= 2:
         # the bank's velocity states are at the current step, the fix is GPS-delay old:
         # carried to now by the filter's own velocity change since its time of validity
