@@ -420,8 +420,10 @@ def mag_release(P: np.ndarray, x: np.ndarray, w: np.ndarray, p: np.ndarray, t_s:
     or one that began). The body bias and the horizontal earth field get their prior
     variances back (``mag.bias_sigma_frac`` of the field, ``mag.earth_sigma``), their
     cross-covariances zeroed, so that the filter learns them again instead of turning
-    the yaw to fit what it learnt. True when released."""
-    if w[W_MAG_OFF] != 0.0 or y_norm < MAG_RELEASE_GAUSS:
+    the yaw to fit what it learnt. Off with the emergency yaw reset (``gsf.reset``,
+    which the data's profile turns off below 20 Hz: there, on PHX at 0.9 Hz, a release
+    turned roll and yaw 3 deg further from the autopilot's). True when released."""
+    if p[P_YAW_RESET] == 0.0 or w[W_MAG_OFF] != 0.0 or y_norm < MAG_RELEASE_GAUSS:
         return False
     if w[W_MAG_NIS] < MAG_RELEASE_NIS or w[W_MAG_NIS] < MAG_RELEASE_RATIO * w[W_MAG_NIS_BASE]:
         return False
