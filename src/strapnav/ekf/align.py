@@ -44,7 +44,7 @@ import numpy as np
 from ..earth import geodetic_to_ned, ned_to_geodetic
 from ..frames import level_from_specific_force
 from ..params import FilterParams
-from .aiding.mag import magnetic_heading, usable_field
+from .aiding.mag import MIN_PRIOR_FIELD, magnetic_heading, usable_field
 from .events import Origin
 from .gates import chi2_ppf
 from .gsf import gsf_fuse_velocity, gsf_new, gsf_output, gsf_step
@@ -140,8 +140,8 @@ def levelled_field(m_b: np.ndarray, roll: float, pitch: float, declination: floa
 
 def mag_bias_sigma(params: FilterParams, field_n: np.ndarray) -> float:
     """Initial 1-sigma of each body-bias (hard iron) component [gauss]: ``mag.bias_sigma_frac``
-    of the field's intensity (at least 0.25 gauss)."""
-    return params.mag.bias_sigma_frac * max(float(np.linalg.norm(field_n)), 0.25)
+    of the field's intensity (at least ``MIN_PRIOR_FIELD``, 0.25 gauss)."""
+    return params.mag.bias_sigma_frac * max(float(np.linalg.norm(field_n)), MIN_PRIOR_FIELD)
 
 
 def propagated_cov(L: np.ndarray, p_bb: np.ndarray, p_tt: np.ndarray) -> np.ndarray:

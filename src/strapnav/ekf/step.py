@@ -26,7 +26,7 @@ import numpy as np
 
 from . import aiding
 from ._jit import jit, jit_inline
-from .aiding.mag import nis3_unfused
+from .aiding.mag import MIN_PRIOR_FIELD, nis3_unfused
 from .gsf import H_NSTILL as GSF_H_NSTILL
 from .gsf import H_SIZE as GSF_H_SIZE
 from .gsf import M_BG as GSF_M_BG
@@ -135,7 +135,6 @@ from .state import (
     W_MAG_NIS,
     W_MAG_NIS_BASE,
     W_MAG_OFF,
-    W_MAG_OFF_BASE,
     W_MAG_RELEASE_T,
     W_MAG_T,
     W_VEL_BAD_SINCE,
@@ -318,6 +317,23 @@ def reset_horizontal_velocity(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np
 
 
 @jit
+def gsf_checked(w: np.ndarray, p: np.ndarray) -> tuple[float, float, bool]:
+    """The filter's GSF bank: (yaw, 1-sigma, good), good when it is ready with a 1-sigma
+    below ``P_YAW_RESET_SD``, the bank the yaw watch, the GSF heading and the
+    magnetometer's release and way back all trust."""
+    yaw, sd, ready = gsf_output(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG])
+    return yaw, sd, bool(ready and sd < p[P_YAW_RESET_SD])
+
+
+@jit
+def mag_far_angle(sd: float, P: np.ndarray, p: np.ndarray) -> float:
+    """How far the GSF's yaw (1-sigma ``sd``) and the filter's may differ before the
+    magnetometer detectors count them as disagreeing: ``MAG_FAR_K`` combined 1-sigmas, at
+    least ``MAG_FAR_MIN`` and at most ``P_YAW_RESET_ANGLE``."""
+    return min(p[P_YAW_RESET_ANGLE], max(MAG_FAR_MIN, MAG_FAR_K * math.sqrt(sd * sd + P[E_YAW, E_YAW])))
+
+
+@jit
 def gsf_heading(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: np.ndarray, t_s: float) -> bool:
     """While no magnetometer is fused (none in the last 5 s, or off after a reset), fuse
     the GSF yaw as a heading measurement at most every ``P_GSF_YAW_PERIOD`` seconds,
@@ -332,8 +348,8 @@ def gsf_heading(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p:
         return False
     if w[W_MAG_OFF] == 0.0 and t_s - aux[A_LAST_MAG] < 5.0:
         return False
-    yaw, sd, ready = gsf_output(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG])
-    if not ready or not sd < p[P_YAW_RESET_SD]:
+    yaw, sd, good = gsf_checked(w, p)
+    if not good:
         return False
     if P[E_YAW, E_YAW] < p[P_GSF_YAW_FLOOR] * p[P_GSF_YAW_FLOOR]:
         return False  # the filter knows its yaw better than the floor: not needed
@@ -413,7 +429,7 @@ MAG_RELEASE_SPACING_S = 30.0
 
 
 @jit
-def mag_release(P: np.ndarray, x: np.ndarray, w: np.ndarray, p: np.ndarray, t_s: float, y_norm: float) -> bool:
+def mag_release(P: np.ndarray, x: np.ndarray, w: np.ndarray, p: np.ndarray, t_s: float, y: np.ndarray) -> bool:
     """After a 3-axis update: a step in the magnetometer's innovations that no ready GSF
     can check (on the ground, in a vertical climb, before the first manoeuvre) means the
     field and bias the filter learnt before it no longer hold (a disturbance that ended,
@@ -422,18 +438,20 @@ def mag_release(P: np.ndarray, x: np.ndarray, w: np.ndarray, p: np.ndarray, t_s:
     cross-covariances zeroed, so that the filter learns them again instead of turning
     the yaw to fit what it learnt. Off with the emergency yaw reset (``gsf.reset``,
     which the data's profile turns off below 20 Hz: there, on PHX at 0.9 Hz, a release
-    turned roll and yaw 3 deg further from the autopilot's). True when released."""
-    if p[P_YAW_RESET] == 0.0 or w[W_MAG_OFF] != 0.0 or y_norm < MAG_RELEASE_GAUSS:
+    turned roll and yaw 3 deg further from the autopilot's). ``y``: the update's
+    innovation (3). True when released."""
+    if p[P_YAW_RESET] == 0.0 or w[W_MAG_OFF] != 0.0:
         return False
     if w[W_MAG_NIS] < MAG_RELEASE_NIS or w[W_MAG_NIS] < MAG_RELEASE_RATIO * w[W_MAG_NIS_BASE]:
         return False
+    if math.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2]) < MAG_RELEASE_GAUSS:
+        return False
     if t_s - w[W_MAG_RELEASE_T] < MAG_RELEASE_SPACING_S:
         return False
-    _, sd, ready = gsf_output(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG])
-    if ready and sd < p[P_YAW_RESET_SD]:
+    if gsf_checked(w, p)[2]:
         return False  # the yaw watch decides with the GSF
     w[W_MAG_RELEASE_T] = t_s
-    f = max(math.sqrt(x[I_MF0] ** 2 + x[I_MF0 + 1] ** 2 + x[I_MF0 + 2] ** 2), 0.25)
+    f = max(math.sqrt(x[I_MF0] ** 2 + x[I_MF0 + 1] ** 2 + x[I_MF0 + 2] ** 2), MIN_PRIOR_FIELD)
     for i in range(3):
         replace_variance(P, E_MB0 + i, (p[P_MAG_BIAS_FRAC] * f) ** 2)
     for i in range(2):
@@ -460,10 +478,10 @@ def mag_probation(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, 
     if not math.isfinite(v):
         return False  # on the ground or the field off the model: no evidence either way
     low_pass_nis(w, W_MAG_BACK_NIS, W_MAG_BACK_T, t_s, v)
-    yaw, sd, ready = gsf_output(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG])
-    lim = min(p[P_YAW_RESET_ANGLE], max(MAG_FAR_MIN, MAG_FAR_K * math.sqrt(sd * sd + P[E_YAW, E_YAW])))
-    agree = ready and sd < p[P_YAW_RESET_SD] and abs(wrap(yaw - x[I_YAW])) <= lim
-    if not (agree and w[W_MAG_BACK_NIS] < max(MAG_BACK_RATIO * w[W_MAG_OFF_BASE], MAG_BACK_FLOOR)):
+    yaw, sd, good = gsf_checked(w, p)
+    agree = good and abs(wrap(yaw - x[I_YAW])) <= mag_far_angle(sd, P, p)
+    # (the usual level stays what it was at the reset: mag_watch runs only on fused samples)
+    if not (agree and w[W_MAG_BACK_NIS] < max(MAG_BACK_RATIO * w[W_MAG_NIS_BASE], MAG_BACK_FLOOR)):
         w[W_MAG_BACK_SINCE] = -1.0
         return False
     if w[W_MAG_BACK_SINCE] < 0.0:
@@ -520,16 +538,14 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
         v = max(v, 2.0 * thr)
     low_pass_nis(w, W_VEL_NIS, W_VEL_T, t_s, v)
     track_since(w, W_VEL_BAD_SINCE, w[W_VEL_NIS] > thr, t_s)
-    yaw, sd, ready = gsf_output(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG])
+    yaw, sd, good = gsf_checked(w, p)
     d = wrap(yaw - x[I_YAW])
-    good = ready and sd < p[P_YAW_RESET_SD]
     far = good and abs(d) > p[P_YAW_RESET_ANGLE]
     if good:
         aux[A_YAW_CONFIRMED] = 0.0 if far else 1.0
     track_since(w, W_YAW_DIS_SINCE, far, t_s)
     # detector 3's angle (at most the reset angle, so ``far`` implies ``far_mag``)
-    lim = min(p[P_YAW_RESET_ANGLE], max(MAG_FAR_MIN, MAG_FAR_K * math.sqrt(sd * sd + P[E_YAW, E_YAW])))
-    far_mag = good and abs(d) > lim
+    far_mag = good and abs(d) > mag_far_angle(sd, P, p)
     track_since(w, W_MAG_DIS_SINCE, far_mag, t_s)
     # 4. a step in the magnetometer's innovations, whatever the GSF says
     mag_on = t_s - w[W_MAG_T] < 1.0
@@ -553,8 +569,6 @@ def yaw_watch(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: n
     reset_horizontal_velocity(x, P, z, R)
     w[W_YAW_RESETS] += 1.0
     w[W_LAST_YAW_RESET] = t_s
-    if w[W_MAG_OFF] == 0.0:
-        w[W_MAG_OFF_BASE] = w[W_MAG_NIS_BASE]
     w[W_MAG_OFF] = 1.0
     w[W_MAG_BACK_SINCE] = -1.0
     w[W_MAG_BACK_T] = NO_TIME
@@ -754,7 +768,7 @@ def fuse(
         aux[A_INFLATED] = 0.0
     if kind == K_MAG3:
         mag_watch(w, t_s, nis / m)
-        mag_release(P, x, w, p, t_s, math.sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2]))
+        mag_release(P, x, w, p, t_s, y)
     if kind == K_GPS_VEL and p[P_GSF_USE] != 0.0 and m >= 2:
         # the bank's velocity states are at the current step, the fix is GPS-delay old:
         # carried to now by the filter's own velocity change since its time of validity

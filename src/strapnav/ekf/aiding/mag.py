@@ -126,6 +126,11 @@ def usable_field(field_b: np.ndarray) -> bool:
             and math.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]) > MIN_FIELD_NORM)
 
 
+#: the smallest field intensity [gauss] a body-bias prior is scaled from (``mag.bias_sigma_frac``
+#: of the field, at least of this): at alignment and at a release of the magnetometer states
+MIN_PRIOR_FIELD = 0.25
+
+
 # ------------------------------------------------------------------ lag
 def compensate_lag(field_b: np.ndarray, gyro: np.ndarray, delay_s: float) -> np.ndarray:
     """Body-field samples ``field_b`` (n, 3) that are ``delay_s`` older than their time
