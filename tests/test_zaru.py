@@ -47,6 +47,28 @@ def test_motion_vibration_and_short_windows_are_not_rest() -> None:
     assert zaru.window_event(bad, accel) is None
 
 
+def test_a_short_fast_stretch_spoils_only_its_own_window() -> None:
+    """Five windows of 200 samples in one call: a fifth of the third turns at 0.12 rad/s
+    (its window's mean rate 0.024, under STILL_RATE 0.05; that stretch's mean is over
+    it), and so does a fifth of the last one's (the window that runs to the end of the
+    arrays). Those two are not at rest; the others are, with the means of their own
+    samples."""
+    rng = np.random.default_rng(6)
+    gyro, accel = _rest(1000, rng, np.zeros(3), rate_noise=0.005)
+    gyro[440:480, 2] += 0.12
+    gyro[960:1000, 2] += 0.12
+    starts = np.arange(0, 1000, 200)
+    rest, mean, var = zaru.window_events(gyro, accel, starts)
+    assert rest.tolist() == [True, True, False, True, False]
+    assert abs(gyro[400:600, 2].mean()) < 0.05  # the whole window's mean alone would pass
+    for i in (0, 1, 3):
+        np.testing.assert_allclose(mean[i], gyro[starts[i]:starts[i] + 200].mean(axis=0), rtol=0, atol=1e-15)
+    # the same samples window by window
+    for i in range(5):
+        one = zaru.window_event(gyro[starts[i]:starts[i] + 200], accel[starts[i]:starts[i] + 200])
+        assert (one is not None) == rest[i]
+
+
 def test_streamed_windows_equal_the_logs_events() -> None:
     """Live (sample by sample) and replay (the whole log) give the same events, to the bit,
     stamped with the sample that closes each window."""

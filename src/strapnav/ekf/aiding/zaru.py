@@ -88,14 +88,25 @@ def window_events(gyro: np.ndarray, accel: np.ndarray, starts: np.ndarray) -> tu
     var = np.maximum(s_g2 / nf[:, None] - mean * mean, 0.0) / nf[:, None]
     finite = np.isfinite(s_g).all(axis=1) & np.isfinite(s_n2)
     rest &= finite & (var_n < STILL_ACCEL_STD**2)
-    # the mean rate of each of the last BLOCKS * (n // BLOCKS) samples' BLOCKS stretches
-    for i in np.flatnonzero(rest).tolist():
-        m = int(n[i]) // BLOCKS * BLOCKS
-        b0 = int(ends[i]) - m
-        edges = b0 + np.arange(BLOCKS) * (m // BLOCKS)
-        blocks = np.add.reduceat(g[b0:int(ends[i])], edges - b0, axis=0) / (m // BLOCKS)
-        if float(np.max(np.einsum("ij,ij->i", blocks, blocks))) >= STILL_RATE**2:
-            rest[i] = False
+    # the mean rate of each of the last BLOCKS * (n // BLOCKS) samples' BLOCKS stretches,
+    # for every candidate window in one reduceat: per window its BLOCKS edges and then
+    # its end (the end's own "segment" is discarded; it stops the last stretch there)
+    cand = np.flatnonzero(rest)
+    if cand.size:
+        length = n[cand] // BLOCKS  # samples per stretch (>= 2: n >= MIN_SAMPLES)
+        b0 = ends[cand] - length * BLOCKS
+        idx = np.empty((cand.size, BLOCKS + 1), dtype=np.int64)
+        idx[:, :BLOCKS] = b0[:, None] + np.arange(BLOCKS) * length[:, None]
+        idx[:, BLOCKS] = ends[cand]
+        flat = idx.ravel()
+        if flat[-1] == total:  # the last window runs to the end of the arrays
+            flat = flat[:-1]
+        sums = np.add.reduceat(g, flat, axis=0)
+        if sums.shape[0] < idx.size:
+            sums = np.vstack([sums, np.zeros((1, 3))])
+        blocks = sums.reshape(cand.size, BLOCKS + 1, 3)[:, :BLOCKS, :] / length[:, None, None]
+        fast = np.max(np.einsum("ijk,ijk->ij", blocks, blocks), axis=1) >= STILL_RATE**2
+        rest[cand[fast]] = False
     return rest, mean, var
 
 
