@@ -25,6 +25,8 @@ from strapnav.tuning.fit import (
     FIT_GATE,
     SOURCES,
     Evaluator,
+    SourceStats,
+    TuneResult,
     get_param,
     innovation_stats,
     set_param,
@@ -83,6 +85,29 @@ def test_innovation_nll_is_the_gaussian_log_density() -> None:
     for k in range(4):
         sel = il.used & (il.kind == k)
         assert mn[k] == pytest.approx(np.mean(il.nis[sel]))
+
+
+def test_a_group_held_together_is_reported_as_a_group() -> None:
+    """A cost measured by holding several flat parameters together is the group's: each
+    one's line names the others held with it (DKLA: gps.vel_scale and
+    mag.heading_sigma held together cost delta NLL 2787, which is not vel_scale's own);
+    a parameter held on its own says only its cost."""
+    start = FilterParams()
+    fitted = set_param(set_param(set_param(start, "gps.vel_scale", 0.0173), "mag.heading_sigma", 0.004),
+                       "imu.gyro_noise", 6.4e-4)
+    names = ("gps.vel_scale", "mag.heading_sigma", "imu.gyro_noise")
+    res = TuneResult(fitted, start, names, ("gps_pos",), SourceStats.zeros(), SourceStats.zeros(), 10.0, -5.0,
+                     {n: math.inf for n in names}, None, 1, 0.1, ["a.bin"], "zero",
+                     lr_cost={"gps.vel_scale": 2787.1, "mag.heading_sigma": 2787.1, "imu.gyro_noise": 13.1},
+                     lr_with={"gps.vel_scale": ("mag.heading_sigma",), "mag.heading_sigma": ("gps.vel_scale",)},
+                     nearest={"gps.vel_scale": 0.0019, "imu.gyro_noise": 1e-4})
+    text = {ln.split()[0]: ln for ln in res.lines() if ln.startswith("  ") and ln.split()[0] in names}
+    assert "held at their start together with mag.heading_sigma, the fit is worse by delta NLL 2787.1" \
+        in text["gps.vel_scale"]
+    assert "flat likelihood (" in text["gps.vel_scale"]  # moved off its plateau
+    assert "curvature flat, but held at their start together with gps.vel_scale" in text["mag.heading_sigma"]
+    assert "(the start is worse by delta NLL 13.1)" in text["imu.gyro_noise"]
+    assert "together" not in text["imu.gyro_noise"]
 
 
 def test_window_counts_gps_by_stamp() -> None:

@@ -470,6 +470,9 @@ class TuneResult:
     #: parameters with a flat curvature that the likelihood ratio still determines (name ->
     #: the NLL cost of holding them at their start value)
     lr_cost: dict[str, float] = field(default_factory=dict)
+    #: of those, the ones whose cost is that of a group held together (name -> the others
+    #: held with it): the cost is the group's, not the parameter's alone
+    lr_with: dict[str, tuple[str, ...]] = field(default_factory=dict)
     #: of those, the ones moved from the plateau to the value nearest their start within
     #: ``LR_95`` of the best (name -> the plateau value the fit had reached)
     nearest: dict[str, float] = field(default_factory=dict)
@@ -483,6 +486,14 @@ class TuneResult:
             return False
         s = self.log_sigma.get(name, math.inf)
         return math.isfinite(s) and s < math.log(3.0)
+
+    def _start_cost(self, name: str) -> str:
+        """What holding ``name`` at its start value cost, and with which others."""
+        cost = f"delta NLL {self.lr_cost[name]:.1f}"
+        others = self.lr_with.get(name, ())
+        if others:
+            return f"held at their start together with {', '.join(others)}, the fit is worse by {cost}"
+        return f"the start is worse by {cost}"
 
     def lines(self) -> list[str]:
         fitted = self.rejected if self.refused and self.rejected is not None else self.params
@@ -508,11 +519,10 @@ class TuneResult:
             elif self.determined(name):
                 unc = f"1-sigma factor {math.exp(s):.2f}"
             elif name in self.nearest:
-                unc = (f"flat likelihood (the start is worse by delta NLL {self.lr_cost[name]:.1f}): "
+                unc = (f"flat likelihood ({self._start_cost(name)}): "
                        f"the value nearest the start within delta NLL {LR_95}")
             elif name in self.lr_cost:
-                unc = (f"curvature flat, but its start value is less likely by delta NLL "
-                       f"{self.lr_cost[name]:.1f}")
+                unc = f"curvature flat, but {self._start_cost(name)}"
             else:
                 unc = "weakly determined"
             out.append(f"  {name:22s} {a:11.4g} -> {b:11.4g} {t.unit:16s} ({unc})")
@@ -907,6 +917,7 @@ def tune(
         h = math.log(2.0)
         log_sigma: dict[str, float] = {}
         lr_cost: dict[str, float] = {}
+        lr_with: dict[str, tuple[str, ...]] = {}
         free = list(gps_model)
         tested: set[str] = set()
         while free:
@@ -985,6 +996,7 @@ def tune(
             else:
                 for n in flat:
                     lr_cost[n] = cost
+                    lr_with[n] = tuple(m for m in flat if m != n)
                 say(f"{', '.join(flat)}: curvature flat, but holding them costs delta NLL {cost:.1f}: kept")
         # (12) a parameter whose likelihood is highest at a bound is bounded by the logs on
         # one side only (e.g. no white GPS noise is seen: its ML value is 0); one on a flat
@@ -1083,7 +1095,8 @@ def tune(
                       nll_start, nll_end, log_sigma, profile, n_evals,
                       time.monotonic() - t_start, names_logs, motion, history,
                       held=held, at_bound=at_bound, refused=refused, rejected=rejected,
-                      one_sided=one_sided, lr_cost=lr_cost, nearest=nearest, mag_lag=mag_lag)
+                      one_sided=one_sided, lr_cost=lr_cost, lr_with=lr_with, nearest=nearest,
+                      mag_lag=mag_lag)
 
 
 #: at most this many runs measure the magnetometer lag in ``tune`` (stage 13)
