@@ -365,11 +365,17 @@ class LiveFusion:
             if self._steps:
                 self._steps[-1].after.append(s)
             return self._apply(s)
-        if kind == "IMU" and any(st.imu[0] == t for st in self._steps):
+        steps = self._steps  # in pipeline order: searched from the newest (a late sample is recent)
+        if kind == "IMU" and self._imu_step_at(t):
             self.stats.duplicates += 1
             return None
         # find the oldest step that replay would run after this sample
-        j = next((i for i, st in enumerate(self._steps) if key < _sample_key(st.imu)), None)
+        j = None
+        for i in range(len(steps) - 1, -1, -1):
+            if key < _sample_key(steps[i].imu):
+                j = i
+            else:
+                break
         if j is None or not self._steps[j].rewindable:
             if kind == "IMU":
                 self.stats.out_of_order += 1
@@ -398,6 +404,17 @@ class LiveFusion:
             if row is not None:
                 out = row
         return out
+
+    def _imu_step_at(self, t: int) -> bool:
+        """Whether a retained step has an IMU sample stamped ``t`` (the steps' stamps
+        increase: searched from the newest down to ``t``)."""
+        for i in range(len(self._steps) - 1, -1, -1):
+            ti = self._steps[i].imu[0]
+            if ti == t:
+                return True
+            if ti < t:
+                return False
+        return False
 
     def _new_step(self, s: tuple[int, int, int, str, Any], commit: bool = True) -> OutputRow | None:
         self._steps.append(_Step(self.nav.snapshot(), s, self.nav.aligned))
@@ -467,27 +484,25 @@ class LiveFusion:
             while len(steps) > MIN_REWIND_STEPS and steps[1].imu[0] < t_new - int(REORDER_S * 1e6):
                 old = steps.popleft()
                 self._t_before_window = old.imu[0]
-        n_rows = steps[0].snap.n_rows if steps else len(nav.rows)
-        n_innov = steps[0].snap.n_innov if steps else len(nav.innovations)
-        n_reinit = steps[0].snap.n_reinit if steps else len(nav.reinit_s)
+        if steps:  # (the snapshots count from the navigator's start)
+            snap = steps[0].snap
+            n_rows = snap.n_rows - nav.rows_taken
+            n_innov = snap.n_innov - nav.innov_taken
+            n_reinit = snap.n_reinit - nav.reinit_taken
+        else:
+            n_rows, n_innov, n_reinit = len(nav.rows), len(nav.innovations), len(nav.reinit_s)
         if not (n_rows or n_innov or n_reinit):
             return
         for r in nav.rows[:n_rows]:
             self._final(r)
-        del nav.rows[:n_rows]
         st = self.stats.innov
         for _kind, _t, rec in nav.innovations[:n_innov]:
             if rec is None:
                 continue
             a = st.setdefault(rec.source, [0, 0])
             a[0 if rec.accepted else 1] += 1
-        del nav.innovations[:n_innov]
         self.stats.divergences += n_reinit
-        del nav.reinit_s[:n_reinit]
-        for stp in steps:
-            stp.snap.n_rows -= n_rows
-            stp.snap.n_innov -= n_innov
-            stp.snap.n_reinit -= n_reinit
+        nav.taken(n_rows, n_innov, n_reinit)
 
     def _final(self, r: OutputRow) -> None:
         s = self.stats

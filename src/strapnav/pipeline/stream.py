@@ -68,6 +68,8 @@ class NavigatorSnapshot:
     prev: tuple[int, np.ndarray, np.ndarray] | None
     n_imu: int
     n_late: int
+    #: rows, innovations and re-initialisations written so far, counting those a
+    #: consumer has already taken off the front of the lists (:meth:`Navigator.taken`)
     n_rows: int
     n_innov: int
     n_reinit: int
@@ -119,6 +121,11 @@ class Navigator:
         self.innovations: list[tuple[int, int, Innovation | None]] = []
         self.rows: list[OutputRow] = []
         self.reinit_s: list[float] = []
+        #: how many rows, innovations and re-initialisations a consumer has taken off
+        #: the front of those lists (:meth:`taken`); snapshots count from the start
+        self.rows_taken = 0
+        self.innov_taken = 0
+        self.reinit_taken = 0
         self.n_imu = 0
         self.n_late = 0
 
@@ -137,8 +144,9 @@ class Navigator:
         return NavigatorSnapshot(
             self.ekf.snapshot() if self.ekf is not None else None, self.ekf, self.aligner, self.init,
             self._reinit_flag, list(self._pending), self._seq,
-            self._last_bin, self._prev, self.n_imu, self.n_late, len(self.rows), len(self.innovations),
-            len(self.reinit_s), list(self._recent), self._zaru.state() if self._zaru is not None else None)
+            self._last_bin, self._prev, self.n_imu, self.n_late, self.rows_taken + len(self.rows),
+            self.innov_taken + len(self.innovations), self.reinit_taken + len(self.reinit_s),
+            list(self._recent), self._zaru.state() if self._zaru is not None else None)
 
     def restore(self, s: NavigatorSnapshot) -> None:
         self.ekf, self.aligner, self.init, self._reinit_flag = s.engine, s.aligner, s.init, s.reinit_flag
@@ -148,15 +156,26 @@ class Navigator:
         self._pending = list(s.pending)
         self._seq, self._last_bin, self._prev = s.seq, s.last_bin, s.prev
         self.n_imu, self.n_late = s.n_imu, s.n_late
-        del self.rows[s.n_rows:]
-        del self.innovations[s.n_innov:]
-        del self.reinit_s[s.n_reinit:]
+        del self.rows[s.n_rows - self.rows_taken:]
+        del self.innovations[s.n_innov - self.innov_taken:]
+        del self.reinit_s[s.n_reinit - self.reinit_taken:]
         self._recent = list(s.recent)
         if s.zaru is None:
             self._zaru = None
         else:
             assert self._zaru is not None
             self._zaru.set_state(s.zaru)
+
+    def taken(self, n_rows: int, n_innov: int, n_reinit: int) -> None:
+        """A consumer took that many rows, innovations and re-initialisations off the
+        front of :attr:`rows`, :attr:`innovations` and :attr:`reinit_s` (the snapshots
+        taken before stay valid: they count from the start)."""
+        del self.rows[:n_rows]
+        del self.innovations[:n_innov]
+        del self.reinit_s[:n_reinit]
+        self.rows_taken += n_rows
+        self.innov_taken += n_innov
+        self.reinit_taken += n_reinit
 
     # --------------------------------------------------------------- profile
     @property
