@@ -15,6 +15,7 @@ from scipy.stats import multivariate_normal
 
 from strapnav.cli import main
 from strapnav.ekf.innovation import InnovationLog
+from strapnav.io.tlog import read_tlog
 from strapnav.params import FilterParams
 from strapnav.pipeline import replay
 from strapnav.sim import SimErrors, simulate
@@ -108,6 +109,28 @@ def test_a_group_held_together_is_reported_as_a_group() -> None:
     assert "curvature flat, but held at their start together with gps.vel_scale" in text["mag.heading_sigma"]
     assert "(the start is worse by delta NLL 13.1)" in text["imu.gyro_noise"]
     assert "together" not in text["imu.gyro_noise"]
+
+
+def test_a_gps_velocity_sigma_below_any_receivers_noise_is_flagged() -> None:
+    """DKLA tuned with every default tunable: gps.vel_scale 0.01732 turns the default
+    0.3 m/s into 5.2 mm/s, a tenth of what a u-blox claims; replay with it made yaw
+    vs the autopilot 3.68 deg (2 resets), against 2.76 deg tuned without vel_scale.
+    The report says so; a plausible sigma, a refused fit or vel_scale not tuned: no
+    warning."""
+    start = FilterParams()
+    fitted = set_param(start, "gps.vel_scale", 0.0173)
+
+    def warned(sig: tuple[float, ...], names: tuple[str, ...] = ("gps.vel_scale",), refused: bool = False) -> list:
+        res = TuneResult(fitted, start, names, ("gps_vel",), SourceStats.zeros(), SourceStats.zeros(), 1.0, 0.0,
+                         {n: 0.1 for n in names}, None, 1, 0.1, ["a.bin"], "zero", gps_vel_sigma=sig,
+                         refused=refused, rejected=fitted if refused else None)
+        return [ln for ln in res.lines() if ln.startswith("warning: with gps.vel_scale")]
+
+    (w,) = warned((0.3, 0.0052))
+    assert "0.0173" in w and "5.2 mm/s" in w and "tune --fit without gps.vel_scale" in w
+    assert warned((0.3, 0.05)) == []
+    assert warned((0.0052,), names=("imu.gyro_noise",)) == []
+    assert warned((0.0052,), refused=True) == []
 
 
 def test_window_counts_gps_by_stamp() -> None:
@@ -239,6 +262,14 @@ def test_parallel_evaluation_equals_serial(sim_tlogs: list) -> None:
     assert fa[1].nll(range(4)) == ea.nll(range(4))
     # the sum over logs is the sum of the per-log parts
     np.testing.assert_allclose(ea.stats.nll, ea.per_log[0].nll + ea.per_log[1].nll)
+    # the GPS velocity 1-sigma the runs used: the median over the window's fixes of the
+    # receiver's reported speed accuracy (floored at gps.min_vel_sigma), times vel_scale
+    assert ea.vel_sigmas == eb.vel_sigmas
+    for path, (t0, t1), got in zip(sim_tlogs, a.windows, ea.vel_sigmas, strict=True):
+        gps = read_tlog(path).gps
+        sel = (gps.t_us >= t0) & (gps.t_us <= t1) & gps.good(3)
+        want = np.median(np.maximum(gps.sacc[sel], p.gps.min_vel_sigma)) * p.gps.vel_scale
+        assert sel.sum() > 100 and got == pytest.approx(want, rel=1e-12)
 
 
 def test_cli_tune_writes_params_that_replay_accepts(sim_tlogs: list, tmp_path, capsys) -> None:  # noqa: ANN001

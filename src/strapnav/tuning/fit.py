@@ -84,6 +84,7 @@ import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 from scipy.stats import chi2
 
+from ..ekf.aiding import gps as gps_source
 from ..ekf.aiding.mag import measured_lag
 from ..ekf.innovation import InnovationLog
 from ..ekf.state import K_GPS_POS, K_GPS_VEL, KIND_NAMES
@@ -300,6 +301,27 @@ class RunResult:
     #: what its 3-axis innovations still show (:func:`strapnav.ekf.aiding.mag.measured_lag`);
     #: None when they cannot tell
     mag_lag: tuple[float, float] | None = None
+    #: median GPS-velocity 1-sigma [m/s] the run used (reported or default, floored and
+    #: scaled: :func:`strapnav.ekf.aiding.gps.sigmas`) over the window's usable fixes
+    vel_sigma: float = math.nan
+
+
+#: the smallest GPS-velocity 1-sigma a tuned set should give [m/s]. Receivers claim
+#: 0.05 m/s at best (u-blox NEO-M8 data sheet: velocity accuracy 0.05 m/s, 50 % at
+#: 30 m/s); a fit far below that has not measured the receiver's noise: the velocity
+#: innovations are explained by the filter's own uncertainty (a flat likelihood), or the
+#: receiver's velocity is smoothed (time-correlated), which the model does not hold
+GPS_VEL_SIGMA_FLOOR = 0.02
+
+
+def _median_vel_sigma(log: SensorLog, p: FilterParams, window: tuple[int, int]) -> float:
+    gps = log.gps
+    if gps is None or len(gps) == 0:
+        return math.nan
+    sel = gps.good(p.gps.min_fix) & (gps.t_us >= window[0]) & (gps.t_us <= window[1])
+    if not sel.any():
+        return math.nan
+    return float(np.median(gps_source.sigmas(gps, p)[2][sel]))
 
 
 def run_one(log: SensorLog, params: FilterParams, window: tuple[int, int] | None,
@@ -335,7 +357,7 @@ def run_one(log: SensorLog, params: FilterParams, window: tuple[int, int] | None
     st = innovation_stats(sol.innovations, p.gps.delay_s, *window)
     left = measured_lag(sol.innovations, log.imu) if p.mag.use else None
     lag = None if left is None else (configured_mag_delay(p, log.meta.get("mag_lag_s")) + left[0], left[1])
-    return RunResult(st, window, mag_lag=lag)
+    return RunResult(st, window, mag_lag=lag, vel_sigma=_median_vel_sigma(log, p, window))
 
 
 def _task(i: int, params: FilterParams, window: tuple[int, int] | None, skip_s: float,
@@ -353,6 +375,8 @@ class Evaluation:
     per_log: list[SourceStats]
     errors: list[str]
     mag_lags: list[tuple[float, float] | None] = field(default_factory=list)
+    #: per log, :attr:`RunResult.vel_sigma`
+    vel_sigmas: list[float] = field(default_factory=list)
 
     def nll(self, sources: Iterable[int]) -> float:
         v = float(sum(self.stats.nll[k] for k in sources))
@@ -428,7 +452,7 @@ class Evaluator:
             for r in per:
                 total = total + r.stats
             out.append(Evaluation(total, [r.stats for r in per], [r.error for r in per if r.error],
-                                  [r.mag_lag for r in per]))
+                                  [r.mag_lag for r in per], [r.vel_sigma for r in per]))
         return out
 
     def evaluate(self, params: FilterParams) -> Evaluation:
@@ -479,6 +503,8 @@ class TuneResult:
     #: the magnetometer lag measured with the fitted set ([s], 1-sigma), written as
     #: ``mag.delay_s``; None when the logs did not determine it
     mag_lag: tuple[float, float] | None = None
+    #: per log, the median GPS-velocity 1-sigma [m/s] at ``params`` (:attr:`RunResult.vel_sigma`)
+    gps_vel_sigma: tuple[float, ...] = ()
 
     def determined(self, name: str) -> bool:
         """True when the logs pin the parameter to better than a factor ~3 (1-sigma)."""
@@ -557,6 +583,14 @@ class TuneResult:
                 out.append(f"warning: the gates reject {100 * rej_a / self.after.used[k]:.0f} % of the {name} "
                            f"updates with these parameters ({rej_b} before): the innovations have heavier "
                            "tails than a Gaussian of this width")
+        low = [v for v in self.gps_vel_sigma if math.isfinite(v) and v < GPS_VEL_SIGMA_FLOOR]
+        if "gps.vel_scale" in self.tunables and low and not self.refused:
+            out.append(f"warning: with gps.vel_scale {get_param(fitted, 'gps.vel_scale'):.4g} the GPS velocity "
+                       f"1-sigma is {1e3 * min(low):.1f} mm/s (median of a log's fixes), below any receiver's "
+                       f"noise (u-blox claims 50 mm/s): the likelihood cannot tell it from the filter's own "
+                       f"velocity uncertainty, or the receiver smooths its velocity; replay then follows the GPS "
+                       f"velocity too closely (attitude and yaw too), so consider keeping the start's "
+                       f"{get_param(self.start, 'gps.vel_scale'):g} (tune --fit without gps.vel_scale)")
         return out
 
     def header(self) -> str:
@@ -1087,7 +1121,9 @@ def tune(
         rejected = out if refused else None
         if refused:
             out = start
-        after = ev.evaluate(out).stats
+        ev_after = ev.evaluate(out)
+        after = ev_after.stats
+        vel_sigma = tuple(ev_after.vel_sigmas)
         n_evals = ev.n_evals
         metas = ev.meta
     names_logs = [str(m.get("path", f"log {i}")) for i, m in enumerate(metas)]
@@ -1096,7 +1132,7 @@ def tune(
                       time.monotonic() - t_start, names_logs, motion, history,
                       held=held, at_bound=at_bound, refused=refused, rejected=rejected,
                       one_sided=one_sided, lr_cost=lr_cost, lr_with=lr_with, nearest=nearest,
-                      mag_lag=mag_lag)
+                      mag_lag=mag_lag, gps_vel_sigma=vel_sigma)
 
 
 #: at most this many runs measure the magnetometer lag in ``tune`` (stage 13)
