@@ -11,6 +11,15 @@ recorded. Baseline measured in the same run: arrival -> the packet parsed into a
 pymavlink message (what any MAVLink ground station pays), printed as a ratio.
 Also: arrival -> row *final* (the row is final when the next IMU sample arrives; this
 is what the CSV and --forward get).
+
+    python scripts/bench_live.py --throughput [--seconds 40] [--imu-rate 100] [--repeat 3]
+
+``--throughput``: no network. The flight's packets (read back from its tlog) go through
+``LiveFusion`` as fast as it takes them, and the same samples in the pipeline's order
+through the streaming :class:`~strapnav.pipeline.stream.Navigator` alone (the baseline,
+in the same run: the filter without the message mapping, ordering and re-run window).
+Prints IMU samples per second of CPU (best of ``--repeat``), the ratio, and how many
+times real time that is at ``--imu-rate``.
 """
 
 from __future__ import annotations
@@ -36,12 +45,65 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _throughput(seconds: float, imu_rate: float, rate: float, repeat: int) -> int:
+    from strapnav.ekf.events import averaged_mask
+    from strapnav.io.tlog import iter_tlog, read_tlog
+    from strapnav.pipeline.order import BARO, GPS, IMU, MAG, merged_order
+    from strapnav.pipeline.stream import Navigator
+
+    res = simulate("multirotor", seed=1, duration_s=seconds, imu_rate_hz=imu_rate)
+    with tempfile.TemporaryDirectory() as d:
+        tlog = Path(d) / "bench.tlog"
+        res.write_tlog(tlog)
+        msgs = list(iter_tlog(tlog.read_bytes()))
+        log = read_tlog(tlog)
+    warm_up()
+    sid, ix = merged_order(log)
+    avg = averaged_mask(log.imu)
+
+    def live() -> None:
+        fus = LiveFusion(rate_hz=rate, on_final=lambda row: None)
+        for t_unix, msg in msgs:
+            fus.add(msg, t_unix)
+        fus.finish()
+
+    def navigator() -> None:
+        nav = Navigator(rate_hz=rate, use_mag=True)
+        for s, i in zip(sid.tolist(), ix.tolist(), strict=True):
+            if s == IMU:
+                nav.push_imu(int(log.imu.t_us[i]), log.imu.gyro[i], log.imu.accel[i], bool(avg[i]))
+            elif s == GPS:
+                nav.push_gps(log.gps.select(slice(i, i + 1)))
+            elif s == MAG:
+                nav.push_mag(int(log.mag.t_us[i]), log.mag.field_b[i])
+            elif s == BARO:
+                nav.push_baro(int(log.baro.t_us[i]), float(log.baro.alt_m[i]))
+
+    best: dict[str, float] = {}
+    for _ in range(repeat):  # alternated, so that a drift of the machine hits both
+        for name, fn in (("navigator", navigator), ("live", live)):
+            t0 = time.process_time()
+            fn()
+            best[name] = min(best.get(name, float("inf")), time.process_time() - t0)
+    n = len(log.imu)
+    print(f"{len(msgs)} packets, {n} IMU samples ({seconds:g} s at {imu_rate:g} Hz), best of {repeat}, CPU time")
+    for name, label in (("live", "LiveFusion (strapnav live)"), ("navigator", "baseline: Navigator alone")):
+        sps = n / best[name]
+        print(f"{label:30s} {best[name]:7.3f} s  {sps:9,.0f} IMU samples/s  {sps / imu_rate:6.1f}x real time")
+    print(f"LiveFusion / Navigator time: {best['live'] / best['navigator']:.2f}x")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=15.0)
     ap.add_argument("--imu-rate", type=float, default=400.0)
     ap.add_argument("--rate", type=float, default=50.0, help="output rate (Hz)")
+    ap.add_argument("--throughput", action="store_true", help="CPU throughput without a network (see above)")
+    ap.add_argument("--repeat", type=int, default=3, help="--throughput: runs of each; the best is reported")
     args = ap.parse_args()
+    if args.throughput:
+        return _throughput(args.seconds, args.imu_rate, args.rate, args.repeat)
 
     res = simulate("multirotor", seed=1, duration_s=args.seconds + 2.0, imu_rate_hz=args.imu_rate)
     with tempfile.TemporaryDirectory() as d:

@@ -121,6 +121,8 @@ class LiveStats:
 REORDER_S = 2.0
 #: ... and at least this many IMU steps
 MIN_REWIND_STEPS = 2
+#: the oldest held stamp when nothing is held
+_NO_STAMP = 2**62
 
 
 @dataclass
@@ -189,6 +191,7 @@ class LiveFusion:
             self.origin_llh = origin
         self.nav = Navigator(self.params, self.rate_hz, origin, use_mag=True, year=self._year)
         self._hold: list[tuple[int, int, int, str, Any]] = []  # before alignment
+        self._hold_min = _NO_STAMP  # the oldest stamp held (a scan per sample cost O(held))
         # after alignment: the IMU steps that can still be re-run, oldest first, each with
         # the navigator's snapshot from before it and the samples applied since
         self._steps: deque[_Step] = deque()
@@ -429,13 +432,15 @@ class LiveFusion:
         newest stamp, then release them in the pipeline's order; once the filter has
         aligned, the rest are applied as after alignment (re-runnable)."""
         self._hold.append(s)
+        self._hold_min = min(self._hold_min, s[0])
         t_new = max(s[0], self._t_newest)
         self._t_newest = t_new
         limit = t_new - int(REORDER_S * 1e6)
-        if not any(h[0] < limit for h in self._hold):
+        if self._hold_min >= limit:
             return None
         ready = sorted((h for h in self._hold if h[0] < limit), key=_sample_key)
         self._hold = [h for h in self._hold if h[0] >= limit]
+        self._hold_min = min((h[0] for h in self._hold), default=_NO_STAMP)
         return self._release(ready)
 
     def _release(self, ready: list[tuple[int, int, int, str, Any]]) -> OutputRow | None:
@@ -450,7 +455,7 @@ class LiveFusion:
             if self.nav.aligned:
                 # the rest (and what is still held) as after alignment: re-runnable
                 rest = sorted(ready[i + 1:] + self._hold, key=_sample_key)
-                self._hold = []
+                self._hold, self._hold_min = [], _NO_STAMP
                 for q in rest:
                     row = self._sample(q)
                     if row is not None:
@@ -529,7 +534,7 @@ class LiveFusion:
             self._timed_row(dkey, t, st, drow)
         if self._hold:
             hold = sorted(self._hold, key=_sample_key)
-            self._hold = []
+            self._hold, self._hold_min = [], _NO_STAMP
             self._release(hold)
         self.nav.finish_profile()
         self._commit(all_rows=True)
