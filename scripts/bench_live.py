@@ -46,10 +46,8 @@ def _free_port() -> int:
 
 
 def _throughput(seconds: float, imu_rate: float, rate: float, repeat: int) -> int:
-    from strapnav.ekf.events import averaged_mask
     from strapnav.io.tlog import iter_tlog, read_tlog
-    from strapnav.pipeline.order import BARO, GPS, IMU, MAG, merged_order
-    from strapnav.pipeline.stream import Navigator
+    from strapnav.pipeline.stream import Navigator, feed
 
     res = simulate("multirotor", seed=1, duration_s=seconds, imu_rate_hz=imu_rate)
     with tempfile.TemporaryDirectory() as d:
@@ -58,8 +56,6 @@ def _throughput(seconds: float, imu_rate: float, rate: float, repeat: int) -> in
         msgs = list(iter_tlog(tlog.read_bytes()))
         log = read_tlog(tlog)
     warm_up()
-    sid, ix = merged_order(log)
-    avg = averaged_mask(log.imu)
 
     def live() -> None:
         fus = LiveFusion(rate_hz=rate, on_final=lambda row: None)
@@ -68,16 +64,7 @@ def _throughput(seconds: float, imu_rate: float, rate: float, repeat: int) -> in
         fus.finish()
 
     def navigator() -> None:
-        nav = Navigator(rate_hz=rate, use_mag=True)
-        for s, i in zip(sid.tolist(), ix.tolist(), strict=True):
-            if s == IMU:
-                nav.push_imu(int(log.imu.t_us[i]), log.imu.gyro[i], log.imu.accel[i], bool(avg[i]))
-            elif s == GPS:
-                nav.push_gps(log.gps.select(slice(i, i + 1)))
-            elif s == MAG:
-                nav.push_mag(int(log.mag.t_us[i]), log.mag.field_b[i])
-            elif s == BARO:
-                nav.push_baro(int(log.baro.t_us[i]), float(log.baro.alt_m[i]))
+        feed(Navigator(rate_hz=rate, use_mag=True), log)
 
     best: dict[str, float] = {}
     for _ in range(repeat):  # alternated, so that a drift of the machine hits both

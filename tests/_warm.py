@@ -26,7 +26,6 @@ from __future__ import annotations
 import os
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -104,31 +103,9 @@ def kernel(mark: str | None = None) -> None:
     replay(nomag)
 
 
-def feed(nav: Any, log: Any, after_imu: Callable[[int], None] | None = None) -> None:
-    """Push every sample of ``log`` into the Navigator ``nav`` in the pipeline's merged
-    order; ``after_imu(t_us)`` runs after each IMU sample."""
-    from strapnav.ekf.events import averaged_mask
-    from strapnav.pipeline.order import BARO, GPS, IMU, MAG, merged_order
-
-    sid, ix = merged_order(log)
-    avg = averaged_mask(log.imu)
-    for s, i in zip(sid.tolist(), ix.tolist(), strict=True):
-        if s == IMU:
-            t = int(log.imu.t_us[i])
-            nav.push_imu(t, log.imu.gyro[i], log.imu.accel[i], bool(avg[i]))
-            if after_imu is not None:
-                after_imu(t)
-        elif s == GPS:
-            nav.push_gps(log.gps.select(slice(i, i + 1)))
-        elif s == MAG:
-            nav.push_mag(int(log.mag.t_us[i]), log.mag.field_b[i])
-        elif s == BARO:
-            nav.push_baro(int(log.baro.t_us[i]), float(log.baro.alt_m[i]))
-
-
 def engine(mark: str | None = None) -> None:
     from strapnav.params import FilterParams
-    from strapnav.pipeline.stream import Navigator
+    from strapnav.pipeline.stream import Navigator, feed
     from strapnav.sim import simulate
 
     compile_fuse()

@@ -24,11 +24,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import chi2
 
-from _warm import feed
 from strapnav.ekf.state import ATT, E_ATT, E_VEL, VEL
 from strapnav.frames import wrap_pi
 from strapnav.params import FilterParams
-from strapnav.pipeline.stream import Navigator
+from strapnav.pipeline.stream import Navigator, feed
 from strapnav.sim import SimErrors, simulate
 
 SEEDS = range(20)

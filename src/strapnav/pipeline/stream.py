@@ -389,21 +389,21 @@ class Navigator:
         return Solution(t, x, sd, fl, self.first_init.origin.llh, il, self.first_init, meta=m, gsf=gsf)
 
 
-def replay_stream(log: SensorLog, params: FilterParams, rate_hz: float,
-                  origin_llh: np.ndarray | None, progress: ProgressFn | None) -> Solution:
-    """A whole log through a :class:`Navigator` (``replay(..., engine="filterpy")``); the
-    navigator measures the data's profile itself, as on a live link."""
-    from ..geomag import log_year
-
-    nav = Navigator(params, rate_hz, origin_llh, use_mag=params.mag.use and log.mag is not None,
-                    year=log_year(log), max_wait_s=float("inf"), **log_facts(log, params))
+def feed(nav: Navigator, log: SensorLog, after_imu: Callable[[int], None] | None = None,
+         progress: ProgressFn | None = None) -> None:
+    """Push every sample of ``log`` into ``nav`` in the pipeline's merged order
+    (:func:`strapnav.pipeline.order.merged_order`); ``after_imu(t_us)`` runs after each
+    IMU sample, ``progress(fraction)`` every 20,000 samples."""
     sid, ix = merged_order(log)
     averaged = averaged_mask(log.imu)
     gps = log.gps
     n_total = len(sid)
     for j, (s, i) in enumerate(zip(sid.tolist(), ix.tolist(), strict=True)):
         if s == IMU:
-            nav.push_imu(int(log.imu.t_us[i]), log.imu.gyro[i], log.imu.accel[i], bool(averaged[i]))
+            t = int(log.imu.t_us[i])
+            nav.push_imu(t, log.imu.gyro[i], log.imu.accel[i], bool(averaged[i]))
+            if after_imu is not None:
+                after_imu(t)
         elif s == GPS:
             nav.push_gps(gps.select(slice(i, i + 1)))
         elif s == MAG:
@@ -414,6 +414,18 @@ def replay_stream(log: SensorLog, params: FilterParams, rate_hz: float,
             nav.push_baro(int(log.baro.t_us[i]), float(log.baro.alt_m[i]))
         if progress and j % 20000 == 0:
             progress(j / n_total)
+
+
+def replay_stream(log: SensorLog, params: FilterParams, rate_hz: float,
+                  origin_llh: np.ndarray | None, progress: ProgressFn | None) -> Solution:
+    """A whole log through a :class:`Navigator` (``replay(..., engine="filterpy")``); the
+    navigator measures the data's profile itself, as on a live link."""
+    from ..geomag import log_year
+
+    nav = Navigator(params, rate_hz, origin_llh, use_mag=params.mag.use and log.mag is not None,
+                    year=log_year(log), max_wait_s=float("inf"), **log_facts(log, params))
+    feed(nav, log, progress=progress)
+    gps = log.gps
     if nav.first_init is None:
         good = gps.good(params.gps.min_fix)
         if not good.any():
