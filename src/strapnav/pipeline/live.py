@@ -40,6 +40,7 @@ code 0. A second Ctrl-C while finishing aborts (exit 130).
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import math
 import os
@@ -368,18 +369,15 @@ class LiveFusion:
             if self._steps:
                 self._steps[-1].after.append(s)
             return self._apply(s)
-        steps = self._steps  # in pipeline order: searched from the newest (a late sample is recent)
-        if kind == "IMU" and self._imu_step_at(t):
-            self.stats.duplicates += 1
-            return None
-        # find the oldest step that replay would run after this sample
-        j = None
-        for i in range(len(steps) - 1, -1, -1):
-            if key < _sample_key(steps[i].imu):
-                j = i
-            else:
-                break
-        if j is None or not self._steps[j].rewindable:
+        steps = self._steps  # in pipeline order (their IMU stamps increase)
+        if kind == "IMU":
+            i = bisect.bisect_left(steps, t, key=lambda st: st.imu[0])
+            if i < len(steps) and steps[i].imu[0] == t:
+                self.stats.duplicates += 1
+                return None
+        # the oldest step that replay would run after this sample
+        j = bisect.bisect_right(steps, key, key=lambda st: _sample_key(st.imu))
+        if j == len(steps) or not steps[j].rewindable:
             if kind == "IMU":
                 self.stats.out_of_order += 1
                 return None
@@ -407,17 +405,6 @@ class LiveFusion:
             if row is not None:
                 out = row
         return out
-
-    def _imu_step_at(self, t: int) -> bool:
-        """Whether a retained step has an IMU sample stamped ``t`` (the steps' stamps
-        increase: searched from the newest down to ``t``)."""
-        for i in range(len(self._steps) - 1, -1, -1):
-            ti = self._steps[i].imu[0]
-            if ti == t:
-                return True
-            if ti < t:
-                return False
-        return False
 
     def _new_step(self, s: tuple[int, int, int, str, Any], commit: bool = True) -> OutputRow | None:
         self._steps.append(_Step(self.nav.snapshot(), s, self.nav.aligned))

@@ -102,9 +102,8 @@ def window_events(gyro: np.ndarray, accel: np.ndarray, starts: np.ndarray) -> tu
         if flat[-1] == total:  # the last window runs to the end of the arrays
             flat = flat[:-1]
         sums = np.add.reduceat(g, flat, axis=0)
-        if sums.shape[0] < idx.size:
-            sums = np.vstack([sums, np.zeros((1, 3))])
-        blocks = sums.reshape(cand.size, BLOCKS + 1, 3)[:, :BLOCKS, :] / length[:, None, None]
+        stretch = np.arange(cand.size)[:, None] * (BLOCKS + 1) + np.arange(BLOCKS)  # not the ends' rows
+        blocks = sums[stretch] / length[:, None, None]
         fast = np.max(np.einsum("ijk,ijk->ij", blocks, blocks), axis=1) >= STILL_RATE**2
         rest[cand[fast]] = False
     return rest, mean, var
