@@ -432,6 +432,25 @@ def test_copter_gate(name: str, channel: str) -> None:
     assert value <= THRESHOLDS[channel], f"{name} {channel}: RMS {value:.3f} > {THRESHOLDS[channel]}"
 
 
+@pytest.mark.parametrize(("name", "states"), [("DKLA_log171.bin", "EKF1 (ArduPilot's first EKF) has a z accelerometer"),
+                                             ("ERLE_pxf_copter_5-12-2014_218.BIN", "ATT (ArduPilot DCM) has no")])
+def test_copter_roll_difference_is_the_tilt_of_the_accelerometer_bias(name: str, states: str) -> None:
+    """Neither onboard attitude (EKF1: a z accelerometer bias only; ATT with
+    AHRS_EKF_USE = 0: the DCM, none) estimates a horizontal accelerometer bias, so it
+    takes strapnav's, 0.18-0.25 m/s^2 on the y axis, for roll: the tilt of that bias
+    explains most of the mean roll difference (measured: DKLA -1.07 vs -1.47 deg,
+    ERLE copter +1.50 vs +1.43 deg), and the comparison says so."""
+    from strapnav.compare import format_stats
+
+    cmp = comparison(name)
+    sel = (cmp.t_s >= cmp.window[0]) & (cmp.t_s <= cmp.window[1])
+    diff = float(np.nanmean(cmp.diffs["roll_deg"][sel]))
+    said = float(np.nanmean(cmp.bias_tilt[sel, 0]))
+    assert abs(diff) > 1.0
+    assert abs(diff - said) < 0.5 * abs(diff), f"{name}: roll difference {diff:.2f}, bias tilt {said:.2f} deg"
+    assert states in format_stats(cmp)[-1]
+
+
 @pytest.mark.parametrize(("name", "max_yaw"), [("PHX_2018-09-17_16-44-06.tlog", 60.0),
                                               ("PXRS_esc_status_log.ulg", 30.0)])
 def test_no_gsf_yaw_reset_on_sparse_imu(name: str, max_yaw: float) -> None:

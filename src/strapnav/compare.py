@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .earth import geodetic_to_ned
+from .earth import geodetic_to_ned, normal_gravity
+from .ekf.state import BA
 from .frames import C_b_nv, C_nv_b, euler_from_C_b_nv
 from .sensors import ReferenceSolution, SensorLog
 
@@ -32,12 +33,49 @@ CHANNELS = ("north_m", "east_m", "down_m", "horiz_m", "vn_mps", "ve_mps", "vd_mp
             "roll_deg", "pitch_deg", "yaw_deg")
 
 
+#: which accelerometer-bias axes an onboard attitude estimate has states for, by the
+#: name the readers give it (ArduPilot's first EKF and EKF2: ``accel_zbias`` only;
+#: EKF3: a 3-axis ``accel_bias``; DCM, the ``ATT`` of AHRS_EKF_USE = 0: none). Others
+#: (PX4's, MAVLink ATTITUDE) depend on the firmware and its settings: not said.
+ACCEL_BIAS_STATES: dict[str, tuple[str, str]] = {
+    "EKF1": ("z", "ArduPilot's first EKF"),
+    "NKF1": ("z", "ArduPilot EKF2"),
+    "XKF1": ("xyz", "ArduPilot EKF3"),
+    "DCM": ("", "ArduPilot DCM"),
+}
+
+
+def tilt_from_bias(euler: np.ndarray, bias_b: np.ndarray, g: np.ndarray | float = 9.80665) -> np.ndarray:
+    """Roll and pitch [rad] by which an estimator that takes the accelerometer bias
+    ``bias_b`` (body, m/s^2) for tilt differs from one that estimates it: ``(..., 2)``
+    at the attitudes ``euler`` (``(..., 3)``, rad). Levelling (:func:`strapnav.frames.
+    level_from_specific_force`) of ``f + b``, where ``f = -g [-sin(theta), sin(phi)
+    cos(theta), cos(phi) cos(theta)]`` is the specific force at that attitude, returns
+    the attitude plus ``J b`` to first order; the difference is ``-J b``."""
+    e = np.asarray(euler, dtype=np.float64)
+    b = np.asarray(bias_b, dtype=np.float64)
+    sr, cr = np.sin(e[..., 0]), np.cos(e[..., 0])
+    sp, cp = np.sin(e[..., 1]), np.cos(e[..., 1])
+    roll = (cr * b[..., 1] - sr * b[..., 2]) / (g * cp)
+    pitch = -(cp * b[..., 0] + sp * sr * b[..., 1] + sp * cr * b[..., 2]) / g
+    return np.stack([roll, pitch], axis=-1)
+
+
 @dataclass
 class Comparison:
     t_s: np.ndarray
     diffs: dict[str, np.ndarray]
     sources: dict[str, str]  # channel group -> reference name
     window: tuple[float, float]
+    #: strapnav's accelerometer bias at ``t_s`` (body, m/s^2) ...
+    accel_bias: np.ndarray | None = None
+    #: ... and the roll/pitch [deg] (:func:`tilt_from_bias`) of its axes the attitude
+    #: reference has no states for (all axes when it has them all, or when that is not
+    #: known): what the attitude differences hold if the reference takes them for tilt
+    bias_tilt: np.ndarray | None = None
+    #: (axes, description) of the attitude reference's accelerometer-bias states
+    #: (:data:`ACCEL_BIAS_STATES`), None when not known
+    bias_states: tuple[str, str] | None = None
 
     def stats(self) -> dict[str, tuple[float, float, float, int]]:
         """channel -> (RMS, 95th percentile of |diff|, max |diff|, samples) in the window."""
@@ -159,9 +197,20 @@ def compare(sol, log: SensorLog, skip_s: float = 30.0, until_s: float | None = N
         d = (d + np.pi) % (2 * np.pi) - np.pi
         diffs["roll_deg"], diffs["pitch_deg"], diffs["yaw_deg"] = (np.degrees(d[:, i]) for i in range(3))
         sources["attitude"] = name
+        kind = "DCM" if name == "ATT" and params.get("AHRS_EKF_USE", 1.0) == 0.0 else name
+        states = ACCEL_BIAS_STATES.get(kind)
+        bias = _interp(t_sol, sol.x[:, BA], t_ref, max_gap_s=gap)
+        lacks = bias.copy()
+        if states and states[0] != "xyz":  # the axes it estimates itself are not in its tilt
+            for axis in states[0]:
+                lacks[:, "xyz".index(axis)] = 0.0
+        g = normal_gravity(sol.origin_llh[0], sol.origin_llh[2])
+        tilt = np.degrees(tilt_from_bias(s[:, 6:9], lacks, g))
     t0 = t_sol[0] + skip_s
     t1 = t_sol[-1] if until_s is None else until_s
-    return Comparison(t_ref, diffs, sources, (t0, t1))
+    if not att:
+        return Comparison(t_ref, diffs, sources, (t0, t1))
+    return Comparison(t_ref, diffs, sources, (t0, t1), bias, tilt, states)
 
 
 def violent_event(log: SensorLog, t0_s: float, t1_s: float) -> tuple[float, float, float] | None:
@@ -240,7 +289,42 @@ def format_stats(cmp: Comparison, notes: list[str] | None = None) -> list[str]:
         if name in st:
             r, p, m, n = st[name]
             lines.append(f"  {name:10s} {r:9.3f} {p:9.3f} {m:9.3f} {n:7d}")
+    lines += bias_tilt_lines(cmp)
     return lines
+
+
+def bias_tilt_lines(cmp: Comparison) -> list[str]:
+    """What strapnav's accelerometer bias says about the roll/pitch differences: its
+    window mean, the tilt it amounts to (:attr:`Comparison.bias_tilt`) and the mean
+    differences, with what the reference estimates itself (none when no attitude was
+    compared). A reference without horizontal bias states levels on the biased
+    specific force, so its roll and pitch differ from strapnav's by about that tilt."""
+    if cmp.bias_tilt is None or cmp.accel_bias is None or "roll_deg" not in cmp.diffs:
+        return []
+    sel = (cmp.t_s >= cmp.window[0]) & (cmp.t_s <= cmp.window[1])
+    d = np.column_stack([cmp.diffs["roll_deg"], cmp.diffs["pitch_deg"]])
+    sel &= np.all(np.isfinite(d), axis=1) & np.all(np.isfinite(cmp.bias_tilt), axis=1)
+    if not sel.any() or not np.any(cmp.accel_bias[sel] != 0.0):
+        return []  # none estimated (a sparse-IMU log: no strapdown, no bias states)
+    b = cmp.accel_bias[sel].mean(axis=0)
+    tilt = cmp.bias_tilt[sel].mean(axis=0)
+    diff = d[sel].mean(axis=0)
+    name = cmp.sources.get("attitude", "the reference")
+    axes, what = cmp.bias_states if cmp.bias_states else (None, "")
+    if axes is None:
+        who = f"whether {name} estimates it is not known here"
+    elif axes == "xyz":
+        who = f"{name} ({what}) estimates it on all three axes itself, so its tilt need not hold it"
+    elif axes == "":
+        who = f"{name} ({what}) has no accelerometer-bias states: it takes the bias for tilt"
+    else:
+        rest = "/".join(a for a in "xyz" if a not in axes)
+        who = f"{name} ({what}) has a {'/'.join(axes)} accelerometer bias only: it takes the {rest} bias for tilt"
+    used = "xyz" if axes in (None, "xyz", "") else "".join(a for a in "xyz" if a not in axes)
+    shown = ", ".join(f"{a} {b['xyz'.index(a)]:+.3f}" for a in used)
+    return [f"  strapnav's accelerometer bias (window mean: {shown} m/s^2) is roll {tilt[0]:+.2f}, "
+            f"pitch {tilt[1]:+.2f} deg of tilt;",
+            f"    {who} (mean differences: roll {diff[0]:+.2f}, pitch {diff[1]:+.2f} deg)"]
 
 
 def compare_paths(out_csv: Path) -> list[Path]:

@@ -1,0 +1,86 @@
+"""The comparison with the onboard estimate: what strapnav's accelerometer bias says
+about the roll/pitch differences (:func:`strapnav.compare.tilt_from_bias`)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from strapnav.compare import compare, format_stats, tilt_from_bias
+from strapnav.ekf.state import I_H, I_LAT, I_LON
+from strapnav.frames import level_from_specific_force
+from strapnav.params import FilterParams
+from strapnav.pipeline import replay
+from strapnav.sensors import ReferenceSolution
+from strapnav.sim import SimErrors, simulate
+from strapnav.tuning.fit import set_param
+
+G = 9.80665
+
+
+def test_tilt_from_bias_is_the_levelling_change() -> None:
+    """Levelling the biased specific force at rest moves roll/pitch by -tilt_from_bias
+    (to first order): checked against frames.level_from_specific_force at random
+    attitudes up to 50 deg and biases of 0.005 m/s^2 (the first-order term ~5e-4 rad,
+    what is left of second order ~1e-6)."""
+    rng = np.random.default_rng(5)
+    euler = np.column_stack([rng.uniform(-0.87, 0.87, 200), rng.uniform(-0.87, 0.87, 200), rng.uniform(-3, 3, 200)])
+    b = rng.normal(0.0, 0.005, (200, 3))
+    sr, cr, sp, cp = np.sin(euler[:, 0]), np.cos(euler[:, 0]), np.sin(euler[:, 1]), np.cos(euler[:, 1])
+    f = -G * np.column_stack([-sp, sr * cp, cr * cp])  # the specific force at rest (eq. 2.35)
+    np.testing.assert_allclose(level_from_specific_force(f), euler[:, :2], atol=1e-12)
+    moved = level_from_specific_force(f + b) - euler[:, :2]
+    np.testing.assert_allclose(tilt_from_bias(euler, b, G), -moved, atol=3e-6)
+    assert np.abs(moved).max() > 1e-3  # not a test of zeros
+    # at level: a y bias is a roll, an x bias a pitch of the other sign
+    np.testing.assert_allclose(tilt_from_bias(np.zeros(3), np.array([0.1, 0.2, 0.3]), G),
+                               [0.2 / G, -0.1 / G], rtol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def dcm_like():
+    """A simulated multirotor (accelerometer biases 0.2 m/s^2 1-sigma; seed 4: x -0.08,
+    y +0.20, z -0.12) and, as its "onboard" attitude, the filter run with its
+    accelerometer-bias states frozen at 0, as ArduPilot's DCM has none."""
+    res = simulate("multirotor", seed=4, errors=SimErrors(accel_bias_sigma=0.2))
+    frozen = set_param(set_param(FilterParams(), "init.accel_bias_sigma", 1e-4), "imu.accel_bias_walk", 1e-7)
+    ref = replay(res.log, frozen)
+    onboard = ReferenceSolution(ref.t_us, ref.x[:, I_LAT], ref.x[:, I_LON], ref.x[:, I_H], ref.vel_ned, ref.euler)
+    log = dataclasses.replace(res.log, reference={"ATT": onboard},
+                              meta={**res.log.meta, "params": {"AHRS_EKF_USE": 0.0}})
+    return res, log, replay(log)
+
+
+def test_an_estimator_without_bias_states_differs_by_the_tilt_of_the_bias(dcm_like) -> None:  # noqa: ANN001
+    res, log, sol = dcm_like
+    cmp = compare(sol, log)
+    lines = format_stats(cmp)
+    assert "ATT (ArduPilot DCM) has no accelerometer-bias states: it takes the bias for tilt" in lines[-1]
+    sel = (cmp.t_s >= cmp.window[0]) & (cmp.t_s <= cmp.window[1])
+    diff = np.array([np.nanmean(cmp.diffs["roll_deg"][sel]), np.nanmean(cmp.diffs["pitch_deg"][sel])])
+    said = np.nanmean(cmp.bias_tilt[sel], axis=0)
+    # the differences are the tilt of strapnav's bias (measured: 0.86/0.45 vs 0.93/0.48 deg)
+    np.testing.assert_allclose(diff, said, atol=0.15)
+    assert abs(diff[0]) > 0.7  # a difference worth explaining
+    # and that tilt is the true bias's, as far as strapnav has learnt it (1.15/0.47 deg)
+    true = np.degrees(tilt_from_bias(res.truth.euler, res.truth.accel_bias, G)).mean(axis=0)
+    np.testing.assert_allclose(said, true, rtol=0.3)
+    assert f"roll {diff[0]:+.2f}, pitch {diff[1]:+.2f} deg" in lines[-1]
+    assert f"roll {said[0]:+.2f}, pitch {said[1]:+.2f} deg of tilt" in lines[-2]
+
+
+def test_a_reference_with_all_bias_axes_and_an_unknown_one_are_said_so(dcm_like) -> None:  # noqa: ANN001
+    _, log, sol = dcm_like
+    for name, phrase in (("XKF1", "XKF1 (ArduPilot EKF3) estimates it on all three axes itself"),
+                         ("NKF1", "NKF1 (ArduPilot EKF2) has a z accelerometer bias only: it takes the x/y bias"),
+                         ("ATTITUDE", "whether ATTITUDE estimates it is not known here")):
+        other = dataclasses.replace(log, reference={name: log.reference["ATT"]}, meta={**log.meta, "params": {}})
+        cmp = compare(sol, other)
+        lines = format_stats(cmp)
+        assert phrase in lines[-1], lines[-2:]
+        if name == "NKF1":  # its own z bias is not in its tilt, nor in what is shown
+            assert ", z " not in lines[-2]
+            full = compare(sol, dataclasses.replace(other, reference={"ATTITUDE": log.reference["ATT"]}))
+            assert not np.allclose(cmp.bias_tilt, full.bias_tilt)
