@@ -1,6 +1,6 @@
-"""Levelling and gyro bias at rest (:mod:`strapnav.ekf.align`), on simulated flights
-with truth: a take-off run is not mistaken for rest, and the gyro bias measured at
-rest starts the filter with a 1-sigma that matches its error."""
+"""Levelling, gyro bias and the accelerometer's z bias at rest (:mod:`strapnav.ekf.align`),
+on simulated flights with truth: a take-off run is not mistaken for rest, and the
+biases measured at rest start the filter with a 1-sigma that matches their error."""
 
 from __future__ import annotations
 
@@ -9,15 +9,15 @@ import math
 import numpy as np
 import pytest
 
-from strapnav.ekf.state import BG, E_BG, I_PITCH, I_ROLL
+from strapnav.ekf.state import BA, BG, E_BA, E_BG, I_PITCH, I_ROLL
 from strapnav.params import FilterParams
 from strapnav.pipeline.replay import replay
 from strapnav.sim import simulate
 
 
-def _start(scenario: str, seed: int, duration_s: float):  # noqa: ANN202
+def _start(scenario: str, seed: int, duration_s: float, params: FilterParams | None = None):  # noqa: ANN202
     r = simulate(scenario, seed=seed, duration_s=duration_s, imu_rate_hz=100.0, with_mag=False)
-    sol = replay(r.log, FilterParams(), rate_hz=10.0)
+    sol = replay(r.log, params or FilterParams(), rate_hz=10.0)
     k = int(np.searchsorted(r.truth.t_us, sol.init.t_us))
     return r.truth, k, sol.init
 
@@ -67,3 +67,45 @@ def test_gyro_bias_from_rest_has_an_honest_sigma(scenario: str, seed: int) -> No
     err = init.x0[BG] - truth.gyro_bias[k]
     assert np.all(sd < 0.003)
     assert np.all(np.abs(err) <= 3.0 * sd)
+
+
+@pytest.mark.parametrize(("scenario", "seed"), [("multirotor", 1), ("fixedwing", 0)])
+def test_z_accelerometer_bias_from_rest_has_an_honest_sigma(scenario: str, seed: int) -> None:
+    """The spell's mean specific force against WGS84 normal gravity measures the bias
+    along the vertical (the simulator's biases are 0.1 m/s^2 1-sigma per axis): the
+    filter starts with a z bias within 3 sigma of the truth and a 1-sigma under
+    0.02 m/s^2 (measured 0.011-0.013; the prior is 0.2), while x and y keep nearly
+    their prior (level at rest, they are not seen). With ``init.accel_bias_sigma_static`` 0 it is not made."""
+    truth, k, init = _start(scenario, seed, 35.0 if scenario == "multirotor" else 16.0)
+    sd = np.sqrt(np.diag(init.P0)[E_BA])
+    err = init.x0[BA] - truth.accel_bias[k]
+    sd_x, sd_y, sd_z = sd
+    err_z = err[-1]
+    assert sd_z < 0.02 and abs(err_z) <= 3.0 * sd_z, (err, sd)
+    assert abs(truth.accel_bias[k, -1]) > 3.0 * sd_z  # a bias the prior alone would miss
+    assert min(sd_x, sd_y) > 0.15
+    off = FilterParams()
+    off.init.accel_bias_sigma_static = 0.0
+    _, _, init0 = _start(scenario, seed, 35.0 if scenario == "multirotor" else 16.0, off)
+    assert np.all(init0.x0[BA] == 0.0)
+    np.testing.assert_allclose(np.sqrt(np.diag(init0.P0)[E_BA]), off.init.accel_bias_sigma)
+
+
+def test_z_bias_from_rest_lets_the_climb_out_show_the_x_bias() -> None:
+    """Fixed wing without magnetometer, seed 0 (biases x +0.14, z +0.07 m/s^2): the
+    filter starts in the take-off run, after the rest. Knowing the z bias from the
+    rest, the climb-out's pitch-up (2 -> 12 deg) shows the x bias in the vertical
+    channel, and with it the pitch. Pitch RMS from 15 s after the run passes 1 m/s to the
+    end: 0.28 deg (0.48 without the rest measurement). Roll waits for the first bank."""
+    r = simulate("fixedwing", seed=0, duration_s=150.0, imu_rate_hz=100.0, with_mag=False)
+    t_true = (r.truth.t_us - r.truth.t_us[0]) * 1e-6
+    start = t_true[np.argmax(np.hypot(*r.truth.vel_ned[:, :2].T) > 1.0)] + 15.0
+    rms = []
+    for floor in (FilterParams().init.accel_bias_sigma_static, 0.0):
+        p = FilterParams()
+        p.init.accel_bias_sigma_static = floor
+        sol = replay(r.log, p, rate_hz=10.0)
+        t = (sol.t_us - r.truth.t_us[0]) * 1e-6
+        e = np.degrees(sol.euler[:, 1] - np.interp(t, t_true, r.truth.euler[:, 1]))[t >= start]
+        rms.append(float(np.sqrt(np.mean(e**2))))
+    assert rms[0] < 0.32 and rms[1] > 0.4 and rms[0] < 0.7 * rms[1], rms

@@ -232,6 +232,12 @@ class InitParams:
     #: plus this floor for what rest does not show (turn-on drift, temperature,
     #: g-sensitivity once flying). A shorter rest keeps gyro_bias_sigma.
     gyro_bias_sigma_static: float = 0.001
+    #: the static spell's mean specific force against normal gravity measures the
+    #: accelerometer bias along the vertical (:meth:`strapnav.ekf.align.Aligner.
+    #: _rest_accel_bias`): the variance of that measurement is the spell's own scatter
+    #: over its sample count plus this floor squared [m/s^2] (vibration and sway that
+    #: is not white noise, temperature, gravity anomaly); 0 turns the measurement off
+    accel_bias_sigma_static: float = 0.005
     #: window for levelling [s]
     level_window_s: float = 1.0
     #: in-motion yaw alignment: accumulated horizontal velocity change needed [m/s]
@@ -350,7 +356,7 @@ _BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto"
 _PROBABILITIES = {"gate_pos", "gate_vel", "gate", "gate_3d", "zaru_gate"}
 _MAY_BE_ZERO = {"delay_s", "offset_tau_s", "pos_walk", "bias_walk", "accel_motion", "gyro_motion",
                 "declination", "accel_bias_walk", "gyro_bias_walk", "earth_walk", "heading_rate_hz",
-                "heading_floor", "declination_sigma", "gyro_bias_takeoff_sigma"}
+                "heading_floor", "declination_sigma", "gyro_bias_takeoff_sigma", "accel_bias_sigma_static"}
 
 
 def _merge(obj: Any, data: dict[str, Any], where: str, prefix: str = "") -> Any:

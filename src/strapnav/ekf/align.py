@@ -58,6 +58,7 @@ from .state import (
     A_LAST_VIOLENT,
     A_POS_REJECT_SINCE,
     ATT,
+    BA,
     BG,
     E_ATT,
     E_BA,
@@ -178,11 +179,11 @@ class _ImuWindow:
         self._gyr[self._i1] = gyro
         self._i1 += 1
 
-    def pop_front(self) -> tuple[int, np.ndarray]:
-        """Drop the oldest sample; its stamp and rate."""
+    def pop_front(self) -> tuple[int, np.ndarray, np.ndarray]:
+        """Drop the oldest sample; its stamp, rate and specific force."""
         i = self._i0
         self._i0 += 1
-        return int(self.t_us[i]), self._gyr[i].copy()
+        return int(self.t_us[i]), self._gyr[i].copy(), self._acc[i].copy()
 
     @property
     def first_us(self) -> int:
@@ -220,10 +221,15 @@ class Aligner:
         self._att = np.zeros(3)  # roll, pitch, relative yaw
         self._bg = np.zeros(3)
         self._static = False
-        #: gyro sum, sample count and first stamp of the samples that have left the window
-        #: during the current static spell (None: no spell): the gyro bias is their mean,
-        #: which leaves out the last window, where a start of motion may hide
-        self._still: tuple[np.ndarray, int, int] | None = None
+        #: gyro sum, sample count, first stamp, specific-force sum and sum of its outer
+        #: products of the samples that have left the window during the current static
+        #: spell (None: no spell): the gyro bias is their mean, which leaves out the last
+        #: window, where a start of motion may hide
+        self._still: tuple[np.ndarray, int, int, np.ndarray, np.ndarray] | None = None
+        #: (mean specific force, its covariance, seconds, stamp) of the longest spell over
+        #: two windows long: its magnitude against normal gravity measures the
+        #: accelerometer bias along the vertical (:meth:`_rest_accel_bias`)
+        self._f_spell: tuple[np.ndarray, np.ndarray, float, int] | None = None
         #: (bias, 1-sigma, stamp) of the best-measured spell over two windows long
         self._bg_spell: tuple[np.ndarray, float, int] | None = None
         self._bg_sigma = float(params.init.gyro_bias_sigma)  # 1-sigma of self._bg
@@ -306,10 +312,10 @@ class Aligner:
             for anchor in self._anchors:  # the gyro since each anchor
                 anchor[2] += dt * np.asarray(gyro_mean)
         while len(self._win) and self._win.first_us < t_us - win:
-            t_old, g_old = self._win.pop_front()
+            t_old, g_old, a_old = self._win.pop_front()
             if self._still is not None:
-                s_g, n_g, t_g = self._still
-                self._still = (s_g + g_old, n_g + 1, t_g if n_g else t_old)
+                s_g, n_g, t_g, s_a, s_aa = self._still
+                self._still = (s_g + g_old, n_g + 1, t_g if n_g else t_old, s_a + a_old, s_aa + np.outer(a_old, a_old))
         full = self._win.last_us - self._win.first_us >= 0.8 * win
         if not self._levelled:
             if self._fix is None or not full:
@@ -409,14 +415,19 @@ class Aligner:
             self._last_static_us = int(t_us)
             self._rolled = False
             if self._still is None:
-                self._still = (np.zeros(3), 0, 0)
-            s_g, n_g, t_g = self._still
+                self._still = (np.zeros(3), 0, 0, np.zeros(3), np.zeros((3, 3)))
+            s_g, n_g, t_g, s_a, s_aa = self._still
             kept = None
             if self._bg_spell is not None:  # an earlier spell's, aged by the bias walk
                 bg, sd, t_m = self._bg_spell
                 kept = (bg, math.sqrt(sd**2 + self.params.imu.gyro_bias_walk**2 * max(t_us - t_m, 0) * 1e-6))
             if n_g >= gyr.shape[0]:  # the spell is over two windows long: its mean so far
-                sd = self._bias_sigma((self._win.first_us - t_g) * 1e-6)
+                spell_s = (self._win.first_us - t_g) * 1e-6
+                if self._f_spell is None or spell_s >= self._f_spell[2]:
+                    f_mean = s_a / n_g
+                    cov_mean = (s_aa / n_g - np.outer(f_mean, f_mean)) / n_g  # of the mean
+                    self._f_spell = (f_mean, cov_mean, spell_s, t_us)
+                sd = self._bias_sigma(spell_s)
                 if kept is None or sd <= kept[1]:
                     self._bg_spell = (s_g / n_g, sd, t_us)
                     kept = (s_g / n_g, sd)
@@ -532,6 +543,44 @@ class Aligner:
             diff[3] = wrap(diff[3])
             jac[:, k] = diff / (2 * d)
         return jac
+
+    def _rest_accel_bias(self, x: np.ndarray, P: np.ndarray, t_us: int) -> None:
+        """The accelerometer bias along the vertical, from the longest static spell.
+
+        At rest the specific force is gravity alone, so its magnitude over the spell
+        less the WGS84 normal gravity at the fix (eq. 2.30) is, to first order, the
+        bias along the measured direction ``u``: ``z = |f| - g = u . b``. A scalar
+        Kalman update of the accelerometer-bias states (uncorrelated with the rest at
+        this point) with ``H = u`` and a variance of: the spell's own scatter along
+        ``u`` over its sample count (the variance of the mean, were the noise white),
+        the bias walk since the spell, and the floor ``init.accel_bias_sigma_static``
+        squared (noise that is not white: vibration, sway; temperature; the gravity
+        anomaly). The scale-factor error at 1 g is part of what it measures, and in
+        level flight acts as a z bias too. Without it a
+        filter that starts in motion (the EKF-GSF's in-flight alignment) knows the z
+        bias only to ``init.accel_bias_sigma`` and cannot tell an x bias from the pitch
+        when the climb-out tilts the body. Nothing without a spell over two windows,
+        nor with ``init.accel_bias_sigma_static`` 0."""
+        from ..earth import normal_gravity
+
+        if self._f_spell is None or self._fix is None or not self.params.init.accel_bias_sigma_static > 0.0:
+            return
+        f, cov_mean, _, t_m = self._f_spell
+        norm = float(np.linalg.norm(f))
+        if not norm > 0.0:
+            return
+        ip, imu = self.params.init, self.params.imu
+        u = f / norm
+        z = norm - float(normal_gravity(self._fix.llh[0], self._fix.llh[2]))
+        r = (max(float(u @ cov_mean @ u), 0.0) + imu.accel_bias_walk**2 * max(t_us - t_m, 0) * 1e-6
+             + ip.accel_bias_sigma_static**2)
+        ba = slice(E_BA.start, E_BA.stop)
+        pb = P[ba, ba]
+        ph = pb @ u
+        s = float(u @ ph) + r
+        k = ph / s
+        x[BA] = x[BA] + k * (z - float(u @ x[BA]))
+        P[ba, ba] = pb - np.outer(k, ph)
 
     def _mag_covariance(self, P: np.ndarray, jac: np.ndarray | None, field_measured: bool,
                         yaw_measured: bool) -> None:
@@ -649,6 +698,7 @@ class Aligner:
         sig[E_MAG_EARTH] = mp.earth_sigma
         sig[E_MAG_BIAS] = mag_bias_sigma(self.params, x[MAG_EARTH])
         np.fill_diagonal(P, sig**2)
+        self._rest_accel_bias(x, P, t_us)
         self._mag_covariance(P, jac, field_measured, source == "magnetometer")
         self._declination_prior(P, x)
         # the fix = position + GPS error state: the position inherits the error state's
