@@ -109,3 +109,49 @@ def test_z_bias_from_rest_lets_the_climb_out_show_the_x_bias() -> None:
         e = np.degrees(sol.euler[:, 1] - np.interp(t, t_true, r.truth.euler[:, 1]))[t >= start]
         rms.append(float(np.sqrt(np.mean(e**2))))
     assert rms[0] < 0.32 and rms[1] > 0.4 and rms[0] < 0.7 * rms[1], rms
+
+
+def test_z_bias_on_a_tilted_rest_is_taken_along_the_measured_gravity() -> None:
+    """A vehicle at rest on a slope (roll 15 deg, pitch -6 deg, as the ERLE plane's
+    log sits), at latitude 45 deg on the ellipsoid, whose accelerometer has a bias of
+    (0.05, -0.08, 0.30) m/s^2 and white noise. The rest measures the bias along the
+    measured gravity direction u only: the start's u . b is within 3 sigma of the true
+    one, and with its tilt from the levelling the start state explains the rest's mean
+    specific force, f = R_b/nv (0, 0, -g) + b, to the noise of the mean. g is WGS84
+    normal gravity at 45 deg, 9.8061992 m/s^2 (NIMA TR8350.2, table 3.4), not the code's."""
+    from strapnav.ekf.align import Aligner
+    from strapnav.ekf.state import ATT
+    from strapnav.frames import C_b_nv
+
+    rng = np.random.default_rng(7)
+    rate, g45 = 100.0, 9.8061992
+    euler = np.radians([15.0, -6.0, 40.0])
+    bias = np.array([0.05, -0.08, 0.30])
+    f_true = C_b_nv(euler) @ np.array([0.0, 0.0, -g45])
+    p = FilterParams()
+    p.mag.use = False
+    llh = np.array([math.radians(45.0), math.radians(7.0), 0.0])
+    al = Aligner(p, max_wait_s=12.0)
+    n = int(20.0 * rate)
+    acc = f_true + bias + rng.normal(0.0, 0.05, (n, 3))
+    gyr = rng.normal(0.0, 0.003, (n, 3))
+    init = None
+    for i in range(n):
+        t_us = 1_000_000 + int(i * 1e6 / rate)
+        if i % 20 == 0:
+            al.add_gps(t_us, llh, np.zeros(3), 3, 1.0, 2.0, 0.1)
+        init = al.add_imu(t_us, 1.0 / rate, gyr[i], acc[i], gyr[i], acc[i])
+        if init is not None:
+            break
+    assert init is not None and init.yaw_source == "none" and init.static_start
+    u = (f_true + bias) / np.linalg.norm(f_true + bias)
+    b0 = init.x0[BA]
+    sd_u = math.sqrt(u @ init.P0[E_BA, E_BA] @ u)
+    assert sd_u < 0.02 and abs(u @ (b0 - bias)) <= 3.0 * sd_u, (u @ b0, u @ bias, sd_u)
+    # the bias the rest does not see, across u, stays at the prior's 0 (the levelling
+    # took it as tilt): b0 lies along u (the measured u, which differs from the true one
+    # by the noise of the mean, ~1e-4)
+    assert np.linalg.norm(b0 - (u @ b0) * u) < 5e-4
+    f_start = C_b_nv(init.x0[ATT]) @ np.array([0.0, 0.0, -g45]) + b0
+    f_mean = acc[: int((init.t_us - 1_000_000) * rate * 1e-6)].mean(axis=0)
+    assert np.linalg.norm(f_start - f_mean) < 0.02, (f_start, f_mean)
