@@ -72,21 +72,29 @@ def test_gyro_bias_from_rest_has_an_honest_sigma(scenario: str, seed: int) -> No
 @pytest.mark.parametrize(("scenario", "seed"), [("multirotor", 1), ("fixedwing", 0)])
 def test_z_accelerometer_bias_from_rest_has_an_honest_sigma(scenario: str, seed: int) -> None:
     """The spell's mean specific force against WGS84 normal gravity measures the bias
-    along the vertical (the simulator's biases are 0.1 m/s^2 1-sigma per axis): the
-    filter starts with a z bias within 3 sigma of the truth and a 1-sigma under
-    0.02 m/s^2 (measured 0.011-0.013; the prior is 0.2), while x and y keep nearly
-    their prior (level at rest, they are not seen). With ``init.accel_bias_sigma_static`` 0 it is not made."""
-    truth, k, init = _start(scenario, seed, 35.0 if scenario == "multirotor" else 16.0)
-    sd = np.sqrt(np.diag(init.P0)[E_BA])
-    err = init.x0[BA] - truth.accel_bias[k]
-    sd_x, sd_y, sd_z = sd
-    err_z = err[-1]
-    assert sd_z < 0.02 and abs(err_z) <= 3.0 * sd_z, (err, sd)
-    assert abs(truth.accel_bias[k, -1]) > 3.0 * sd_z  # a bias the prior alone would miss
-    assert min(sd_x, sd_y) > 0.15
+    along the vertical (the simulator's biases are 0.1 m/s^2 1-sigma per axis, constant
+    but for a small walk): the filter starts with a z bias within 3 sigma of the truth
+    and at most half the prior's error, with a 1-sigma under 0.04 m/s^2 (the default
+    floor 0.03 for how the bias moves from rest to flight; the prior is 0.2), while x
+    and y keep nearly their prior (level at rest, they are not seen). The simulator
+    has no warm-up: with a floor of 0.005 the 1-sigma is under 0.015 (measured
+    0.011-0.013) and still covers the error. With ``init.accel_bias_sigma_static`` 0
+    it is not made."""
+    dur = 35.0 if scenario == "multirotor" else 16.0
+    for floor, sd_max in ((FilterParams().init.accel_bias_sigma_static, 0.04), (0.005, 0.015)):
+        p = FilterParams()
+        p.init.accel_bias_sigma_static = floor
+        truth, k, init = _start(scenario, seed, dur, p)
+        sd = np.sqrt(np.diag(init.P0)[E_BA])
+        err = init.x0[BA] - truth.accel_bias[k]
+        sd_x, sd_y, sd_z = sd
+        err_z = err[-1]
+        assert sd_z < sd_max and abs(err_z) <= 3.0 * sd_z, (floor, err, sd)
+        assert abs(err_z) < 0.5 * abs(truth.accel_bias[k, -1])  # better than the prior's 0
+        assert min(sd_x, sd_y) > 0.15
     off = FilterParams()
     off.init.accel_bias_sigma_static = 0.0
-    _, _, init0 = _start(scenario, seed, 35.0 if scenario == "multirotor" else 16.0, off)
+    _, _, init0 = _start(scenario, seed, dur, off)
     assert np.all(init0.x0[BA] == 0.0)
     np.testing.assert_allclose(np.sqrt(np.diag(init0.P0)[E_BA]), off.init.accel_bias_sigma)
 
@@ -96,19 +104,21 @@ def test_z_bias_from_rest_lets_the_climb_out_show_the_x_bias() -> None:
     filter starts in the take-off run, after the rest. Knowing the z bias from the
     rest, the climb-out's pitch-up (2 -> 12 deg) shows the x bias in the vertical
     channel, and with it the pitch. Pitch RMS from 15 s after the run passes 1 m/s to the
-    end: 0.28 deg (0.48 without the rest measurement). Roll waits for the first bank."""
+    end: 0.37 deg with the default floor (0.03 m/s^2), 0.28 with 0.005, 0.48 without the
+    rest measurement. Roll waits for the first bank."""
     r = simulate("fixedwing", seed=0, duration_s=150.0, imu_rate_hz=100.0, with_mag=False)
     t_true = (r.truth.t_us - r.truth.t_us[0]) * 1e-6
     start = t_true[np.argmax(np.hypot(*r.truth.vel_ned[:, :2].T) > 1.0)] + 15.0
     rms = []
-    for floor in (FilterParams().init.accel_bias_sigma_static, 0.0):
+    for floor in (FilterParams().init.accel_bias_sigma_static, 0.005, 0.0):
         p = FilterParams()
         p.init.accel_bias_sigma_static = floor
         sol = replay(r.log, p, rate_hz=10.0)
         t = (sol.t_us - r.truth.t_us[0]) * 1e-6
         e = np.degrees(sol.euler[:, 1] - np.interp(t, t_true, r.truth.euler[:, 1]))[t >= start]
         rms.append(float(np.sqrt(np.mean(e**2))))
-    assert rms[0] < 0.32 and rms[1] > 0.4 and rms[0] < 0.7 * rms[1], rms
+    default, tight, off = rms
+    assert off > 0.4 and default < 0.85 * off and tight < 0.32 and tight < default, rms
 
 
 def test_z_bias_on_a_tilted_rest_is_taken_along_the_measured_gravity() -> None:
@@ -147,7 +157,7 @@ def test_z_bias_on_a_tilted_rest_is_taken_along_the_measured_gravity() -> None:
     u = (f_true + bias) / np.linalg.norm(f_true + bias)
     b0 = init.x0[BA]
     sd_u = math.sqrt(u @ init.P0[E_BA, E_BA] @ u)
-    assert sd_u < 0.02 and abs(u @ (b0 - bias)) <= 3.0 * sd_u, (u @ b0, u @ bias, sd_u)
+    assert sd_u < 0.04 and abs(u @ (b0 - bias)) <= 3.0 * sd_u, (u @ b0, u @ bias, sd_u)
     # the bias the rest does not see, across u, stays at the prior's 0 (the levelling
     # took it as tilt): b0 lies along u (the measured u, which differs from the true one
     # by the noise of the mean, ~1e-4)

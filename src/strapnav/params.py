@@ -235,9 +235,13 @@ class InitParams:
     #: the static spell's mean specific force against normal gravity measures the
     #: accelerometer bias along the vertical (:meth:`strapnav.ekf.align.Aligner.
     #: _rest_accel_bias`): the variance of that measurement is the spell's own scatter
-    #: over its sample count plus this floor squared [m/s^2] (vibration and sway that
-    #: is not white noise, temperature, gravity anomaly); 0 turns the measurement off
-    accel_bias_sigma_static: float = 0.005
+    #: over its sample count, the bias walk since, plus this floor squared [m/s^2]: how
+    #: far the bias in flight may lie from the bias at rest (warm-up, vibration
+    #: rectification once the motors run). The MPU-6000's z zero-g level moves by up to
+    #: +-60 mg over 0-70 degC (InvenSense PS-MPU-6000A-00 rev. 3.4, table 6.2), about
+    #: 3 mg per 10 degC at 1-sigma; the ERLE plane's log reads 17 mg further from
+    #: gravity at rest than its filter finds in flight. 0 turns the measurement off
+    accel_bias_sigma_static: float = 0.03
     #: window for levelling [s]
     level_window_s: float = 1.0
     #: in-motion yaw alignment: accumulated horizontal velocity change needed [m/s]
