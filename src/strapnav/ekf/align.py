@@ -554,10 +554,14 @@ class Aligner:
         this point) with ``H = u`` and a variance of: the spell's own scatter along
         ``u`` over its sample count (the variance of the mean, were the noise white),
         the bias walk since the spell, and the floor ``init.accel_bias_sigma_static``
-        squared (noise that is not white: vibration, sway; temperature; the gravity
-        anomaly). The scale-factor error at 1 g is part of what it measures, and in
-        level flight acts as a z bias too. Without it a
-        filter that starts in motion (the EKF-GSF's in-flight alignment) knows the z
+        squared: how far the bias in flight may lie from the bias at rest (warm-up,
+        vibration rectification once the motors run; the gravity anomaly, typically under
+        1e-3 m/s^2, and the height change since the spell are far below it). The
+        scale-factor error at 1 g is part of what it measures, and in level flight
+        acts as a z bias too. Across ``u`` the levelling has already taken the bias as
+        tilt, so with a diagonal prior the update moves the bias along ``u`` only and
+        the start state still explains the spell's mean. Without it a filter that
+        starts in motion (the EKF-GSF's in-flight alignment) knows the z
         bias only to ``init.accel_bias_sigma`` and cannot tell an x bias from the pitch
         when the climb-out tilts the body. Nothing without a spell over two windows,
         nor with ``init.accel_bias_sigma_static`` 0."""
