@@ -180,6 +180,7 @@ COMPONENTS: dict[str, tuple[tuple[str, ...], str]] = {
     "level": (("roll", "pitch"), "deg"),
     "mag3d": (("x", "y", "z"), "gauss"),
     "zaru": (("x", "y", "z"), "radps"),
+    "side": (("fy",), "mps2"),
 }
 
 
@@ -190,6 +191,7 @@ def gates(params: FilterParams | None) -> dict[tuple[str, int], float]:
         P_GATE_MAG,
         P_GATE_MAG3,
         P_GATE_POS3,
+        P_GATE_SIDE,
         P_GATE_VEL2,
         P_GATE_VEL3,
         P_GATE_ZARU,
@@ -201,7 +203,8 @@ def gates(params: FilterParams | None) -> dict[tuple[str, int], float]:
     return {("gps_pos", 3): float(p[P_GATE_POS3]), ("gps_vel", 3): float(p[P_GATE_VEL3]),
             ("gps_vel", 2): float(p[P_GATE_VEL2]), ("mag", 1): float(p[P_GATE_MAG]),
             ("baro", 1): float(p[P_GATE_BARO]), ("level", 2): math.inf,
-            ("mag3d", 3): float(p[P_GATE_MAG3]), ("zaru", 3): float(p[P_GATE_ZARU])}
+            ("mag3d", 3): float(p[P_GATE_MAG3]), ("zaru", 3): float(p[P_GATE_ZARU]),
+            ("side", 1): float(p[P_GATE_SIDE])}
 
 
 def innovation_frame(il: InnovationLog, source: str, params: FilterParams | None = None) -> pd.DataFrame:

@@ -59,12 +59,35 @@ class ImuParams:
     #: 1-sigma added to each gyro bias at the first motion [rad/s]: the bias in flight
     #: differs from the one measured at rest (vibration, temperature)
     gyro_bias_takeoff_sigma: float = 0.0015
+    #: zero side force on a fixed wing in forward flight (:mod:`strapnav.ekf.aiding.side`):
+    #: in coordinated flight the mean lateral specific force of each window is zero, so
+    #: its measured mean is the accelerometer's y bias
+    side_force: bool = True
+    #: the vehicle flies on wings (set from the log's vehicle type by
+    #: :mod:`strapnav.pipeline.profile`, or by a params file)
+    fixed_wing: bool = False
+    #: the side-force windows [s]
+    side_force_window_s: float = 1.0
+    #: 1-sigma of a window's mean true lateral specific force [m/s^2] (sideslip,
+    #: turbulence, uncoordinated turns; their errors last over many windows, so this
+    #: is wide: the simulated flights' roll is the same at 0.3)
+    side_force_sigma: float = 0.5
+    #: chi-square gate probability (1 dof)
+    side_force_gate: float = 0.9999
+    #: fused only above this horizontal speed [m/s] (flying, not taxiing through turns)
+    side_force_min_speed: float = 8.0
 
     @property
     def zaru_active(self) -> bool:
         """Zero-rate updates are on and the IMU is not sparse (replay's events, the live
         window builder and the packed switch all ask this)."""
         return self.zaru and not self.sparse
+
+    @property
+    def side_force_active(self) -> bool:
+        """Zero-side-force updates are on, the vehicle is a fixed wing and the IMU is not
+        sparse."""
+        return self.side_force and self.fixed_wing and not self.sparse
 
 
 @dataclass
@@ -356,8 +379,9 @@ class FilterParams:
 MAX_MAG_DELAY_S = 0.5
 
 _BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto", "delay_auto", "sparse",
-                   "fusion_3d", "reset", "max_resets", "zaru", "vel_down_bias_auto"}
-_PROBABILITIES = {"gate_pos", "gate_vel", "gate", "gate_3d", "zaru_gate"}
+                   "fusion_3d", "reset", "max_resets", "zaru", "vel_down_bias_auto", "side_force",
+                   "fixed_wing"}
+_PROBABILITIES = {"gate_pos", "gate_vel", "gate", "gate_3d", "zaru_gate", "side_force_gate"}
 _MAY_BE_ZERO = {"delay_s", "offset_tau_s", "pos_walk", "bias_walk", "accel_motion", "gyro_motion",
                 "declination", "accel_bias_walk", "gyro_bias_walk", "earth_walk", "heading_rate_hz",
                 "heading_floor", "declination_sigma", "gyro_bias_takeoff_sigma", "accel_bias_sigma_static"}

@@ -61,8 +61,11 @@ P_GYRO_BIAS_TAKEOFF = 67
 #: (:func:`strapnav.ekf.step.mag_release`): body bias as a fraction of the field
 #: (mag.bias_sigma_frac), earth field [gauss] (mag.earth_sigma)
 P_MAG_BIAS_FRAC, P_MAG_EARTH_SIGMA = 68, 69
+#: zero side force (fixed wing): switch, 1-sigma of a window's mean [m/s^2], gate
+#: (chi-square 1 dof), least horizontal speed [m/s]
+P_USE_SIDE, P_SIDE_SIGMA, P_GATE_SIDE, P_SIDE_MIN_SPEED = 70, 71, 72, 73
 #: the GSF tuning array (:func:`strapnav.ekf.gsf.gsf_config`, N_CFG entries) from here
-P_GSF_CFG = 70
+P_GSF_CFG = 74
 N_P = P_GSF_CFG + N_CFG
 
 def pack(params: FilterParams) -> np.ndarray:
@@ -140,5 +143,9 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_ZARU_SIGMA] = ip.zaru_sigma
     p[P_GYRO_BIAS_TAKEOFF] = ip.gyro_bias_takeoff_sigma
     p[P_GATE_ZARU] = chi2_ppf(ip.zaru_gate, 3)
+    p[P_USE_SIDE] = 1.0 if ip.side_force_active else 0.0
+    p[P_SIDE_SIGMA] = ip.side_force_sigma
+    p[P_GATE_SIDE] = chi2_ppf(ip.side_force_gate, 1)
+    p[P_SIDE_MIN_SPEED] = ip.side_force_min_speed
     p[P_GSF_CFG:P_GSF_CFG + N_CFG] = gsf_cfg(params)
     return p

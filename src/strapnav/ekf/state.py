@@ -149,10 +149,10 @@ GSF_SIZE = 28 + 32 * GSF_MODELS  #: gsf.H_SIZE + GSF_MODELS * gsf.M_SIZE (tests 
 N_WORK = W_GSF + GSF_SIZE
 
 # ---------------------------------------------------------- measurement sources
-K_GPS_POS, K_GPS_VEL, K_MAG, K_BARO, K_LEVEL, K_MAG3, K_ZARU = 0, 1, 2, 3, 4, 5, 6
+K_GPS_POS, K_GPS_VEL, K_MAG, K_BARO, K_LEVEL, K_MAG3, K_ZARU, K_SIDE = 0, 1, 2, 3, 4, 5, 6, 7
 #: "mag" is the heading-only magnetometer fusion, "mag3d" the 3-axis field fusion, "zaru"
-#: the zero angular rate update at rest
-KIND_NAMES = ("gps_pos", "gps_vel", "mag", "baro", "level", "mag3d", "zaru")
+#: the zero angular rate update at rest, "side" the zero side force of a fixed wing
+KIND_NAMES = ("gps_pos", "gps_vel", "mag", "baro", "level", "mag3d", "zaru", "side")
 #: largest measurement dimension; innovation records are sized for it
 M_MAX = 3
 

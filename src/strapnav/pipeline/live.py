@@ -79,6 +79,7 @@ from ..io.mavlink import (
 from ..output import final_sigma_line
 from ..params import FilterParams
 from .order import STREAM_ORDER
+from .profile import MAV_TYPE_FIXED_WING
 from .solution import OutputRow
 from .stream import Navigator, NavigatorSnapshot
 
@@ -190,7 +191,8 @@ class LiveFusion:
         if origin is None and getattr(self, "nav", None) is not None and self.nav.first_init is not None:
             origin = self.nav.first_init.origin.llh  # keep the NED frame across re-initialisations
             self.origin_llh = origin
-        self.nav = Navigator(self.params, self.rate_hz, origin, use_mag=True, year=self._year)
+        self.nav = Navigator(self.params, self.rate_hz, origin, use_mag=True, year=self._year,
+                             is_fixed_wing=self.vehicle_type == MAV_TYPE_FIXED_WING)
         self._hold: list[tuple[int, int, int, str, Any]] = []  # before alignment
         self._hold_min = _NO_STAMP  # the oldest stamp held (a scan per sample cost O(held))
         # after alignment: the IMU steps that can still be re-run, oldest first, each with
@@ -266,6 +268,8 @@ class LiveFusion:
         self.vehicle_compid = m.get_srcComponent()
         self.vehicle_type = int(m.type)
         self.vehicle_autopilot = int(m.autopilot)
+        if not self.nav.profiled:  # the profile takes the vehicle type (pipeline.profile)
+            self.nav.is_fixed_wing = self.vehicle_type == MAV_TYPE_FIXED_WING
 
     def _count_seq(self, msg: Any) -> None:
         k = (msg.get_srcSystem(), msg.get_srcComponent())

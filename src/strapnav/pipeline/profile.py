@@ -11,7 +11,11 @@ live link both have before the filter starts, so both derive the same parameters
   emergency yaw reset from the EKF-GSF is off (``gsf.reset``): the bank's velocity
   prediction from such samples misses the manoeuvres between them, and its resets
   turned PHX's (0.9 Hz) yaw 110 deg and PXRS's (8.6 Hz) 150 deg from the autopilot's,
-  against 48 and 18 deg without them;
+  against 48 and 18 deg without them. So are the zero-side-force updates
+  (``imu.side_force``): such samples are single decimated readings, into which the
+  vibration aliases, so a window's mean is not the mean specific force (the ERLE
+  plane's 10 Hz log reads 0.5 m/s^2 of mean lateral force, which moved its roll 1.3
+  deg further from the autopilot's and worsened its GPS-velocity fit);
 * below ``imu.min_strapdown_rate_hz`` the filter runs in sparse mode (no specific-force
   integration, a level prior; velocity a random walk that covers manoeuvring);
 * where the log says the autopilot's calibrated compass offsets are already applied
@@ -19,6 +23,9 @@ live link both have before the filter starts, so both derive the same parameters
 * the magnetometer's lag behind its time stamps, where the reader knows it for the
   log's autopilot (``mag.delay_auto``; ArduPilot DataFlash ``MAG``:
   :data:`strapnav.io.ardupilot.MAG_LAG_S`), replaces ``mag.delay_s``;
+* a fixed wing (:func:`fixed_wing`, from the log's vehicle type; the live link's
+  HEARTBEAT) sets ``imu.fixed_wing``, which lets the zero-side-force updates run
+  (:mod:`strapnav.ekf.aiding.side`);
 * offline only (it needs the whole log): a bias of the receiver's down velocity that
   the GPS altitude and the barometer both show (``gps.vel_down_bias_auto``) is removed
   before it is fused. The filterpy engine's replay of a log is given the same value.
@@ -59,17 +66,45 @@ def configured_mag_delay(params: FilterParams, mag_lag_s: object = None) -> floa
     return float(params.mag.delay_s)
 
 
+#: MAVLink MAV_TYPE_FIXED_WING (HEARTBEAT ``type``; PX4's MAV_TYPE parameter)
+MAV_TYPE_FIXED_WING = 1
+
+
+def fixed_wing(meta: dict) -> bool:
+    """Does the log's vehicle fly on wings? From what the reader found (``SensorLog.meta``):
+    strapnav's simulator (``vehicle``), the MAVLink HEARTBEAT type (``vehicle_type``),
+    PX4's ``MAV_TYPE`` parameter, else an ArduPlane firmware string. Not a VTOL: PX4's
+    VTOL types, and ArduPlane with ``Q_ENABLE`` (a quadplane reports itself as a fixed
+    wing, but hovers and transitions with side forces)."""
+    prm = meta.get("params") or {}
+    try:
+        if float(prm.get("Q_ENABLE") or 0.0) >= 1.0:
+            return False
+        if meta.get("vehicle") is not None:
+            return meta.get("vehicle") == "fixedwing"
+        if meta.get("vehicle_type") is not None:
+            return str(meta.get("vehicle_type")) == "FIXED_WING"
+        if prm.get("MAV_TYPE") is not None:
+            return int(float(prm["MAV_TYPE"])) == MAV_TYPE_FIXED_WING
+    except (TypeError, ValueError):
+        return False
+    return str(meta.get("firmware") or "").startswith("ArduPlane")
+
+
 def apply_profile(params: FilterParams, t_us: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
                   autopilot_gps_delay_s: object = None, mag_calibrated: bool = False,
-                  gps_down_bias: float | None = None, mag_lag_s: object = None) -> FilterParams:
+                  gps_down_bias: float | None = None, mag_lag_s: object = None,
+                  is_fixed_wing: bool = False) -> FilterParams:
     """A copy of ``params`` with the data's profile applied (see the module docstring):
     ``t_us``/``gyro``/``accel`` are the first IMU samples (at most :data:`PROFILE_SAMPLES`
     are used); ``mag_calibrated``: the magnetometer's calibrated offsets are applied
     (``MagSamples.calibrated``); ``gps_down_bias``: the receiver's down-velocity bias
     measured over the whole log (:func:`~strapnav.ekf.aiding.gps.measured_down_bias`),
     None when it was not (or could not be) measured; ``mag_lag_s``: the lag the reader
-    reports for the magnetometer (:func:`configured_mag_delay`)."""
+    reports for the magnetometer (:func:`configured_mag_delay`); ``is_fixed_wing``: the
+    vehicle is a fixed wing (:func:`fixed_wing`; a params file may say so too)."""
     params = copy.deepcopy(params).validate()
+    params.imu.fixed_wing = params.imu.fixed_wing or bool(is_fixed_wing)
     params.gps.delay_s = configured_gps_delay(params, autopilot_gps_delay_s)[0]
     params.mag.delay_s = configured_mag_delay(params, mag_lag_s)
     if params.gps.vel_down_bias_auto and gps_down_bias is not None:
@@ -93,6 +128,7 @@ def apply_profile(params: FilterParams, t_us: np.ndarray, gyro: np.ndarray, acce
         params.imu.accel_motion = max(params.imu.accel_motion, sa)
         params.imu.gyro_motion = max(params.imu.gyro_motion, sg)
         params.gsf.reset = False
+        params.imu.side_force = False
     if rate < params.imu.min_strapdown_rate_hz:
         params.imu.sparse = True
         # velocity between fixes: a random walk that covers manoeuvring (~3 m/s^2)
@@ -115,11 +151,12 @@ def log_facts(log: SensorLog, params: FilterParams) -> dict[str, object]:
     """What a log says about its own sensors, as :func:`apply_profile`'s keyword
     arguments (also the :class:`~strapnav.pipeline.stream.Navigator`'s, when it replays
     a log): the autopilot's GPS delay, whether the compass offsets are calibrated, the
-    receiver's down-velocity bias, the magnetometer's lag."""
+    receiver's down-velocity bias, the magnetometer's lag, whether it is a fixed wing."""
     return {"autopilot_gps_delay_s": log.meta.get("autopilot_gps_delay_s"),
             "mag_calibrated": log.mag is not None and log.mag.calibrated,
             "gps_down_bias": log_down_bias(log, params),
-            "mag_lag_s": log.meta.get("mag_lag_s")}
+            "mag_lag_s": log.meta.get("mag_lag_s"),
+            "is_fixed_wing": fixed_wing(log.meta)}
 
 
 def log_specific(params: FilterParams, log: SensorLog) -> FilterParams:

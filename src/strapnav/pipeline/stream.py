@@ -28,6 +28,7 @@ from ..ekf.aiding import baro as baro_source
 from ..ekf.aiding import gps as gps_source
 from ..ekf.aiding import level as level_source
 from ..ekf.aiding import mag as mag_source
+from ..ekf.aiding import side as side_source
 from ..ekf.aiding import zaru as zaru_source
 from ..ekf.align import Aligner, InitialState
 from ..ekf.engine import EngineSnapshot, StrapdownEKF
@@ -75,6 +76,7 @@ class NavigatorSnapshot:
     n_reinit: int
     recent: list[tuple[int, str, object]]
     zaru: tuple | None = None
+    side: tuple | None = None
 
 
 class Navigator:
@@ -86,8 +88,12 @@ class Navigator:
                  year: float | Callable[[], float | None] | None = None,
                  max_wait_s: float = ONLINE_MAX_WAIT_S,
                  autopilot_gps_delay_s: float | None = None, mag_calibrated: bool = False,
-                 gps_down_bias: float | None = None, mag_lag_s: float | None = None) -> None:
+                 gps_down_bias: float | None = None, mag_lag_s: float | None = None,
+                 is_fixed_wing: bool = False) -> None:
         self.base_params = copy.deepcopy(params or FilterParams()).validate()
+        #: the vehicle is a fixed wing (profile.fixed_wing; live: its HEARTBEAT, when it
+        #: arrives before the profile is measured)
+        self.is_fixed_wing = is_fixed_wing
         self.autopilot_gps_delay_s = autopilot_gps_delay_s
         self.mag_calibrated = mag_calibrated
         self.gps_down_bias = gps_down_bias
@@ -111,6 +117,7 @@ class Navigator:
         self._prev: tuple[int, np.ndarray, np.ndarray] | None = None
         self._pending: list[_Pending] = []
         self._zaru: zaru_source.Windows | None = None
+        self._side: side_source.Windows | None = None
         self._seq = 0
         self._last_bin: int | None = None
         self._reinit_flag = False
@@ -146,7 +153,8 @@ class Navigator:
             self._reinit_flag, list(self._pending), self._seq,
             self._last_bin, self._prev, self.n_imu, self.n_late, self.rows_taken + len(self.rows),
             self.innov_taken + len(self.innovations), self.reinit_taken + len(self.reinit_s),
-            list(self._recent), self._zaru.state() if self._zaru is not None else None)
+            list(self._recent), self._zaru.state() if self._zaru is not None else None,
+            self._side.state() if self._side is not None else None)
 
     def restore(self, s: NavigatorSnapshot) -> None:
         self.ekf, self.aligner, self.init, self._reinit_flag = s.engine, s.aligner, s.init, s.reinit_flag
@@ -165,6 +173,11 @@ class Navigator:
         else:
             assert self._zaru is not None
             self._zaru.set_state(s.zaru)
+        if s.side is None:
+            self._side = None
+        else:
+            assert self._side is not None
+            self._side.set_state(s.side)
 
     def taken(self, n_rows: int, n_innov: int, n_reinit: int) -> None:
         """A consumer took that many rows, innovations and re-initialisations off the
@@ -200,7 +213,7 @@ class Navigator:
         g = np.array([s[1] for s in imu], dtype=np.float64).reshape(-1, 3)
         a = np.array([s[2] for s in imu], dtype=np.float64).reshape(-1, 3)
         self.params = apply_profile(self.base_params, t, g, a, self.autopilot_gps_delay_s, self.mag_calibrated,
-                                    self.gps_down_bias, self.mag_lag_s)
+                                    self.gps_down_bias, self.mag_lag_s, self.is_fixed_wing)
         self.use_mag = self.use_mag and self.params.mag.use
         self.aligner = Aligner(self.params, self.origin_llh, max_wait_s=self.max_wait_s, year=self.year)
         out = None
@@ -234,6 +247,12 @@ class Navigator:
             if self._zaru is None:
                 self._zaru = zaru_source.Windows(self.params.imu.zaru_window_s)
             ev = self._zaru.push(t_us, gyro, accel)
+            if ev is not None and self.ekf is not None:
+                self._queue(ev)
+        if self.params.imu.side_force_active:  # the side-force windows, likewise (aiding.side)
+            if self._side is None:
+                self._side = side_source.Windows(self.params.imu.side_force_window_s)
+            ev = self._side.push(t_us, gyro, accel)
             if ev is not None and self.ekf is not None:
                 self._queue(ev)
         recent, self._recent = self._recent, []

@@ -33,10 +33,11 @@ from ..state import (
     K_LEVEL,
     K_MAG,
     K_MAG3,
+    K_SIDE,
     K_ZARU,
     KIND_NAMES,
 )
-from . import baro, gps, level, mag, zaru
+from . import baro, gps, level, mag, side, zaru
 from .record import blank
 
 
@@ -58,6 +59,7 @@ SOURCES: tuple[Source, ...] = (
     Source("baro", (K_BARO,), lambda log, o, p: baro.events(log.baro) if p.baro.use else Events.empty()),
     Source("level", (K_LEVEL,), lambda log, o, p: level.events(log.imu.t_us, log.imu.accel, p)),
     Source("zaru", (K_ZARU,), lambda log, o, p: zaru.events(log.imu, p)),
+    Source("side", (K_SIDE,), lambda log, o, p: side.events(log.imu, p)),
 )
 assert sorted(k for s in SOURCES for k in s.kinds) == list(range(len(KIND_NAMES)))
 
@@ -98,6 +100,8 @@ def due(kind: int, t_s: float, aux: np.ndarray, p: np.ndarray) -> bool:
         return mag.due3(t_s, aux, p)
     if kind == K_ZARU:
         return zaru.due(t_s, aux, p)
+    if kind == K_SIDE:
+        return side.due(t_s, aux, p)
     return False
 
 
@@ -135,6 +139,8 @@ def measure(
         return mag.measure3(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
     if kind == K_ZARU:
         return zaru.measure(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
+    if kind == K_SIDE:
+        return side.measure(x, P, x_eval, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
     z, zp, H, R = blank()
     return False, z, zp, H, R, 0.0, 0
 

@@ -11,15 +11,13 @@ magnetometer fusion then moved the gyro-z bias by several mrad/s in the first tu
 turning the yaw with a compass deviation instead of following the gyro.
 
 **Events** (:func:`events`, :class:`Windows`): the IMU samples are cut into windows
-of ``imu.zaru_window_s`` on a grid from the first sample. A window is at rest when it
+of ``imu.zaru_window_s`` on a grid from the first sample (:mod:`.windows`). A window is at rest when it
 holds at least :data:`MIN_SAMPLES` samples, the norm of its specific force varies by
 less than ``STILL_ACCEL_STD`` (1-sigma) and the mean rate of each of its
 :data:`BLOCKS` stretches is under ``STILL_RATE`` (the aligner's thresholds,
 :mod:`strapnav.ekf.rest`; the aligner tests 20 stretches). Its event is the mean body rate, with the
 variance of that mean per axis (the samples' variance over their count), stamped with
-the first sample of the next window (the one that closes it: a live stream knows a
-window is over only then, and replay uses the same stamp, so both fuse it at the same
-step).
+the first sample of the next window, the one that closes it.
 
 **Fusion**: ``z = mean rate``, ``h(x) = b_g + C_b/n w_ie^n`` (the earth rate in body
 axes when ``earth_rate`` is on; its derivative by the attitude, 7e-5 rad/s per rad, is
@@ -47,6 +45,7 @@ from ..model import nav_rotation_rate_body
 from ..packing import P_EARTH_RATE, P_GATE_ZARU, P_USE_ZARU, P_ZARU_SIGMA
 from ..rest import STILL_ACCEL_STD, STILL_RATE, STILL_SPEED
 from ..state import A_MOVED, A_ZARU_FUSED, E_BG0, I_BG0, I_VD, I_VE, I_VN, K_ZARU
+from . import windows
 from .record import blank
 
 #: fewest IMU samples in a window for it to count
@@ -116,50 +115,17 @@ def window_event(gyro: np.ndarray, accel: np.ndarray) -> tuple[np.ndarray, np.nd
     return (mean[0], var[0]) if rest[0] else None
 
 
-class Windows:
-    """The streaming builder: push IMU samples one by one; a closed window at rest
-    comes back as its event (:func:`window_event`, stamped with the closing sample)."""
+class Windows(windows.Windows):
+    """The streaming builder (:class:`strapnav.ekf.aiding.windows.Windows`): a closed
+    window at rest comes back as its event (:func:`window_event`)."""
 
     def __init__(self, window_s: float) -> None:
-        self.window_us = int(round(window_s * 1e6))
-        self.t0: int | None = None
-        self.index = -1
-        self.gyro: list[np.ndarray] = []
-        self.accel: list[np.ndarray] = []
-
-    def push(self, t_us: int, gyro: np.ndarray, accel: np.ndarray) -> Events | None:
-        """Add one sample (float64 3-vectors, kept by reference); the event of the window
-        it closes, if that was at rest, else None (the common case costs no allocation:
-        this runs for every streamed IMU sample)."""
-        if self.t0 is None:
-            self.t0 = t_us
-        k = (t_us - self.t0) // self.window_us
-        out = None
-        if k != self.index:
-            if self.gyro:
-                ev = window_event(np.array(self.gyro), np.array(self.accel))
-                if ev is not None:
-                    out = _one(t_us, ev)
-            self.index, self.gyro, self.accel = k, [], []
-        self.gyro.append(gyro)
-        self.accel.append(accel)
-        return out
-
-    def state(self) -> tuple:
-        """What :meth:`set_state` needs to resume from here (the sample lists are only
-        appended to, or replaced at a new window, so their lengths suffice)."""
-        return self.t0, self.index, self.gyro, self.accel, len(self.gyro)
-
-    def set_state(self, s: tuple) -> None:
-        self.t0, self.index, self.gyro, self.accel, n = s
-        del self.gyro[n:]
-        del self.accel[n:]
+        super().__init__(window_s, _close)
 
 
-def _one(t_us: int, ev: tuple[np.ndarray, np.ndarray]) -> Events:
-    t = np.array([t_us], np.int64)
-    return Events(np.array([K_ZARU], np.int64), t, ev[0].reshape(1, 3), ev[1].reshape(1, 3),
-                  np.array([3], np.int64), t.copy())
+def _close(gyro: np.ndarray, accel: np.ndarray, t_us: int) -> Events | None:
+    ev = window_event(gyro, accel)
+    return None if ev is None else windows.one(K_ZARU, t_us, ev[0], ev[1], 3)
 
 
 def events(imu: ImuSamples, params: FilterParams) -> Events:
@@ -168,12 +134,9 @@ def events(imu: ImuSamples, params: FilterParams) -> Events:
     if not params.imu.zaru_active or n == 0:
         return Events.empty()
     t = np.asarray(imu.t_us, dtype=np.int64)
-    w = int(round(params.imu.zaru_window_s * 1e6))
-    k = (t - t[0]) // w
-    closes = np.flatnonzero(np.diff(k)) + 1  # first sample of each later window
+    starts, closes = windows.grid(t, params.imu.zaru_window_s)
     if closes.size == 0:
         return Events.empty()
-    starts = np.concatenate([[0], closes[:-1]])  # the closed windows (the last is open)
     rest, mean, var = window_events(imu.gyro[: closes[-1]], imu.accel[: closes[-1]], starts)
     ts = t[closes[rest]]
     m = ts.shape[0]
