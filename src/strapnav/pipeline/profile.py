@@ -14,8 +14,9 @@ live link both have before the filter starts, so both derive the same parameters
   against 48 and 18 deg without them. So are the zero-side-force updates
   (``imu.side_force``): such samples are single decimated readings, into which the
   vibration aliases, so a window's mean is not the mean specific force (the ERLE
-  plane's 10 Hz log reads 0.5 m/s^2 of mean lateral force, which moved its roll 1.3
-  deg further from the autopilot's and worsened its GPS-velocity fit);
+  plane's 10 Hz log reads 0.5 m/s^2 of mean lateral force, which, fused at sigma 0.3,
+  moved its roll 1.3 deg further from the autopilot's and worsened its GPS-velocity
+  fit);
 * below ``imu.min_strapdown_rate_hz`` the filter runs in sparse mode (no specific-force
   integration, a level prior; velocity a random walk that covers manoeuvring);
 * where the log says the autopilot's calibrated compass offsets are already applied
