@@ -165,6 +165,9 @@ def test_live_fusion_of_a_fixed_wing_tlog_equals_replay(tmp_path) -> None:  # no
     res.write_tlog(path)
     log = read_tlog(path)
     assert fixed_wing(log.meta)
+    from strapnav.commands.info import describe
+
+    assert "  fixed wing: replay fuses zero side force (imu.side_force)" in describe(log)
     sol = replay(log)
     assert (sol.innovations.used & (sol.innovations.kind == K_SIDE)).sum() > 5
     rows = []
