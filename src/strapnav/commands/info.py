@@ -33,7 +33,7 @@ def _gaps(t_us: np.ndarray) -> str:
 def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
     from ..ekf.aiding.gps import DOWN_BIAS_MIN, vertical_velocity_bias
     from ..params import FilterParams
-    from ..pipeline.profile import LOW_RATE_HZ, fixed_wing, log_down_bias
+    from ..pipeline.profile import LOW_RATE_HZ, apply_profile, fixed_wing, log_down_bias
 
     meta = log.meta
     notes: list[str] = []
@@ -41,10 +41,11 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
     for key in ("firmware", "vehicle_type", "hardware", "autopilot"):
         if meta.get(key):
             lines.append(f"  {key.replace('_', ' ')}: {meta[key]}")
-    if fixed_wing(meta):
-        rate = log.imu.rate_hz if len(log.imu) > 1 else 0.0
-        lines.append("  fixed wing: replay fuses zero side force (imu.side_force)" if rate >= LOW_RATE_HZ else
-                     f"  fixed wing: no zero-side-force updates (IMU at {rate:.1f} Hz, under {LOW_RATE_HZ:g} Hz)")
+    if fixed_wing(meta):  # replay's rule: the profile of the first IMU samples
+        imu = log.imu
+        on = apply_profile(FilterParams(), imu.t_us, imu.gyro, imu.accel, is_fixed_wing=True).imu.side_force_active
+        lines.append("  fixed wing: replay fuses zero side force (imu.side_force)" if on else
+                     f"  fixed wing: no zero-side-force updates (IMU under {LOW_RATE_HZ:g} Hz)")
     if "start_timestamp_us" in meta and "last_timestamp_us" in meta:
         span = (meta["last_timestamp_us"] - meta["start_timestamp_us"]) * 1e-6
         lines.append(f"  log span: {span:.1f} s")

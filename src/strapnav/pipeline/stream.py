@@ -30,6 +30,7 @@ from ..ekf.aiding import level as level_source
 from ..ekf.aiding import mag as mag_source
 from ..ekf.aiding import side as side_source
 from ..ekf.aiding import zaru as zaru_source
+from ..ekf.aiding.windows import Windows
 from ..ekf.align import Aligner, InitialState
 from ..ekf.engine import EngineSnapshot, StrapdownEKF
 from ..ekf.events import Events, averaged_mask, imu_increment_one
@@ -75,8 +76,8 @@ class NavigatorSnapshot:
     n_innov: int
     n_reinit: int
     recent: list[tuple[int, str, object]]
-    zaru: tuple | None = None
-    side: tuple | None = None
+    #: the states of the Navigator's IMU-window builders (None: not made yet)
+    windows: list[tuple] | None = None
 
 
 class Navigator:
@@ -116,8 +117,9 @@ class Navigator:
         self.use_mag = use_mag and self.params.mag.use
         self._prev: tuple[int, np.ndarray, np.ndarray] | None = None
         self._pending: list[_Pending] = []
-        self._zaru: zaru_source.Windows | None = None
-        self._side: side_source.Windows | None = None
+        #: the IMU-window builders of the sources switched on (zero rate, side force),
+        #: made at the first sample after the profile; None until then
+        self._windows: list[Windows] | None = None
         self._seq = 0
         self._last_bin: int | None = None
         self._reinit_flag = False
@@ -153,8 +155,7 @@ class Navigator:
             self._reinit_flag, list(self._pending), self._seq,
             self._last_bin, self._prev, self.n_imu, self.n_late, self.rows_taken + len(self.rows),
             self.innov_taken + len(self.innovations), self.reinit_taken + len(self.reinit_s),
-            list(self._recent), self._zaru.state() if self._zaru is not None else None,
-            self._side.state() if self._side is not None else None)
+            list(self._recent), [w.state() for w in self._windows] if self._windows is not None else None)
 
     def restore(self, s: NavigatorSnapshot) -> None:
         self.ekf, self.aligner, self.init, self._reinit_flag = s.engine, s.aligner, s.init, s.reinit_flag
@@ -168,16 +169,12 @@ class Navigator:
         del self.innovations[s.n_innov - self.innov_taken:]
         del self.reinit_s[s.n_reinit - self.reinit_taken:]
         self._recent = list(s.recent)
-        if s.zaru is None:
-            self._zaru = None
+        if s.windows is None:
+            self._windows = None
         else:
-            assert self._zaru is not None
-            self._zaru.set_state(s.zaru)
-        if s.side is None:
-            self._side = None
-        else:
-            assert self._side is not None
-            self._side.set_state(s.side)
+            assert self._windows is not None
+            for w, state in zip(self._windows, s.windows, strict=True):
+                w.set_state(state)
 
     def taken(self, n_rows: int, n_innov: int, n_reinit: int) -> None:
         """A consumer took that many rows, innovations and re-initialisations off the
@@ -241,18 +238,15 @@ class Navigator:
         dt, gm, am = imu_increment_one(self._prev, t_us, gyro, accel, averaged)
         self._prev = (t_us, gyro, accel)
         self.n_imu += 1
-        # the rest windows on the log's grid (replay: aiding.zaru.events); a window closed
-        # before the filter runs is dropped, as replay drops events up to its start
-        if self.params.imu.zaru_active:
-            if self._zaru is None:
-                self._zaru = zaru_source.Windows(self.params.imu.zaru_window_s)
-            ev = self._zaru.push(t_us, gyro, accel)
-            if ev is not None and self.ekf is not None:
-                self._queue(ev)
-        if self.params.imu.side_force_active:  # the side-force windows, likewise (aiding.side)
-            if self._side is None:
-                self._side = side_source.Windows(self.params.imu.side_force_window_s)
-            ev = self._side.push(t_us, gyro, accel)
+        # the IMU windows on the log's grid (replay: aiding.zaru.events, aiding.side.events);
+        # a window closed before the filter runs is dropped, as replay drops events up to
+        # its start
+        if self._windows is None:
+            ip = self.params.imu
+            self._windows = ([zaru_source.Windows(ip.zaru_window_s)] if ip.zaru_active else []) + \
+                ([side_source.Windows(ip.side_force_window_s)] if ip.side_force_active else [])
+        for win in self._windows:
+            ev = win.push(t_us, gyro, accel)
             if ev is not None and self.ekf is not None:
                 self._queue(ev)
         recent, self._recent = self._recent, []

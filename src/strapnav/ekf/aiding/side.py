@@ -52,13 +52,10 @@ def window_events(accel: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np
     a = np.asarray(accel, dtype=np.float64)[:, 1]
     starts = np.asarray(starts, dtype=np.int64)
     n = np.append(starts[1:], a.shape[0]) - starts
-    nf = np.maximum(n, 1).astype(np.float64)
-    s1 = np.add.reduceat(a, starts) if starts.size else np.zeros(0)
-    s2 = np.add.reduceat(a * a, starts) if starts.size else np.zeros(0)
-    mean = s1 / nf
-    var = np.maximum(s2 / nf - mean * mean, 0.0) / nf
-    ok = (n >= MIN_SAMPLES) & np.isfinite(s2)
-    return ok, mean, var
+    if not starts.size:
+        return np.zeros(0, np.bool_), np.zeros(0), np.zeros(0)
+    mean, var, finite = windows.moments(a, starts, n)
+    return (n >= MIN_SAMPLES) & finite, mean, var
 
 
 def _close(gyro: np.ndarray, accel: np.ndarray, t_us: int) -> Events | None:

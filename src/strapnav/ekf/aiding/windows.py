@@ -34,6 +34,21 @@ def grid(t_us: np.ndarray, window_s: float) -> tuple[np.ndarray, np.ndarray]:
     return starts, closes
 
 
+def moments(values: np.ndarray, starts: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mean, variance of that mean, finite) per window of ``values`` ((N,) or (N, 3))
+    beginning at ``starts`` with ``n`` samples each: the samples' variance over their
+    count, as the windows' events carry it; ``finite``: no NaN or infinity in the
+    window's sums (per window, over all axes)."""
+    v = np.asarray(values, dtype=np.float64)
+    nf = np.maximum(n, 1).astype(np.float64).reshape(-1, *([1] * (v.ndim - 1)))
+    s1 = np.add.reduceat(v, starts, axis=0)
+    s2 = np.add.reduceat(v * v, starts, axis=0)
+    mean = s1 / nf
+    var = np.maximum(s2 / nf - mean * mean, 0.0) / nf
+    ok = np.isfinite(s1) & np.isfinite(s2)
+    return mean, var, ok.reshape(ok.shape[0], -1).all(axis=1)
+
+
 def one(kind: int, t_us: int, z: np.ndarray, r: np.ndarray, dim: int) -> Events:
     """A single event (z, r: 3-vectors) stamped ``t_us`` (valid and available then)."""
     t = np.array([t_us], np.int64)

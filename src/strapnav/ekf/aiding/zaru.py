@@ -81,11 +81,8 @@ def window_events(gyro: np.ndarray, accel: np.ndarray, starts: np.ndarray) -> tu
     s_n = np.add.reduceat(norms, starts)
     s_n2 = np.add.reduceat(norms * norms, starts)
     var_n = np.maximum(s_n2 / nf - (s_n / nf) ** 2, 0.0)
-    s_g = np.add.reduceat(g, starts, axis=0)
-    s_g2 = np.add.reduceat(g * g, starts, axis=0)
-    mean = s_g / nf[:, None]
-    var = np.maximum(s_g2 / nf[:, None] - mean * mean, 0.0) / nf[:, None]
-    finite = np.isfinite(s_g).all(axis=1) & np.isfinite(s_n2)
+    mean, var, finite = windows.moments(g, starts, n)
+    finite &= np.isfinite(s_n2)
     rest &= finite & (var_n < STILL_ACCEL_STD**2)
     # the mean rate of each of the last BLOCKS * (n // BLOCKS) samples' BLOCKS stretches,
     # for every candidate window in one reduceat: per window its BLOCKS edges and then
