@@ -182,7 +182,7 @@ class MagParams:
     #: takeoff and while the field is disturbed); false: heading-only fusion throughout
     fusion_3d: bool = True
     #: 1-sigma of each body-field component [gauss] (noise, motor interference, the
-    #: soft iron and scale errors that are not estimated)
+    #: soft iron and scale errors that are not fitted)
     field_sigma: float = 0.05
     #: chi-square gate probability of the 3-axis update (3 dof)
     gate_3d: float = 0.9999
@@ -222,6 +222,15 @@ class MagParams:
     #: the vehicle counts as airborne (3-axis fusion allowed) once its speed exceeded
     #: this [m/s] (latched)
     takeoff_speed: float = 1.0
+    #: horizontal soft iron (:func:`strapnav.ekf.aiding.mag.soft_iron_matrix`): the
+    #: magnetometer reads ``m = S m_true + hard iron`` with, in the body x-y plane,
+    #: ``S = [[1 + half_diff, xy], [xy, 1 - half_diff]]`` (body z, and the common scale,
+    #: left alone: in near-level flight they do not turn the heading, and the earth-field
+    #: and bias states take them up). Each sample is multiplied by ``S^-1`` before the
+    #: filter sees it, in replay and live alike. ``strapnav tune`` and ``replay
+    #: --mag-cal`` fit them from a log (:mod:`strapnav.tuning.magcal`); 0: none
+    soft_iron_half_diff: float = 0.0
+    soft_iron_xy: float = 0.0
 
 
 @dataclass
@@ -377,6 +386,10 @@ class FilterParams:
 #: it), which is meant for the tens of milliseconds a compass driver's averaging and
 #: logging add
 MAX_MAG_DELAY_S = 0.5
+#: the largest horizontal soft-iron term a parameter file may set: S stays positive
+#: definite (its eigenvalues are 1 +- hypot(half_diff, xy)) and within what a compass
+#: that still works could read (a 30 % gain difference between axes)
+MAX_SOFT_IRON = 0.3
 
 _BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto", "delay_auto", "sparse",
                    "fusion_3d", "reset", "max_resets", "zaru", "vel_down_bias_auto", "side_force",
@@ -437,6 +450,9 @@ def _validate(obj: Any, where: str, prefix: str = "") -> None:
         elif f.name == "vel_down_bias":
             if abs(v) > 5.0:
                 raise InputError(f"{where}: '{name}' must be within +-5 m/s, got {v}")
+        elif name in ("mag.soft_iron_half_diff", "mag.soft_iron_xy"):
+            if abs(v) > MAX_SOFT_IRON:
+                raise InputError(f"{where}: '{name}' must be within +-{MAX_SOFT_IRON:g}, got {v}")
         elif name == "mag.delay_s":
             if not 0.0 <= v <= MAX_MAG_DELAY_S:
                 raise InputError(f"{where}: '{name}' must be within [0, {MAX_MAG_DELAY_S:g}] s, got {v}")

@@ -32,6 +32,10 @@ def add_filter_arguments(p: argparse.ArgumentParser) -> None:
                    help="GPS measurement delay [s] (default: the one the autopilot was configured with, "
                         "else 0); replay, report and export also take 'auto': the delay the log's own "
                         "GPS innovations say, fitted before the run (about 25 filter runs)")
+    p.add_argument("--mag-cal", action="store_true",
+                   help="replay, report and export: fit the magnetometer's horizontal soft iron to the log "
+                        "before the run (two smoothed filter runs) and use it when the log determines it; "
+                        "tune fits it too and writes it to its params file")
     p.add_argument("--earth-rate", action="store_true",
                    help="add earth rate and Coriolis terms (the seed omits them)")
     p.add_argument("--origin", metavar="LAT,LON,ALT",
@@ -79,6 +83,10 @@ def load_params(args: argparse.Namespace, delay_from_log: bool = False):  # noqa
             raise InputError(f"--gps-delay must be within 0..2 s, got {args.gps_delay}")
         params.gps.delay_s = float(args.gps_delay)
         params.gps.delay_auto = False
+    if getattr(args, "mag_cal", False) and not delay_from_log:
+        raise InputError("--mag-cal: only replay, report and export fit the soft iron from the log before "
+                         "they run (live cannot look ahead; `strapnav tune` fits it anyway and writes it to "
+                         "its params file, which live and batch take)")
     if args.earth_rate:
         params.earth_rate = True
     if not (0.0 < args.rate <= 1000.0):
@@ -99,6 +107,19 @@ def fit_gps_delay(log, params, quiet: bool = False):  # noqa: ANN001, ANN201 - S
     params.gps.delay_auto = False
     params.gps.delay_s = choice.delay_s
     return params
+
+
+def fit_mag_cal(log, params, quiet: bool = False):  # noqa: ANN001, ANN201 - SensorLog, FilterParams
+    """``--mag-cal``: ``params`` with the horizontal soft iron
+    :func:`strapnav.tuning.magcal.fit_soft_iron` fits to this log when the log
+    determines it (else as they are); one line on stderr says which."""
+    from ..progress import note
+    from ..tuning.magcal import fit_soft_iron
+
+    note("fitting the magnetometer's soft iron to this log (--mag-cal) ...", quiet)
+    fit = fit_soft_iron(log, params)
+    note(fit.message, quiet)
+    return fit.apply(params)
 
 
 def parse_origin(text: str | None) -> np.ndarray | None:
@@ -179,6 +200,8 @@ def run(args: argparse.Namespace) -> int:
         note(COMPILE_NOTICE, args.quiet)
     if args.gps_delay == "auto":
         params = fit_gps_delay(log, params, args.quiet)
+    if args.mag_cal:
+        params = fit_mag_cal(log, params, args.quiet)
     with Progress("filtering", 1.0, quiet=args.quiet) as prog:
         sol = replay(log, params, rate_hz=args.rate, engine=args.engine, origin_llh=origin,
                      progress=prog.update, smooth=args.smooth)

@@ -51,6 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"aiding sources in the likelihood (default: {','.join(DEFAULT_SOURCES)})")
     p.add_argument("--no-delay", action="store_true",
                    help="do not fit the GPS delay (keep --gps-delay / the params file's)")
+    p.add_argument("--no-soft-iron", action="store_true",
+                   help="do not fit the magnetometer's horizontal soft iron (keep the params file's)")
     p.add_argument("--delay-max", type=float, default=0.4, metavar="S",
                    help="largest GPS delay searched [s] (default 0.4)")
     p.add_argument("--delay-step", type=float, default=0.02, metavar="S",
@@ -104,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     refuse_overwrite([("LOG", pth) for pth in paths] + [("--params", args.params and params_path(args.params))],
                      [("-o", out)])
     res = tune(paths, start, tunables=_names(args.fit, "tunables"), sources=_names(args.sources, "sources"),
-               fit_delay=not args.no_delay, delay_max_s=args.delay_max, delay_step_s=args.delay_step,
+               fit_delay=not args.no_delay, fit_soft_iron=not args.no_soft_iron, delay_max_s=args.delay_max, delay_step_s=args.delay_step,
                motion=args.motion, jobs=jobs, skip_s=args.skip, max_evals=args.max_evals,
                imu=args.imu, gps=args.gps, joint=args.joint,
                progress=lambda m: note(m, args.quiet))

@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import numpy as np
 
 from ..ekf import aiding
 from ..ekf.aiding import gps as gps_source
+from ..ekf.aiding import mag as mag_source
 from ..ekf.align import Aligner, InitialState
 from ..ekf.events import Events, imu_increments
 from ..ekf.innovation import InnovationLog
@@ -177,6 +178,9 @@ def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, eng
     params = log_specific(params or FilterParams(), log)
     if engine != "kernel":
         raise ValueError(f"unknown engine {engine!r}")
+    mp = params.mag
+    if log.mag is not None and (mp.soft_iron_half_diff or mp.soft_iron_xy):
+        log = replace(log, mag=mag_source.without_soft_iron(log.mag, mp.soft_iron_half_diff, mp.soft_iron_xy))
     dt_all, gm_all, am_all = imu_increments(log.imu)
     if progress:
         progress(0.0)

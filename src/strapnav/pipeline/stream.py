@@ -367,7 +367,9 @@ class Navigator:
     def push_mag(self, t_us: int, field_b: np.ndarray) -> None:
         if not self.use_mag or self._hold("push_mag", (t_us, field_b)):
             return
-        field_b = np.asarray(field_b, dtype=np.float64)
+        mp = self.params.mag
+        field_b = mag_source.remove_soft_iron(np.asarray(field_b, dtype=np.float64), mp.soft_iron_half_diff,
+                                              mp.soft_iron_xy)
         self._recent.append((int(t_us), "MAG", field_b))
         if self.ekf is None:
             self.aligner.add_mag(int(t_us), field_b)

@@ -360,6 +360,14 @@ def run_one(log: SensorLog, params: FilterParams, window: tuple[int, int] | None
     return RunResult(st, window, mag_lag=lag, vel_sigma=_median_vel_sigma(log, p, window))
 
 
+def _soft_iron_task(i: int, params: FilterParams):  # noqa: ANN202 - SoftIronFit
+    if _WORKER_ERROR is not None:
+        raise InputError(str(_WORKER_ERROR))
+    from .magcal import fit_soft_iron
+
+    return fit_soft_iron(_WORKER_LOGS[i], params)
+
+
 def _task(i: int, params: FilterParams, window: tuple[int, int] | None, skip_s: float,
           delay_max_s: float) -> RunResult:
     if _WORKER_ERROR is not None:
@@ -458,6 +466,16 @@ class Evaluator:
     def evaluate(self, params: FilterParams) -> Evaluation:
         return self.evaluate_many([params])[0]
 
+    def soft_iron(self, params: FilterParams) -> list:  # list[SoftIronFit]
+        """Per log, the magnetometer's horizontal soft iron fitted with ``params``
+        (:func:`strapnav.tuning.magcal.fit_soft_iron`)."""
+        from .magcal import fit_soft_iron
+
+        if self._pool is None:
+            return [fit_soft_iron(lg, params) for lg in self._logs]
+        futs = [self._pool.submit(_soft_iron_task, i, params) for i in range(self.n_logs)]
+        return [f.result() for f in futs]
+
 
 # ------------------------------------------------------------------- the fit
 @dataclass
@@ -505,6 +523,9 @@ class TuneResult:
     mag_lag: tuple[float, float] | None = None
     #: per log, the median GPS-velocity 1-sigma [m/s] at ``params`` (:attr:`RunResult.vel_sigma`)
     gps_vel_sigma: tuple[float, ...] = ()
+    #: the horizontal soft iron fitted with the fitted set, pooled over the logs
+    #: (:func:`strapnav.tuning.magcal.pooled`; written when ``determined``); None when not fitted
+    soft_iron: object = None
 
     def determined(self, name: str) -> bool:
         """True when the logs pin the parameter to better than a factor ~3 (1-sigma)."""
@@ -559,6 +580,16 @@ class TuneResult:
             out.append(f"  {'mag.delay_s':22s} {was:>11s} -> {fitted.mag.delay_s:11.4g} s"
                        f"{'':16s}  (measured {1e3 * self.mag_lag[0]:.1f} ms, 1-sigma "
                        f"{1e3 * self.mag_lag[1]:.1f} ms: the 3-axis innovations against the body rate)")
+        si = self.soft_iron
+        if si is not None:
+            if si.determined:
+                out.append(f"  {'mag.soft_iron_half_diff':22s} {self.start.mag.soft_iron_half_diff:11.4g} -> "
+                           f"{fitted.mag.soft_iron_half_diff:11.4g} {'':16s} (1-sigma {si.sd_half_diff:.4f}: "
+                           "the compass against the smoothed attitude)")
+                out.append(f"  {'mag.soft_iron_xy':22s} {self.start.mag.soft_iron_xy:11.4g} -> "
+                           f"{fitted.mag.soft_iron_xy:11.4g} {'':16s} (1-sigma {si.sd_xy:.4f})")
+            else:
+                out.append(f"  mag.soft_iron_*: kept ({si.message.removeprefix('soft iron: ')})")
         if self.motion == "zero":
             out.append("  imu.accel_motion, imu.gyro_motion set to 0: the noise densities above are the "
                        "effective ones at these logs' IMU rates")
@@ -773,6 +804,7 @@ def tune(
     tunables: Sequence[str] = DEFAULT_TUNABLES,
     sources: Sequence[str] = DEFAULT_SOURCES,
     fit_delay: bool = True,
+    fit_soft_iron: bool = True,
     delay_max_s: float = 0.4,
     delay_step_s: float = 0.02,
     motion: str = "zero",
@@ -806,8 +838,11 @@ def tune(
     model (white scale, sigma h/v, tau) and (5) again with a small step. Then (11) the
     determination tests and (12) the one-sided ones (module docstring), (13) the
     magnetometer lag from the 3-axis innovations of runs with the fitted set
-    (:func:`strapnav.ekf.aiding.mag.measured_lag`, written as ``mag.delay_s``), and the
-    refusal check.
+    (:func:`strapnav.ekf.aiding.mag.measured_lag`, written as ``mag.delay_s``), (14) with
+    ``fit_soft_iron``, the magnetometer's horizontal soft iron against the smoothed
+    attitude of runs with the fitted set, pooled over the logs
+    (:mod:`strapnav.tuning.magcal`, written as ``mag.soft_iron_*`` when determined), and
+    the refusal check.
 
     Why the magnetometer is kept out of the process-noise fit (unless ``joint``): its
     error in real vehicles and in the simulator is mostly a hard-iron offset, a heading
@@ -1110,6 +1145,20 @@ def tune(
                 say(f"mag.delay_s: the 3-axis innovations against the body rate give a lag of "
                     f"{1e3 * mag_lag[0]:.1f} ms (1-sigma {1e3 * mag_lag[1]:.1f} ms)"
                     + ("" if out.mag.delay_s == round(mag_lag[0], 4) else f"; set to {1e3 * out.mag.delay_s:.0f} ms"))
+        # (14) the magnetometer's horizontal soft iron, fitted against the attitude of
+        # smoothed runs with the fitted set (strapnav.tuning.magcal; not a likelihood fit
+        # either), pooled over the logs; written only when they determine it
+        soft_iron = None
+        if has_mag and fit_soft_iron:
+            from .magcal import pooled
+
+            per_log = ev.soft_iron(out)
+            soft_iron = pooled(per_log)
+            for name_i, f in zip(ev.meta, per_log, strict=True):
+                say(f"{Path(str(name_i.get('path', 'log'))).name}: {f.message}")
+            out = soft_iron.apply(out)
+            say(("mag.soft_iron_*: " + soft_iron.message.removeprefix("soft iron: ")) if len(per_log) > 1
+                else f"mag.soft_iron_*: {'set' if soft_iron.determined else 'kept'}")
         out = out.validate()
         nll_end = fit.nll(fit_view(out, "hold"))
         at_bound = tuple(n for n in names if n not in held and (
@@ -1132,7 +1181,7 @@ def tune(
                       time.monotonic() - t_start, names_logs, motion, history,
                       held=held, at_bound=at_bound, refused=refused, rejected=rejected,
                       one_sided=one_sided, lr_cost=lr_cost, lr_with=lr_with, nearest=nearest,
-                      mag_lag=mag_lag, gps_vel_sigma=vel_sigma)
+                      mag_lag=mag_lag, gps_vel_sigma=vel_sigma, soft_iron=soft_iron)
 
 
 #: at most this many runs measure the magnetometer lag in ``tune`` (stage 13)

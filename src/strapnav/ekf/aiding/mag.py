@@ -36,8 +36,15 @@ deg of the expected field).
   (``mag.check_inclination`` rad). Otherwise the heading source takes the sample. No 3-axis updates after a violent IMU step for ``AFTER_VIOLENT_S``.
 * The declination lives in the earth-field states, so the heading offset learning of
   the heading mode (``aux[A_MAG_OFFSET]``) plays no part here.
-* **Not estimated: soft iron and scale factors** (a 3x3 matrix on the field). Their
-  effect is left in ``mag.field_sigma``; estimating them is left for later.
+* **Soft iron** is not a state. Its horizontal part (the one that turns the heading in
+  near-level flight: a gain difference between body x and y, and an x-y coupling) is
+  a parameter pair (``mag.soft_iron_half_diff``, ``mag.soft_iron_xy``;
+  :func:`soft_iron_matrix`) that every sample is corrected by before either source
+  takes it (:func:`remove_soft_iron`), in replay and live alike. It is fitted offline
+  from a log (:mod:`strapnav.tuning.magcal`: ``strapnav tune``, ``replay --mag-cal``).
+  The common scale and the body-z terms are not: in near-level flight they do not
+  turn the heading, and the earth-field and bias states take them up. What the
+  parameters leave (and the rest of the soft iron) is in ``mag.field_sigma``.
 * What the autopilot applied is respected: ArduPilot logs (DataFlash ``MAG``, MAVLink
   ``SCALED_IMU``/``RAW_IMU`` through the readers) carry the field with the
   ``COMPASS_OFS*`` offsets, scale and motor compensation already applied, and PX4's
@@ -129,6 +136,34 @@ def usable_field(field_b: np.ndarray) -> bool:
 #: the smallest field intensity [gauss] a body-bias prior is scaled from (``mag.bias_sigma_frac``
 #: of the field, at least of this): at alignment and at a release of the magnetometer states
 MIN_PRIOR_FIELD = 0.25
+
+
+# ------------------------------------------------------------------ soft iron
+def soft_iron_matrix(half_diff: float, xy: float) -> np.ndarray:
+    """The soft-iron matrix ``S`` of ``m = S m_true + hard iron`` (body FRD): in the
+    body x-y plane ``[[1 + half_diff, xy], [xy, 1 - half_diff]]``, 1 along body z."""
+    return np.array([[1.0 + half_diff, xy, 0.0], [xy, 1.0 - half_diff, 0.0], [0.0, 0.0, 1.0]])
+
+
+def remove_soft_iron(field_b: np.ndarray, half_diff: float, xy: float) -> np.ndarray:
+    """Body-field samples (n, 3) or one (3,) with the soft iron taken out: ``S^-1 m``
+    (:func:`soft_iron_matrix`). The hard iron then reads ``S^-1 b``, still a constant
+    body-frame bias for the bias states. With both terms 0 the samples are returned
+    as they are."""
+    if half_diff == 0.0 and xy == 0.0:
+        return field_b
+    m = np.asarray(field_b, np.float64)
+    return m @ np.linalg.inv(soft_iron_matrix(half_diff, xy)).T
+
+
+def without_soft_iron(mag: MagSamples | None, half_diff: float, xy: float) -> MagSamples | None:
+    """A log's magnetometer samples with :func:`remove_soft_iron` applied (the same
+    object when there is none to remove)."""
+    if mag is None or (half_diff == 0.0 and xy == 0.0):
+        return mag
+    from dataclasses import replace
+
+    return replace(mag, field_b=remove_soft_iron(mag.field_b, half_diff, xy))
 
 
 # ------------------------------------------------------------------ lag

@@ -1,0 +1,239 @@
+"""Horizontal soft iron of a log's magnetometer, fitted offline against the filter's
+own attitude.
+
+A compass reads ``m = S R_b/nv m_n + b`` (``S`` soft iron, ``b`` hard iron, ``m_n``
+the NED earth field, R_b/nv of eq. 2.35). The filter estimates ``b`` and ``m_n`` as
+states but not ``S``. In near-level flight only the horizontal, trace-free part of
+``S`` turns the heading: a gain difference between body x and y (``half_diff``) and
+an x-y coupling (``xy``), which together bend the heading by up to
+``hypot(half_diff, xy)`` rad twice per turn. That part is what this module fits
+(:func:`strapnav.ekf.aiding.mag.soft_iron_matrix`); the common scale and the body-z
+terms go unfitted (the states take them up, and a flight near level cannot tell
+them from the field's strength and inclination or from ``b_z``).
+
+**Method** (:func:`fit_soft_iron`):
+
+1. Replay the log, smoothed (RTS, 10 Hz rows), with 3-axis magnetometer fusion: the
+   reference attitude, whose yaw rests on GPS velocity as well as the compass (the first time with the samples as
+   they are, then with the previous fit's terms: :data:`ITERATIONS`).
+2. Take the magnetometer samples once airborne (``mag.takeoff_speed``), two per
+   second, where the smoothed yaw 1-sigma is under :data:`MAX_REF_YAW_SD` (3 deg).
+3. Weighted least squares (scipy) of the samples on ``S(half_diff, xy) R_b/nv m_n + b``
+   over ``half_diff``, ``xy``, ``b`` and ``m_n``, each residual weighted by what the
+   reference attitude's own 1-sigma puts into the field (yaw times the horizontal
+   field, tilt times the whole field) plus a floor (:data:`FLOOR_GAUSS`); weak
+   priors (:data:`PRIOR_SOFT_IRON` on the two terms, :data:`PRIOR_BIAS_GAUSS` on
+   ``b``) keep a flight at one heading solvable.
+4. The covariance is scaled by the residuals' own spread, and inflated by their
+   lag-one autocorrelation rho at the thinned rate by ``(1 + rho) / (1 - rho)``
+   (errors that persist from one sample to the next carry less information).
+5. The terms are **determined** when both 1-sigma are at most ``max_sigma`` (default
+   :data:`MAX_SIGMA`: a heading effect of 1.1 deg at 1-sigma); only then does
+   :meth:`SoftIronFit.apply` set them.
+
+Two passes recover the simulator's soft iron within 0.002 (``tests/test_magcal.py``).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import NoUsableData
+from ..params import MAX_SOFT_IRON, FilterParams
+from ..sensors import SensorLog
+
+#: the largest 1-sigma of either term for the fit to count as determined
+MAX_SIGMA = 0.02
+#: reference rows with a smoothed yaw 1-sigma above this are not used [deg]
+MAX_REF_YAW_SD = 3.0
+#: samples taken per second
+THIN_HZ = 2.0
+#: residual floor per component [gauss] (white noise and what the model leaves)
+FLOOR_GAUSS = 0.01
+#: prior 1-sigma of each soft-iron term and of each hard-iron component [gauss]
+PRIOR_SOFT_IRON = 0.1
+PRIOR_BIAS_GAUSS = 0.5
+#: fewer samples than this: not determined
+MIN_SAMPLES = 30
+#: fits, each against a reference replayed with the previous one's terms
+ITERATIONS = 2
+
+
+@dataclass(frozen=True)
+class SoftIronFit:
+    """What :func:`fit_soft_iron` found. ``half_diff``/``xy`` and their 1-sigma are
+    NaN when nothing could be fitted; ``reason`` says why not, or the figures."""
+
+    half_diff: float
+    xy: float
+    sd_half_diff: float
+    sd_xy: float
+    samples: int
+    heading_span_deg: float
+    determined: bool
+    reason: str
+
+    def apply(self, params: FilterParams) -> FilterParams:
+        """A copy of ``params`` with the fitted terms when determined, else as it is."""
+        out = copy.deepcopy(params)
+        if self.determined:
+            out.mag.soft_iron_half_diff = round(self.half_diff, 5)
+            out.mag.soft_iron_xy = round(self.xy, 5)
+        return out
+
+    @property
+    def message(self) -> str:
+        """One line for the terminal."""
+        if not math.isfinite(self.half_diff):
+            return f"soft iron: not fitted ({self.reason})"
+        fig = (f"half_diff {self.half_diff:+.4f} (1-sigma {self.sd_half_diff:.4f}), "
+               f"xy {self.xy:+.4f} (1-sigma {self.sd_xy:.4f}) from {self.samples} samples over "
+               f"{self.heading_span_deg:.0f} deg of heading")
+        if self.determined:
+            return f"soft iron: {fig}; applied"
+        return f"soft iron: {fig}; not determined ({self.reason}), left at 0"
+
+
+def _none(reason: str, n: int = 0) -> SoftIronFit:
+    nan = float("nan")
+    return SoftIronFit(nan, nan, nan, nan, n, 0.0, False, reason)
+
+
+def heading_span_deg(yaw_rad: np.ndarray) -> float:
+    """How much of the compass rose the headings cover [deg]: 360 minus the largest gap
+    between the sorted headings."""
+    if yaw_rad.size < 2:
+        return 0.0
+    h = np.sort(np.mod(np.degrees(yaw_rad), 360.0))
+    gaps = np.diff(np.concatenate([h, h[:1] + 360.0]))
+    return float(360.0 - gaps.max())
+
+
+def fit_soft_iron(log: SensorLog, params: FilterParams | None = None, max_sigma: float = MAX_SIGMA,
+                  iterations: int = ITERATIONS) -> SoftIronFit:
+    """Fit the horizontal soft iron of ``log``'s magnetometer (module docstring), always
+    of the samples as logged. ``params`` are those of the reference replay, with the
+    soft-iron terms of the previous iteration (none in the first): the reference's yaw
+    follows the compass in part, so one pass finds 85-95 % of the simulator's soft iron
+    and the second the rest (within 0.002)."""
+    p = copy.deepcopy(params or FilterParams())
+    if not p.mag.use or log.mag is None or len(log.mag) == 0:
+        return _none("no magnetometer in the log" if log.mag is None or len(log.mag) == 0
+                     else "the magnetometer is not used (mag.use = false)")
+    # the reference fuses the 3-axis field whatever the params say: with heading-only
+    # fusion the hard iron is a heading error that turns with the heading, which the
+    # reference's yaw would carry into the fit (on the simulator: xy 0.006, 4 sigma,
+    # where there is none)
+    p.mag.fusion_3d = True
+    d, e = 0.0, 0.0
+    for _ in range(max(1, iterations)):
+        p.mag.soft_iron_half_diff, p.mag.soft_iron_xy = d, e
+        fit = _fit_once(log, p, max_sigma)
+        if not fit.determined:
+            return fit
+        d, e = fit.half_diff, fit.xy
+    return fit
+
+
+def _fit_once(log: SensorLog, p: FilterParams, max_sigma: float) -> SoftIronFit:
+    from scipy.optimize import least_squares
+
+    from .. import frames, geomag
+    from ..pipeline import replay
+
+    assert log.mag is not None
+    try:
+        sol = replay(log, p, rate_hz=10.0, smooth=True).main_segment()
+    except NoUsableData as exc:
+        return _none(f"the reference replay failed: {exc}")
+    if len(sol) < 2:
+        return _none("the reference replay gave fewer than 2 rows")
+    ts = sol.t_us
+    speed = np.hypot(sol.vel_ned[:, 0], sol.vel_ned[:, 1])
+    moving = np.flatnonzero(speed > p.mag.takeoff_speed)
+    if moving.size == 0:
+        return _none("the vehicle never moved faster than mag.takeoff_speed")
+    t_air = int(ts[moving[0]])
+    tm = log.mag.t_us
+    inside = np.flatnonzero((tm >= t_air) & (tm <= ts[-1]) & np.all(np.isfinite(log.mag.field_b), axis=1))
+    if inside.size < MIN_SAMPLES:
+        return _none(f"{inside.size} magnetometer samples in flight", int(inside.size))
+    grid = np.arange(int(tm[inside[0]]), int(tm[inside[-1]]) + 1, int(1e6 / THIN_HZ))
+    pick = np.unique(np.minimum(np.searchsorted(tm[inside], grid), inside.size - 1))
+    idx = inside[pick]
+    t = tm[idx]
+    eul = np.stack([np.interp(t, ts, np.unwrap(sol.euler[:, i])) for i in range(3)], axis=1)
+    sd_yaw = np.interp(t, ts, sol.sd_euler[:, 2])
+    sd_tilt = np.interp(t, ts, np.hypot(sol.sd_euler[:, 0], sol.sd_euler[:, 1]))
+    ok = np.degrees(sd_yaw) <= MAX_REF_YAW_SD
+    n = int(ok.sum())
+    if n < MIN_SAMPLES:
+        return _none(f"{n} samples where the reference yaw 1-sigma is under {MAX_REF_YAW_SD:g} deg", n)
+    m = np.asarray(log.mag.field_b, np.float64)[idx][ok]
+    C = frames.C_b_nv(eul[ok])
+    lat, lon, h = (float(v) for v in sol.origin_llh)
+    F, inc, dec = geomag.field(lat, lon, h, geomag.log_year(log))
+    m_n0 = np.array(geomag.field_ned(F, inc, dec))
+    h_field = math.hypot(m_n0[0], m_n0[1])
+    sig = np.sqrt(FLOOR_GAUSS**2 + (h_field * sd_yaw[ok]) ** 2 + (F * sd_tilt[ok]) ** 2)
+
+    def model(th: np.ndarray) -> np.ndarray:
+        d, e = th[0], th[1]
+        S = np.array([[1.0 + d, e, 0.0], [e, 1.0 - d, 0.0], [0.0, 0.0, 1.0]])
+        return np.einsum("ij,njk,k->ni", S, C, th[5:8]) + th[2:5]
+
+    def residuals(th: np.ndarray) -> np.ndarray:
+        r = (m - model(th)) / sig[:, None]
+        return np.concatenate([r.ravel(), th[:2] / PRIOR_SOFT_IRON, th[2:5] / PRIOR_BIAS_GAUSS])
+
+    out = least_squares(residuals, np.concatenate([[0.0, 0.0, 0.0, 0.0, 0.0], m_n0]))
+    th = out.x
+    r = (m - model(th)) / sig[:, None]
+    dof = max(r.size - th.size, 1)
+    scale = max(float(np.sum(r * r)) / dof, 1e-12)
+    rho = np.nanmean([np.corrcoef(r[:-1, c], r[1:, c])[0, 1] for c in range(3)]) if n > 3 else 0.0
+    rho = float(np.clip(rho if np.isfinite(rho) else 0.0, 0.0, 0.95))
+    J = out.jac
+    try:
+        cov = np.linalg.inv(J.T @ J) * scale * (1.0 + rho) / (1.0 - rho)
+    except np.linalg.LinAlgError:
+        return _none("the fit is singular", n)
+    sd_d, sd_e = (float(v) for v in np.sqrt(np.maximum(np.diag(cov)[:2], 0.0)))
+    span = heading_span_deg(eul[ok, 2])
+    d, e = float(th[0]), float(th[1])
+    determined = bool(sd_d <= max_sigma and sd_e <= max_sigma)
+    reason = "" if determined else f"a 1-sigma above {max_sigma:g}"
+    if determined and max(abs(d), abs(e)) > MAX_SOFT_IRON:
+        determined, reason = False, f"a term beyond +-{MAX_SOFT_IRON:g}, not a working compass"
+    return SoftIronFit(d, e, sd_d, sd_e, n, span, determined, reason)
+
+
+def pooled(fits: list[SoftIronFit], max_sigma: float = MAX_SIGMA) -> SoftIronFit:
+    """One vehicle's soft iron from several logs (``strapnav tune``): the
+    inverse-variance mean of the determined fits, determined when its 1-sigma is at most
+    ``max_sigma`` and the logs agree with it (each within 3 of its own and the mean's
+    1-sigma combined); the first fit's reason when none is determined."""
+    good = [f for f in fits if f.determined]
+    if not good:
+        return fits[0] if fits else _none("no logs")
+    if len(good) == 1:
+        return good[0]
+    out = []
+    for a, s in (("half_diff", "sd_half_diff"), ("xy", "sd_xy")):
+        w = np.array([1.0 / getattr(f, s) ** 2 for f in good])
+        v = np.array([getattr(f, a) for f in good])
+        mean = float(np.sum(w * v) / np.sum(w))
+        sd = float(1.0 / math.sqrt(np.sum(w)))
+        agree = bool(np.all(np.abs(v - mean) <= 3.0 * np.sqrt(1.0 / w + sd**2)))
+        out.append((mean, sd, agree))
+    (d, sd_d, ok_d), (e, sd_e, ok_e) = out
+    n = sum(f.samples for f in good)
+    span = max(f.heading_span_deg for f in good)
+    if not (ok_d and ok_e):
+        return SoftIronFit(d, e, sd_d, sd_e, n, span, False, "the logs disagree on it by more than 3-sigma")
+    det = sd_d <= max_sigma and sd_e <= max_sigma
+    return SoftIronFit(d, e, sd_d, sd_e, n, span, det, "" if det else f"a 1-sigma above {max_sigma:g}")

@@ -1,0 +1,174 @@
+"""Horizontal soft iron of the magnetometer (strapnav.tuning.magcal, mag.soft_iron_*):
+the correction against the simulator's own soft-iron model, the fit on simulated
+flights with a known soft iron (and with none), the one pipeline (kernel, filterpy
+engine), what the command line does with it, and the real logs the fit runs on."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from conftest import run_cli_in_process, shared_log
+from strapnav.ekf.aiding.mag import remove_soft_iron, soft_iron_matrix, without_soft_iron
+from strapnav.errors import InputError
+from strapnav.params import FilterParams
+from strapnav.pipeline import replay
+from strapnav.sim import SimErrors, simulate
+from strapnav.tuning.magcal import SoftIronFit, fit_soft_iron, heading_span_deg, pooled
+from test_engine_kernel import _compare
+
+#: the simulated soft iron: S_xx = 1.07, S_yy = 0.93, S_xy = 0.04 (half_diff 0.07, xy 0.04)
+SOFT = (1.07, 0.93, 1.0, 0.04, 0.0, 0.0)
+
+
+def _yaw_rms_after_60s(res, params: FilterParams) -> float:  # noqa: ANN001 - SimResult
+    sol = replay(res.log, params, rate_hz=10.0)
+    tr = res.truth
+    t_true = (tr.t_us - tr.t_us[0]) * 1e-6
+    t = (sol.t_us - tr.t_us[0]) * 1e-6
+    yaw_true = np.interp(t, t_true, np.unwrap(tr.euler[:, 2]))
+    err = np.degrees((sol.euler[:, 2] - yaw_true + np.pi) % (2 * np.pi) - np.pi)
+    return float(np.sqrt(np.mean(err[t >= 60.0] ** 2)))
+
+
+@pytest.fixture(scope="module")
+def soft_flights() -> dict:
+    """Fixed wing and multirotor, 5 % hard iron and SOFT; each with its fit."""
+    out = {}
+    for scenario in ("fixedwing", "multirotor"):
+        res = simulate(scenario, seed=1, errors=SimErrors(mag_hard_iron_pct=5.0, mag_soft_iron=SOFT))
+        out[scenario] = (res, fit_soft_iron(res.log))
+    return out
+
+
+def test_matrix_is_the_simulators_convention() -> None:
+    """soft_iron_matrix(d, e) is the simulator's S (its own code, SimErrors) for
+    (1 + d, 1 - d, 1, e, 0, 0), and removing it from a field the simulator's model
+    distorted, m = S u + b, leaves u + S^-1 b: the true field plus a constant body bias."""
+    d, e = 0.07, 0.04
+    S = SimErrors(mag_soft_iron=(1 + d, 1 - d, 1.0, e, 0.0, 0.0)).soft_iron_matrix()
+    np.testing.assert_allclose(soft_iron_matrix(d, e), S, atol=1e-15)
+    rng = np.random.default_rng(0)
+    u = rng.normal(0.0, 0.3, (50, 3))
+    b = np.array([0.01, -0.02, 0.015])
+    got = remove_soft_iron(u @ S.T + b, d, e)
+    np.testing.assert_allclose(got - u, np.tile(np.linalg.solve(S, b), (50, 1)), atol=1e-14)
+    one = remove_soft_iron((S @ u[0]) + b, d, e)
+    np.testing.assert_allclose(one, got[0], atol=1e-15)
+    assert remove_soft_iron(u, 0.0, 0.0) is u  # nothing to remove: the same array
+
+
+@pytest.mark.parametrize("scenario", ["fixedwing", "multirotor"])
+def test_fit_recovers_the_simulated_soft_iron(soft_flights: dict, scenario: str) -> None:
+    """With 5 % hard iron and a 7 %/4 % soft iron, the fit is within 0.004 of the
+    simulator's terms (the true values are an independent input), is determined, and
+    takes the yaw error from the soft iron away: RMS after 60 s at most 0.5 deg and at
+    most 0.7 times that without (measured: fixed wing 1.03 -> 0.34, multirotor
+    0.72 -> 0.43 deg)."""
+    res, fit = soft_flights[scenario]
+    assert fit.determined, fit.message
+    assert fit.half_diff == pytest.approx(0.07, abs=0.004)
+    assert fit.xy == pytest.approx(0.04, abs=0.004)
+    assert fit.sd_half_diff < 0.005 and fit.sd_xy < 0.005
+    assert fit.heading_span_deg > 270.0
+    before = _yaw_rms_after_60s(res, FilterParams())
+    after = _yaw_rms_after_60s(res, fit.apply(FilterParams()))
+    assert after <= 0.5 and after <= 0.7 * before, (before, after)
+
+
+def test_fit_finds_none_where_there_is_none() -> None:
+    """A flight without soft iron (5 % hard iron only) fits terms within 0.003 of 0
+    and within 3 of their 1-sigma; applying them leaves the yaw as it was (0.03 deg)."""
+    res = simulate("fixedwing", seed=2, errors=SimErrors(mag_hard_iron_pct=5.0))
+    fit = fit_soft_iron(res.log)
+    assert fit.determined
+    assert abs(fit.half_diff) <= 0.003 and abs(fit.xy) <= 0.003
+    assert abs(fit.half_diff) <= 3 * fit.sd_half_diff and abs(fit.xy) <= 3 * fit.sd_xy
+    before = _yaw_rms_after_60s(res, FilterParams())
+    assert _yaw_rms_after_60s(res, fit.apply(FilterParams())) == pytest.approx(before, abs=0.03)
+
+
+def test_kernel_and_filterpy_engine_apply_it_alike() -> None:
+    """One pipeline: the compiled kernel (log corrected before the run) and the filterpy
+    engine (the live path, each sample corrected as it is pushed) give the same solution
+    with soft-iron parameters; and with them the solution is the one of a log whose
+    samples were corrected beforehand."""
+    res = simulate("fixedwing", seed=3, duration_s=90.0, imu_rate_hz=100.0,
+                   errors=SimErrors(mag_hard_iron_pct=5.0, mag_soft_iron=SOFT))
+    p = FilterParams()
+    p.mag.soft_iron_half_diff, p.mag.soft_iron_xy = 0.07, 0.04
+    k = replay(res.log, p, engine="kernel")
+    _compare(k, replay(res.log, p, engine="filterpy"))
+    pre = dataclasses.replace(res.log, mag=without_soft_iron(res.log.mag, 0.07, 0.04))
+    _compare(k, replay(pre, FilterParams(), engine="kernel"))
+    assert np.abs(k.euler[:, 2] - replay(res.log, FilterParams()).euler[:, 2]).max() > 1e-3
+
+
+def test_params_bounds() -> None:
+    p = FilterParams.from_dict({"mag": {"soft_iron_half_diff": -0.05, "soft_iron_xy": 0.3}})
+    assert p.mag.soft_iron_half_diff == -0.05
+    with pytest.raises(InputError, match="soft_iron_xy"):
+        FilterParams.from_dict({"mag": {"soft_iron_xy": 0.31}})
+    with pytest.raises(InputError, match="soft_iron_half_diff"):
+        FilterParams.from_dict({"mag": {"soft_iron_half_diff": float("nan")}})
+
+
+def test_heading_span() -> None:
+    assert heading_span_deg(np.radians([0.0, 90.0, 180.0])) == pytest.approx(180.0)
+    assert heading_span_deg(np.radians([350.0, 10.0])) == pytest.approx(20.0)
+    assert heading_span_deg(np.radians([5.0])) == 0.0
+
+
+def _f(d: float, e: float, sd: float, det: bool = True) -> SoftIronFit:
+    return SoftIronFit(d, e, sd, sd, 100, 300.0, det, "")
+
+
+def test_pooled_over_logs() -> None:
+    """Inverse-variance mean of the determined fits; logs that disagree beyond 3-sigma
+    give nothing; undetermined ones are left out."""
+    got = pooled([_f(0.04, 0.01, 0.01), _f(0.05, 0.02, 0.005), _f(0.9, 0.9, 0.5, det=False)])
+    assert got.determined
+    assert got.half_diff == pytest.approx((0.04 / 1e-4 + 0.05 / 2.5e-5) / (1 / 1e-4 + 1 / 2.5e-5))
+    assert got.sd_half_diff == pytest.approx(1 / np.sqrt(1 / 1e-4 + 1 / 2.5e-5))
+    assert not pooled([_f(0.0, 0.0, 0.002), _f(0.05, 0.0, 0.002)]).determined
+    assert not pooled([_f(0.0, 0.0, 0.1, det=False)]).determined
+
+
+def test_no_magnetometer_is_not_fitted() -> None:
+    res = simulate("multirotor", seed=0, duration_s=30.0, with_mag=False)
+    fit = fit_soft_iron(res.log)
+    assert not fit.determined and "no magnetometer" in fit.message
+    assert fit.apply(FilterParams()).mag.soft_iron_xy == 0.0
+
+
+def test_live_refuses_mag_cal() -> None:
+    res = run_cli_in_process("live", "udpin:127.0.0.1:14999", "--mag-cal")
+    assert res.returncode == 2
+    assert "--mag-cal" in res.stderr and "Traceback" not in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_ald_yaw_within_2_deg_of_ekf2_with_mag_cal(tmp_path) -> None:  # noqa: ANN001
+    """Issue 9's ALD_0036 gate (yaw vs NKF1 <= 2 deg RMS over docs/compare.md's window)
+    with ``replay --mag-cal`` and otherwise default parameters: the log determines a
+    soft iron of about -5.5 % / -4.7 % (1-sigma 1 %) over 99 deg of heading, and the yaw
+    difference goes from 2.78 to 1.19 deg."""
+    log = shared_log("ALD_log_0036_mechanical_failure.bin")
+    out = tmp_path / "ald.csv"
+    res = run_cli_in_process("replay", str(log), "--mag-cal", "--compare", "-o", str(out))
+    assert res.returncode == 0, res.stderr
+    line = next(ln for ln in res.stderr.splitlines() if ln.startswith("soft iron:"))
+    assert line.endswith("applied")
+    stats = {r.split(",")[0]: r.split(",") for r in (tmp_path / "ald_compare_stats.csv").read_text().splitlines()}
+    yaw_rms = float(stats["yaw_deg"][1])
+    assert yaw_rms <= 2.0, line
+
+
+def test_vertical_flight_is_not_fitted() -> None:
+    """ASCEND climbs 10 m with 0.3 m of horizontal travel: the fit says it cannot."""
+    from strapnav.io import open_log
+
+    fit = fit_soft_iron(open_log(shared_log("ASCEND_test.ulg"), quiet=True))
+    assert not fit.determined and "not fitted" in fit.message
