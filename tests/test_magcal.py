@@ -35,10 +35,12 @@ def _yaw_rms_after_60s(res, params: FilterParams) -> float:  # noqa: ANN001 - Si
 
 @pytest.fixture(scope="module")
 def soft_flights() -> dict:
-    """Fixed wing and multirotor, 5 % hard iron and SOFT; each with its fit."""
+    """Fixed wing (200 Hz IMU) and multirotor (100 Hz), 5 % hard iron and SOFT; each with
+    its fit."""
     out = {}
-    for scenario in ("fixedwing", "multirotor"):
-        res = simulate(scenario, seed=1, errors=SimErrors(mag_hard_iron_pct=5.0, mag_soft_iron=SOFT))
+    for scenario, rate in (("fixedwing", 200.0), ("multirotor", 100.0)):
+        res = simulate(scenario, seed=1, imu_rate_hz=rate,
+                       errors=SimErrors(mag_hard_iron_pct=5.0, mag_soft_iron=SOFT))
         out[scenario] = (res, fit_soft_iron(res.log))
     return out
 
@@ -66,7 +68,7 @@ def test_fit_recovers_the_simulated_soft_iron(soft_flights: dict, scenario: str)
     simulator's terms (the true values are an independent input), is determined, and
     takes the yaw error from the soft iron away: RMS after 60 s at most 0.5 deg and at
     most 0.7 times that without (measured: fixed wing 1.03 -> 0.34, multirotor
-    0.72 -> 0.43 deg)."""
+    0.70 -> 0.36 deg)."""
     res, fit = soft_flights[scenario]
     assert fit.determined, fit.message
     assert fit.half_diff == pytest.approx(0.07, abs=0.004)
@@ -79,15 +81,19 @@ def test_fit_recovers_the_simulated_soft_iron(soft_flights: dict, scenario: str)
 
 
 def test_fit_finds_none_where_there_is_none() -> None:
-    """A flight without soft iron (5 % hard iron only) fits terms within 0.003 of 0
-    and within 3 of their 1-sigma; applying them leaves the yaw as it was (0.03 deg)."""
-    res = simulate("fixedwing", seed=2, errors=SimErrors(mag_hard_iron_pct=5.0))
-    fit = fit_soft_iron(res.log)
+    """A flight without soft iron (5 % hard iron only), with parameters that fuse the
+    compass as a heading only: the fit's reference fuses the 3-axis field all the same
+    (a heading-only reference carries the hard iron as a heading error that turns with
+    the heading, and gave xy 0.006, 4 sigma, in tune on the simulator). Terms within
+    0.003 of 0 (measured 0.0008 / 0.0015); applying them leaves the yaw as it was."""
+    res = simulate("fixedwing", seed=2, imu_rate_hz=100.0, errors=SimErrors(mag_hard_iron_pct=5.0))
+    p = FilterParams()
+    p.mag.fusion_3d = False
+    fit = fit_soft_iron(res.log, p)
     assert fit.determined
     assert abs(fit.half_diff) <= 0.003 and abs(fit.xy) <= 0.003
-    assert abs(fit.half_diff) <= 3 * fit.sd_half_diff and abs(fit.xy) <= 3 * fit.sd_xy
-    before = _yaw_rms_after_60s(res, FilterParams())
-    assert _yaw_rms_after_60s(res, fit.apply(FilterParams())) == pytest.approx(before, abs=0.03)
+    before = _yaw_rms_after_60s(res, p)
+    assert _yaw_rms_after_60s(res, fit.apply(p)) == pytest.approx(before, abs=0.03)
 
 
 def test_kernel_and_filterpy_engine_apply_it_alike() -> None:

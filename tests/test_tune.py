@@ -217,7 +217,8 @@ def test_tune_recovers_simulated_noise_and_delay() -> None:
         start = set_param(start, k, v * (10.0 if i % 2 == 0 else 0.1))
     # the tunables this test was written for; the GPS error model (Gauss-Markov sigma and
     # tau) has its own test in tests/test_tune_gps.py (fitting it here doubles the time)
-    res = tune([r.log for r in sims], start, jobs=2, tunables=tuple(_true_values(e)))
+    # (the soft-iron stage has its own checks: test_cli_tune_... below, tests/test_magcal.py)
+    res = tune([r.log for r in sims], start, jobs=2, tunables=tuple(_true_values(e)), fit_soft_iron=False)
     info = "\n".join(res.lines())
     for name, true in (("imu.accel_noise", e.accel_noise), ("imu.gyro_noise", e.gyro_noise)):
         got = get_param(res.params, name)
@@ -285,6 +286,10 @@ def test_cli_tune_writes_params_that_replay_accepts(sim_tlogs: list, tmp_path, c
     assert p.gps.pos_scale != FilterParams().gps.pos_scale
     assert abs(p.gps.delay_s - 0.08) < 0.03
     assert out.read_text().startswith("# strapnav tune")
+    # stage 14 ran on the logs' compass: the simulator has no soft iron, so what the two
+    # logs determine together is within 0.005 of none (or they did not determine it)
+    assert "mag.soft_iron" in text
+    assert abs(p.mag.soft_iron_half_diff) <= 0.005 and abs(p.mag.soft_iron_xy) <= 0.005
     csv = tmp_path / "sol.csv"
     assert main(["replay", str(sim_tlogs[0]), "--params", str(out), "-o", str(csv), "-q"]) == 0
     assert csv.stat().st_size > 0
