@@ -178,3 +178,20 @@ def test_vertical_flight_is_not_fitted() -> None:
 
     fit = fit_soft_iron(open_log(shared_log("ASCEND_test.ulg"), quiet=True))
     assert not fit.determined and "not fitted" in fit.message
+
+
+def test_info_says_what_the_autopilot_applied() -> None:
+    """ArduPilot's COMPASS_DIA*/ODI* are read per compass instance (the second compass's
+    are DIA2/ODI2); unit terms are no correction; a log without them says so."""
+    from strapnav.commands.info import onboard_soft_iron
+
+    prm = {"COMPASS_DIA_X": 1.0, "COMPASS_DIA_Y": 1.0, "COMPASS_DIA_Z": 1.0, "COMPASS_ODI_X": 0.0,
+           "COMPASS_ODI_Y": 0.0, "COMPASS_ODI_Z": 0.0, "COMPASS_DIA2_X": 0.95, "COMPASS_DIA2_Y": 1.05,
+           "COMPASS_DIA2_Z": 1.0, "COMPASS_ODI2_X": -0.017, "COMPASS_ODI2_Y": 0.0, "COMPASS_ODI2_Z": 0.0}
+    assert onboard_soft_iron(prm, 0).startswith("none applied onboard")
+    got = onboard_soft_iron(prm, 1)
+    assert "applied to the logged field" in got and "0.950/1.050/1.000" in got and "-0.017" in got
+    assert "no onboard correction known" in onboard_soft_iron({}, 0)
+    res = run_cli_in_process("info", str(shared_log("DKLA_log171.bin")))
+    line = next(ln for ln in res.stdout.splitlines() if "soft iron" in ln)
+    assert "COMPASS_DIA 0.996/1.008/1.003" in line  # the log's own parameters

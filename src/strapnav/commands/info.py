@@ -119,6 +119,8 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
                 "mag.delay_auto)" if isinstance(lag, float)
                 else f"none known for this log (replay uses mag.delay_s, {FilterParams().mag.delay_s:g})")
         lines.append(f"  magnetometer lag: {said}; strapnav tune measures it")
+        lines.append(f"  magnetometer soft iron: {onboard_soft_iron(meta.get('params') or {}, log.mag.instance)}; "
+                     "replay --mag-cal and strapnav tune fit its horizontal part")
         alt_ref = meta.get("gps_alt_ref", g.alt_ref)
         lines.append(f"  altitude reference (alt_m in the output): {alt_ref}")
     if log.reference:
@@ -141,3 +143,20 @@ def run(args: argparse.Namespace) -> int:
     log = open_log(args.log, quiet=args.quiet)
     print("\n".join(describe(log)))
     return 0
+
+
+def onboard_soft_iron(prm: dict, instance: int = 0) -> str:
+    """What the log's parameters say about a soft-iron correction the autopilot applied
+    to the logged field of compass ``instance``: ArduPilot's onboard calibration writes
+    the diagonal ``COMPASS_DIA*`` and off-diagonal ``COMPASS_ODI*`` terms (instance 0:
+    no digit, 1: ``2``, 2: ``3``) and applies them before the field is logged."""
+    k = "" if instance == 0 else str(instance + 1)
+    try:
+        dia = [float(prm[f"COMPASS_DIA{k}_{a}"]) for a in "XYZ"]
+        odi = [float(prm[f"COMPASS_ODI{k}_{a}"]) for a in "XYZ"]
+    except (KeyError, TypeError, ValueError):
+        return "no onboard correction known for this log"
+    if all(v in (0.0, 1.0) for v in dia) and not any(odi):
+        return f"none applied onboard (COMPASS_DIA{k}_* 1, COMPASS_ODI{k}_* 0)"
+    return (f"the autopilot's calibration is applied to the logged field (COMPASS_DIA{k} "
+            f"{'/'.join(f'{v:.3f}' for v in dia)}, COMPASS_ODI{k} {'/'.join(f'{v:+.3f}' for v in odi)})")

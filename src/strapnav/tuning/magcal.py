@@ -118,7 +118,7 @@ def fit_soft_iron(log: SensorLog, params: FilterParams | None = None, max_sigma:
     """Fit the horizontal soft iron of ``log``'s magnetometer (module docstring), always
     of the samples as logged. ``params`` are those of the reference replay, with the
     soft-iron terms of the previous iteration (none in the first): the reference's yaw
-    follows the compass in part, so one pass finds 85-95 % of the simulator's soft iron
+    follows the compass in part, so one pass finds 80-93 % of the simulator's soft iron
     and the second the rest (within 0.002)."""
     p = copy.deepcopy(params or FilterParams())
     if not p.mag.use or log.mag is None or len(log.mag) == 0:
