@@ -80,6 +80,20 @@ def test_fit_recovers_the_simulated_soft_iron(soft_flights: dict, scenario: str)
     assert after <= 0.5 and after <= 0.7 * before, (before, after)
 
 
+def test_a_log_too_long_to_smooth_is_fitted_against_the_forward_solution(soft_flights: dict,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """Past REFERENCE_MAX_BYTES of smoother memory (1 GiB: about 30 min of a real log)
+    the reference is the forward solution, and the message says so; the terms stay
+    within 0.006 of the simulator's."""
+    import strapnav.tuning.magcal as magcal
+
+    monkeypatch.setattr(magcal, "REFERENCE_MAX_BYTES", 2**20)
+    fit = magcal.fit_soft_iron(soft_flights["fixedwing"][0].log)
+    assert fit.reference == "forward" and "against the forward solution" in fit.message
+    assert fit.determined
+    assert fit.half_diff == pytest.approx(0.07, abs=0.006) and fit.xy == pytest.approx(0.04, abs=0.006)
+
+
 def test_fit_finds_none_where_there_is_none() -> None:
     """A flight without soft iron (5 % hard iron only), with parameters that fuse the
     compass as a heading only: the fit's reference fuses the 3-axis field all the same

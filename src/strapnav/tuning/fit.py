@@ -93,6 +93,7 @@ from ..params import MAX_MAG_DELAY_S, FilterParams
 from ..pipeline.profile import configured_mag_delay
 from ..sensors import SensorLog
 from .delay import DelayProfile, delay_grid, profile_delay
+from .magcal import SoftIronFit
 
 #: every measurement kind the filter logs, in its kind order (statistics are indexed so)
 SOURCES: tuple[str, ...] = KIND_NAMES
@@ -360,7 +361,7 @@ def run_one(log: SensorLog, params: FilterParams, window: tuple[int, int] | None
     return RunResult(st, window, mag_lag=lag, vel_sigma=_median_vel_sigma(log, p, window))
 
 
-def _soft_iron_task(i: int, params: FilterParams):  # noqa: ANN202 - SoftIronFit
+def _soft_iron_task(i: int, params: FilterParams) -> SoftIronFit:
     if _WORKER_ERROR is not None:
         raise InputError(str(_WORKER_ERROR))
     from .magcal import fit_soft_iron
@@ -466,7 +467,7 @@ class Evaluator:
     def evaluate(self, params: FilterParams) -> Evaluation:
         return self.evaluate_many([params])[0]
 
-    def soft_iron(self, params: FilterParams) -> list:  # list[SoftIronFit]
+    def soft_iron(self, params: FilterParams) -> list[SoftIronFit]:
         """Per log, the magnetometer's horizontal soft iron fitted with ``params``
         (:func:`strapnav.tuning.magcal.fit_soft_iron`)."""
         from .magcal import fit_soft_iron
@@ -525,7 +526,7 @@ class TuneResult:
     gps_vel_sigma: tuple[float, ...] = ()
     #: the horizontal soft iron fitted with the fitted set, pooled over the logs
     #: (:func:`strapnav.tuning.magcal.pooled`; written when ``determined``); None when not fitted
-    soft_iron: object = None
+    soft_iron: SoftIronFit | None = None
 
     def determined(self, name: str) -> bool:
         """True when the logs pin the parameter to better than a factor ~3 (1-sigma)."""

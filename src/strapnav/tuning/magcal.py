@@ -13,7 +13,8 @@ them from the field's strength and inclination or from ``b_z``).
 
 **Method** (:func:`fit_soft_iron`):
 
-1. Replay the log, smoothed (RTS, 10 Hz rows), with 3-axis magnetometer fusion: the
+1. Replay the log, smoothed (RTS, 10 Hz rows; the forward solution for a log too
+   long to smooth within :data:`REFERENCE_MAX_BYTES`), with 3-axis magnetometer fusion: the
    reference attitude, whose yaw rests on GPS velocity as well as the compass (the first time with the samples as
    they are, then with the previous fit's terms: :data:`ITERATIONS`).
 2. Take the magnetometer samples once airborne (``mag.takeoff_speed``), two per
@@ -61,6 +62,10 @@ PRIOR_BIAS_GAUSS = 0.5
 MIN_SAMPLES = 30
 #: fits, each against a reference replayed with the previous one's terms
 ITERATIONS = 2
+#: the most memory the smoothed reference may record; a longer log is fitted against
+#: the forward (filtered) solution instead (about 30 min of a log with a 10 Hz compass
+#: and 5 Hz GPS: 15.4 kB per smoother epoch, see strapnav.ekf.smoother)
+REFERENCE_MAX_BYTES = 2**30
 
 
 @dataclass(frozen=True)
@@ -76,6 +81,9 @@ class SoftIronFit:
     heading_span_deg: float
     determined: bool
     reason: str
+    #: the reference attitude: "smoothed", or "forward" for a log too long to smooth
+    #: within :data:`REFERENCE_MAX_BYTES`
+    reference: str = "smoothed"
 
     def apply(self, params: FilterParams) -> FilterParams:
         """A copy of ``params`` with the fitted terms when determined, else as it is."""
@@ -92,7 +100,10 @@ class SoftIronFit:
             return f"soft iron: not fitted ({self.reason})"
         fig = (f"half_diff {self.half_diff:+.4f} (1-sigma {self.sd_half_diff:.4f}), "
                f"xy {self.xy:+.4f} (1-sigma {self.sd_xy:.4f}) from {self.samples} samples over "
-               f"{self.heading_span_deg:.0f} deg of heading")
+               f"{self.heading_span_deg:.0f} deg of heading"
+               + ("" if self.reference == "smoothed" else
+                  f", against the forward solution (the log is too long to smooth within "
+                  f"{REFERENCE_MAX_BYTES / 2**30:g} GiB)"))
         if self.determined:
             return f"soft iron: {fig}; applied"
         return f"soft iron: {fig}; not determined ({self.reason}), left at 0"
@@ -146,10 +157,17 @@ def _fit_once(log: SensorLog, p: FilterParams, max_sigma: float) -> SoftIronFit:
     from ..pipeline import replay
 
     assert log.mag is not None
+    reference = "smoothed"
     try:
-        sol = replay(log, p, rate_hz=10.0, smooth=True).main_segment()
-    except NoUsableData as exc:
-        return _none(f"the reference replay failed: {exc}")
+        sol = replay(log, p, rate_hz=10.0, smooth=True, max_smoother_bytes=REFERENCE_MAX_BYTES).main_segment()
+    except NoUsableData:
+        # too long to smooth within REFERENCE_MAX_BYTES (or not replayable at all: then
+        # the forward run fails too and says why)
+        try:
+            sol = replay(log, p, rate_hz=10.0).main_segment()
+        except NoUsableData as exc:
+            return _none(f"the reference replay failed: {exc}")
+        reference = "forward"
     if len(sol) < 2:
         return _none("the reference replay gave fewer than 2 rows")
     ts = sol.t_us
@@ -209,7 +227,7 @@ def _fit_once(log: SensorLog, p: FilterParams, max_sigma: float) -> SoftIronFit:
     reason = "" if determined else f"a 1-sigma above {max_sigma:g}"
     if determined and max(abs(d), abs(e)) > MAX_SOFT_IRON:
         determined, reason = False, f"a term beyond +-{MAX_SOFT_IRON:g}, not a working compass"
-    return SoftIronFit(d, e, sd_d, sd_e, n, span, determined, reason)
+    return SoftIronFit(d, e, sd_d, sd_e, n, span, determined, reason, reference)
 
 
 def pooled(fits: list[SoftIronFit], max_sigma: float = MAX_SIGMA) -> SoftIronFit:
