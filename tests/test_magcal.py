@@ -173,8 +173,8 @@ def test_live_refuses_mag_cal() -> None:
 def test_ald_yaw_within_2_deg_of_ekf2_with_mag_cal(tmp_path) -> None:  # noqa: ANN001
     """Issue 9's ALD_0036 gate (yaw vs NKF1 <= 2 deg RMS over docs/compare.md's window)
     with ``replay --mag-cal`` and otherwise default parameters: the log determines a
-    soft iron of about -5.5 % / -4.7 % (1-sigma 1 %) over 99 deg of heading, and the yaw
-    difference goes from 2.78 to 1.19 deg."""
+    soft iron of about -6.2 % / -4.4 % (1-sigma 1.5 %) over 100 deg of heading, and the
+    yaw difference goes from 2.78 to 1.26 deg."""
     log = shared_log("ALD_log_0036_mechanical_failure.bin")
     out = tmp_path / "ald.csv"
     res = run_cli_in_process("replay", str(log), "--mag-cal", "--compare", "-o", str(out))

@@ -483,13 +483,13 @@ ALD_TUNED = {"imu.accel_noise": 0.08506, "imu.gyro_noise": 0.002509, "imu.accel_
              "gps.pos_scale": 0.00291, "gps.vel_scale": 0.3027, "gps.bias_sigma_h": 0.4799,
              "gps.bias_sigma_v": 1.122, "gps.bias_tau_s": 1484.0, "mag.heading_sigma": 0.02435,
              "baro.sigma": 0.2365, "gps.delay_s": 0.0334, "mag.delay_s": 0.0676,
-             "mag.soft_iron_half_diff": -0.05979, "mag.soft_iron_xy": -0.04323}
+             "mag.soft_iron_half_diff": -0.06529, "mag.soft_iron_xy": -0.03762}
 
 
 def test_ald_yaw_within_2_deg_of_ekf2_after_tune() -> None:
     """Issue 9's gate for ALD_0036 (yaw vs NKF1 <= 2 deg RMS over docs/compare.md's
-    window) holds with the parameters ``strapnav tune`` fits on the log: 1.29 deg (1.49
-    without the soft iron it fits, -6.0 % / -4.3 %), 2.78 with the defaults. Most of it
+    window) holds with the parameters ``strapnav tune`` fits on the log: 1.32 deg (1.49
+    without the soft iron it fits, -6.5 % / -3.8 %), 2.78 with the defaults. Most of it
     is the GPS delay: the fit puts it at 33 ms (1-sigma
     2 ms; 220 ms, the autopilot's u-blox lag that replay takes by default, is worse by
     delta NLL 2040), and in a turn a delay error turns the velocity like a heading

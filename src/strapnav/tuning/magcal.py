@@ -154,7 +154,9 @@ def _fit_once(log: SensorLog, p: FilterParams, max_sigma: float) -> SoftIronFit:
     from scipy.optimize import least_squares
 
     from .. import frames, geomag
+    from ..ekf.aiding.mag import compensate_lag, rate_at, soft_iron_matrix
     from ..pipeline import replay
+    from ..pipeline.profile import log_specific
 
     assert log.mag is not None
     reference = "smoothed"
@@ -191,7 +193,11 @@ def _fit_once(log: SensorLog, p: FilterParams, max_sigma: float) -> SoftIronFit:
     n = int(ok.sum())
     if n < MIN_SAMPLES:
         return _none(f"{n} samples where the reference yaw 1-sigma is under {MAX_REF_YAW_SD:g} deg", n)
-    m = np.asarray(log.mag.field_b, np.float64)[idx][ok]
+    # the samples as the filter takes them, turned over the compass lag the run
+    # compensates (strapnav.ekf.aiding.mag.compensate_lag), so a turn's lag does not
+    # read as a field error
+    delay = log_specific(p, log).mag.delay_s
+    m = compensate_lag(np.asarray(log.mag.field_b, np.float64)[idx][ok], rate_at(log.imu, t[ok]), delay)
     C = frames.C_b_nv(eul[ok])
     lat, lon, h = (float(v) for v in sol.origin_llh)
     F, inc, dec = geomag.field(lat, lon, h, geomag.log_year(log))
@@ -200,9 +206,7 @@ def _fit_once(log: SensorLog, p: FilterParams, max_sigma: float) -> SoftIronFit:
     sig = np.sqrt(FLOOR_GAUSS**2 + (h_field * sd_yaw[ok]) ** 2 + (F * sd_tilt[ok]) ** 2)
 
     def model(th: np.ndarray) -> np.ndarray:
-        d, e = th[0], th[1]
-        S = np.array([[1.0 + d, e, 0.0], [e, 1.0 - d, 0.0], [0.0, 0.0, 1.0]])
-        return np.einsum("ij,njk,k->ni", S, C, th[5:8]) + th[2:5]
+        return np.einsum("ij,njk,k->ni", soft_iron_matrix(th[0], th[1]), C, th[5:8]) + th[2:5]
 
     def residuals(th: np.ndarray) -> np.ndarray:
         r = (m - model(th)) / sig[:, None]
