@@ -46,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mg.add_argument("--mag-lag", type=float, default=0.0, metavar="S",
                     help="magnetometer latency: each sample is stamped S seconds (0-0.5) after "
                          "the attitude it was taken at, as ArduPilot's compass records are")  # fmt: skip
+    mg.add_argument("--mag-noise-gm", type=float, nargs=2, default=None, metavar=("SIGMA", "TAU"),
+                    help="time-correlated magnetometer error per axis: a Gauss-Markov process of "
+                         "SIGMA gauss and correlation time TAU seconds (e.g. 0.01 2)")  # fmt: skip
     mg.add_argument("--wind", type=float, nargs=2, default=None, metavar=("NORTH", "EAST"),
                     help="wind (air-mass velocity) in m/s, fixed wing only; the aircraft crabs "
                          "into it once airborne")  # fmt: skip
@@ -84,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
             mag_disturbance_duration_s=args.mag_disturbance[2])),
         **({} if args.mag_failure is None else dict(
             mag_failure_s=args.mag_failure[0], mag_failure_deg=args.mag_failure[1])),
+        **({} if args.mag_noise_gm is None else dict(
+            mag_gm_sigma=args.mag_noise_gm[0], mag_gm_tau_s=args.mag_noise_gm[1])),
     )  # fmt: skip
     if args.mag_disturbance is not None and args.mag_disturbance[0] == 0.0:
         raise InputError("--mag-disturbance: the heading error DEG must not be 0")

@@ -68,6 +68,7 @@ sensor, so e.g. turning the magnetometer off leaves the IMU noise unchanged.
 from __future__ import annotations
 
 import csv
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -157,6 +158,13 @@ class SimErrors:
     mag_failure_deg: float = 45.0
     #: magnetometer white noise per sample [gauss]
     mag_noise: float = 0.002
+    #: time-correlated magnetometer error per body axis: a first-order Gauss-Markov
+    #: process of this 1-sigma [gauss] and correlation time [s] (motor interference,
+    #: wiring, the soft iron that moves with the throttle). The shared real logs' 3-axis
+    #: innovations are like 0.004-0.014 gauss with a lag-one-second correlation of
+    #: 0.19-0.77 (about 1-4 s); 0 = none
+    mag_gm_sigma: float = 0.0
+    mag_gm_tau_s: float = 2.0
     #: barometer white noise per sample, as altitude [m]
     baro_noise_m: float = 0.3
     #: barometer altitude drift, a random walk [m/sqrt(s)]
@@ -226,6 +234,25 @@ class SimErrors:
         if self.mag_failure_s is not None:
             _check("failure time", self.mag_failure_s, 0.0, 7200.0)
             _check("failure angle", self.mag_failure_deg, -180.0, 180.0)
+        if self.mag_gm_sigma != 0.0:
+            _check("correlated magnetometer error sigma", self.mag_gm_sigma, 0.0, 1.0)
+            _check("correlated magnetometer error time", self.mag_gm_tau_s, 0.01, 3600.0)
+
+
+def gauss_markov(n: int, dt: float, sigma: float, tau: float, rng: np.random.Generator) -> F64:
+    """``n`` samples, ``dt`` apart, of three independent stationary first-order
+    Gauss-Markov processes of 1-sigma ``sigma`` and correlation time ``tau``:
+    ``x[k] = a x[k-1] + sqrt(1 - a^2) sigma w[k]`` with ``a = exp(-dt / tau)``, the
+    first sample drawn from the stationary distribution (scipy's ``lfilter``)."""
+    from scipy.signal import lfilter
+
+    a = math.exp(-dt / tau)
+    w = rng.standard_normal((n, 3))
+    x0 = sigma * w[:1]
+    if n == 1:
+        return x0
+    rest = lfilter([math.sqrt(1.0 - a * a) * sigma], [1.0, -a], w[1:], axis=0, zi=a * x0)[0]
+    return np.concatenate([x0, rest])
 
 
 @dataclass
@@ -592,6 +619,9 @@ def simulate(
             # sensor axes turned by +r about body z: it reads Rz(r)^T m_b = C_int1_nv(r) m_b
             mb = _mv(frames.C_int1_nv(rot[im]), mb)
         mb = mb + errors.mag_noise * r_mag.standard_normal((im.size, 3))
+        if errors.mag_gm_sigma > 0.0:
+            mb = mb + gauss_markov(im.size, (im[1] - im[0]) / imu_rate_hz if im.size > 1 else 1.0,
+                                   errors.mag_gm_sigma, errors.mag_gm_tau_s, r_mag)
         lag = int(round(mag_lag_s * imu_rate_hz))  # in IMU steps
         keep = im + lag < n
         mag = MagSamples(t_us=t_us[im[keep] + lag], field_b=quantize_f32(mb[keep]), source="sim")
