@@ -48,7 +48,8 @@ Sensor models (parameters in :class:`SimErrors`)
   Zurich: F = 0.48 gauss, inclination I = 63 deg, declination D = 3 deg), a fixed
   hard-iron vector (``~ N(0, sigma^2)`` per axis, or a set percentage of ``F`` in a
   random direction, or given), a symmetric soft-iron matrix ``S`` (identity unless
-  set) and white noise (σ per sample). A disturbance adds
+  set), white noise (σ per sample) and, if set, a time-correlated error (a
+  first-order Gauss-Markov process per axis, :func:`gauss_markov`). A disturbance adds
   ``d_n = (Rz(-a(t)) - I) m_n``, which turns the horizontal field by ``-a`` about
   down, so a compass is off by ``+a`` (``a(t)`` a smooth-edged pulse). A failure
   turns the sensor's axes by ``r`` about body z from its start on (a wrong
