@@ -209,3 +209,18 @@ def test_info_says_what_the_autopilot_applied() -> None:
     res = run_cli_in_process("info", str(shared_log("DKLA_log171.bin")))
     line = next(ln for ln in res.stdout.splitlines() if "soft iron" in ln)
     assert "COMPASS_DIA 0.996/1.008/1.003" in line  # the log's own parameters
+
+
+@pytest.mark.parametrize("soft", [None, SOFT])
+def test_the_fits_sigma_covers_a_correlated_compass_error(soft: tuple | None) -> None:
+    """With the real logs' time-correlated compass error (0.01 gauss, 2 s Gauss-Markov,
+    tests/test_mag_correlated.py) the residuals' lag-one correlation widens the 1-sigma
+    (0.0005 -> about 0.005 on the fixed wing), and the terms lie within 3 of it of the
+    truth (measured on seeds 1-3 of both vehicles: within 1.2 sigma)."""
+    res = simulate("fixedwing", seed=1, imu_rate_hz=100.0,
+                   errors=SimErrors(mag_hard_iron_pct=5.0, mag_soft_iron=soft, mag_gm_sigma=0.01))
+    fit = fit_soft_iron(res.log)
+    d, e = (0.07, 0.04) if soft else (0.0, 0.0)
+    assert fit.determined
+    assert 0.002 < fit.sd_half_diff < 0.02 and 0.002 < fit.sd_xy < 0.02
+    assert abs(fit.half_diff - d) <= 3 * fit.sd_half_diff and abs(fit.xy - e) <= 3 * fit.sd_xy
