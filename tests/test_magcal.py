@@ -224,3 +224,14 @@ def test_the_fits_sigma_covers_a_correlated_compass_error(soft: tuple | None) ->
     assert fit.determined
     assert 0.002 < fit.sd_half_diff < 0.02 and 0.002 < fit.sd_xy < 0.02
     assert abs(fit.half_diff - d) <= 3 * fit.sd_half_diff and abs(fit.xy - e) <= 3 * fit.sd_xy
+
+
+def test_replay_says_it_takes_a_params_files_soft_iron_out(tmp_path) -> None:  # noqa: ANN001
+    from conftest import ROOT
+
+    prm = tmp_path / "p.toml"
+    prm.write_text("[mag]\nsoft_iron_half_diff = 0.03\nsoft_iron_xy = -0.01\n")
+    res = run_cli_in_process("replay", str(ROOT / "data" / "demo.tlog"), "--params", str(prm), "--rate", "2",
+                             "-o", str(tmp_path / "o.csv"))
+    assert res.returncode == 0, res.stderr
+    assert "soft iron is taken out (half_diff +0.0300, xy -0.0100)" in res.stderr

@@ -202,6 +202,9 @@ def run(args: argparse.Namespace) -> int:
         params = fit_gps_delay(log, params, args.quiet)
     if args.mag_cal:
         params = fit_mag_cal(log, params, args.quiet)
+    elif log.mag is not None and params.mag.use and (params.mag.soft_iron_half_diff or params.mag.soft_iron_xy):
+        note(f"magnetometer: the params' soft iron is taken out (half_diff {params.mag.soft_iron_half_diff:+.4f}, "
+             f"xy {params.mag.soft_iron_xy:+.4f})", args.quiet)
     with Progress("filtering", 1.0, quiet=args.quiet) as prog:
         sol = replay(log, params, rate_hz=args.rate, engine=args.engine, origin_llh=origin,
                      progress=prog.update, smooth=args.smooth)
