@@ -89,4 +89,7 @@ def run(args: argparse.Namespace) -> int:
 
     if will_compile(fuse):  # the filterpy engine's steps compile at the first samples
         note(COMPILE_NOTICE, args.quiet)
+    if params.mag.use and (params.mag.soft_iron_half_diff or params.mag.soft_iron_xy):
+        note(f"magnetometer: the params' soft iron is taken out (half_diff {params.mag.soft_iron_half_diff:+.4f}, "
+             f"xy {params.mag.soft_iron_xy:+.4f})", args.quiet)
     return LiveSession(cfg).run()
