@@ -584,7 +584,8 @@ class TuneResult:
         si = self.soft_iron
         if si is not None:
             if si.determined:
-                out.append(f"  {'mag.soft_iron_half_diff':22s} {self.start.mag.soft_iron_half_diff:11.4g} -> "
+                # the name is one character longer than the column: the start value one shorter
+                out.append(f"  {'mag.soft_iron_half_diff':23s} {self.start.mag.soft_iron_half_diff:10.4g} -> "
                            f"{fitted.mag.soft_iron_half_diff:11.4g} {'':16s} (1-sigma {si.sd_half_diff:.4f}: "
                            "the compass against the smoothed attitude)")
                 out.append(f"  {'mag.soft_iron_xy':22s} {self.start.mag.soft_iron_xy:11.4g} -> "
