@@ -32,7 +32,7 @@ them from the field's strength and inclination or from ``b_z``).
    :data:`MAX_SIGMA`: a heading effect of 1.1 deg at 1-sigma); only then does
    :meth:`SoftIronFit.apply` set them.
 
-Two passes recover the simulator's soft iron within 0.002 (``tests/test_magcal.py``).
+Two passes recover the simulator's soft iron within 0.003 (``tests/test_magcal.py``).
 """
 
 from __future__ import annotations
@@ -130,7 +130,7 @@ def fit_soft_iron(log: SensorLog, params: FilterParams | None = None, max_sigma:
     of the samples as logged. ``params`` are those of the reference replay, with the
     soft-iron terms of the previous iteration (none in the first): the reference's yaw
     follows the compass in part, so one pass finds 80-93 % of the simulator's soft iron
-    and the second the rest (within 0.002)."""
+    and the second the rest (within 0.003)."""
     p = copy.deepcopy(params or FilterParams())
     if not p.mag.use or log.mag is None or len(log.mag) == 0:
         return _none("no magnetometer in the log" if log.mag is None or len(log.mag) == 0
