@@ -235,3 +235,22 @@ def test_replay_says_it_takes_a_params_files_soft_iron_out(tmp_path) -> None:  #
                              "-o", str(tmp_path / "o.csv"))
     assert res.returncode == 0, res.stderr
     assert "soft iron is taken out (half_diff +0.0300, xy -0.0100)" in res.stderr
+
+
+def test_batch_fits_each_log_and_says_what_it_used(tmp_path) -> None:  # noqa: ANN001
+    """``batch --mag-cal``: each log's summary row has the soft iron its run used (the
+    fit where the log determines it, 0 where it does not); without the option, 0."""
+    from strapnav.batch import BatchOptions, process_log
+
+    ald = shared_log("ALD_log_0036_mechanical_failure.bin")
+    asc = shared_log("ASCEND_test.ulg")
+    row = process_log(ald, tmp_path / "ald.csv", BatchOptions(rate_hz=5.0, mag_cal=True))
+    assert row["status"] == "ok", row["error"]
+    assert row["soft_iron_half_diff"] == pytest.approx(-0.062, abs=0.005)
+    assert row["soft_iron_xy"] == pytest.approx(-0.044, abs=0.005)
+    fitted_yaw = row["rms_yaw_deg"]
+    row = process_log(asc, tmp_path / "asc.csv", BatchOptions(rate_hz=5.0, mag_cal=True))
+    assert row["status"] == "ok" and row["soft_iron_half_diff"] == 0.0 and row["soft_iron_xy"] == 0.0
+    row = process_log(ald, tmp_path / "ald0.csv", BatchOptions(rate_hz=5.0))
+    assert row["soft_iron_half_diff"] == 0.0
+    assert fitted_yaw < row["rms_yaw_deg"] - 0.3  # closer to the autopilot's EKF2 with the fit

@@ -37,10 +37,10 @@ SUMMARY_COLUMNS = (
     "gps_accepted", "gps_rejected", "gps_vel_accepted", "gps_vel_rejected",
     "nis_dof_gps_pos", "nis_dof_gps_vel", "nis_dof_mag", "nis_dof_baro",
     "onboard", "rms_horiz_m", "rms_down_m", "rms_vn_mps", "rms_ve_mps", "rms_vd_mps",
-    "rms_roll_deg", "rms_pitch_deg", "rms_yaw_deg",
+    "rms_roll_deg", "rms_pitch_deg", "rms_yaw_deg", "soft_iron_half_diff", "soft_iron_xy",
     "output", "status", "error",
 )
-_FLOAT = {c for c in SUMMARY_COLUMNS if c.startswith(("nis_", "rms_")) or c == "duration_s"}
+_FLOAT = {c for c in SUMMARY_COLUMNS if c.startswith(("nis_", "rms_", "soft_iron_")) or c == "duration_s"}
 _INT = {"rows", "gps_accepted", "gps_rejected", "gps_vel_accepted", "gps_vel_rejected"}
 
 
@@ -55,6 +55,8 @@ class BatchOptions:
     report: bool = False
     imu: int | None = None
     gps: int | None = None
+    #: fit each log's compass soft iron before its run (``replay --mag-cal``)
+    mag_cal: bool = False
 
 
 def find_logs(inputs: Sequence[str | Path]) -> list[Path]:
@@ -128,7 +130,18 @@ def _process(path: Path, out: Path, opts: BatchOptions, row: dict[str, Any]) -> 
     meta = log.meta
     row["format"] = str(meta.get("format", ""))
     row["vehicle"] = str(meta.get("vehicle_type") or meta.get("firmware") or "")
-    sol = api.replay(log, opts.params, smooth=opts.smooth, rate_hz=opts.rate_hz)
+    params = opts.params
+    if opts.mag_cal:
+        from .params import FilterParams
+        from .tuning.magcal import fit_soft_iron
+
+        params = FilterParams.load(params) if isinstance(params, (str, Path)) else (params or FilterParams())
+        params = fit_soft_iron(log, params).apply(params)
+    sol = api.replay(log, params, smooth=opts.smooth, rate_hz=opts.rate_hz)
+    used = sol.meta.get("params")
+    if used is not None and log.mag is not None and used.mag.use:
+        row["soft_iron_half_diff"] = float(used.mag.soft_iron_half_diff)
+        row["soft_iron_xy"] = float(used.mag.soft_iron_xy)
     n = len(sol)
     row["rows"] = n
     row["duration_s"] = float((sol.t_us[-1] - sol.t_us[0]) * 1e-6) if n > 1 else 0.0

@@ -49,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
         require("pyarrow" if args.format == "parquet" else "plotly",
                 "--format parquet" if args.format == "parquet" else "--report")
     opts = BatchOptions(out_format=args.format, rate_hz=args.rate, smooth=args.smooth,
-                        params=load_params(args), report=args.report, imu=args.imu, gps=args.gps)
+                        params=load_params(args, mag_cal=True), report=args.report, imu=args.imu, gps=args.gps,
+                        mag_cal=args.mag_cal)
     rows = run_batch(args.inputs, args.output, opts, jobs=args.jobs, scheduler=args.scheduler,
                      quiet=args.quiet)
     bad = [r for r in rows if r["status"] != "ok"]

@@ -33,9 +33,9 @@ def add_filter_arguments(p: argparse.ArgumentParser) -> None:
                         "else 0); replay, report and export also take 'auto': the delay the log's own "
                         "GPS innovations say, fitted before the run (about 25 filter runs)")
     p.add_argument("--mag-cal", action="store_true",
-                   help="replay, report and export: fit the magnetometer's horizontal soft iron to the log "
-                        "before the run (two smoothed filter runs) and use it when the log determines it; "
-                        "tune fits it too and writes it to its params file")
+                   help="replay, report, export and batch: fit the magnetometer's horizontal soft iron to "
+                        "the log before the run (two smoothed filter runs) and use it when the log determines "
+                        "it; tune fits it too and writes it to its params file")
     p.add_argument("--earth-rate", action="store_true",
                    help="add earth rate and Coriolis terms (the seed omits them)")
     p.add_argument("--origin", metavar="LAT,LON,ALT",
@@ -64,9 +64,12 @@ def params_path(text: str) -> Path:
     return p
 
 
-def load_params(args: argparse.Namespace, delay_from_log: bool = False):  # noqa: ANN201 - FilterParams
+def load_params(args: argparse.Namespace, delay_from_log: bool = False,
+                mag_cal: bool | None = None):  # noqa: ANN201 - FilterParams
     """The filter parameters of the options. ``--gps-delay auto`` is for the caller to
-    handle when ``delay_from_log`` (replay: :func:`fit_gps_delay`), refused otherwise."""
+    handle when ``delay_from_log`` (replay: :func:`fit_gps_delay`), refused otherwise;
+    so is ``--mag-cal`` when ``mag_cal`` (default: as ``delay_from_log``; batch fits it
+    per log)."""
     from ..params import FilterParams
 
     params = FilterParams.load(params_path(args.params)) if args.params else FilterParams()
@@ -83,10 +86,10 @@ def load_params(args: argparse.Namespace, delay_from_log: bool = False):  # noqa
             raise InputError(f"--gps-delay must be within 0..2 s, got {args.gps_delay}")
         params.gps.delay_s = float(args.gps_delay)
         params.gps.delay_auto = False
-    if getattr(args, "mag_cal", False) and not delay_from_log:
-        raise InputError("--mag-cal: only replay, report and export fit the soft iron from the log before "
-                         "they run (live cannot look ahead; `strapnav tune` fits it anyway and writes it to "
-                         "its params file, which live and batch take)")
+    if getattr(args, "mag_cal", False) and not (delay_from_log if mag_cal is None else mag_cal):
+        raise InputError("--mag-cal: only replay, report, export and batch fit the soft iron from the log "
+                         "before they run (live cannot look ahead; `strapnav tune` fits it anyway and writes "
+                         "it to its params file, which live takes)")
     if args.earth_rate:
         params.earth_rate = True
     if not (0.0 < args.rate <= 1000.0):
