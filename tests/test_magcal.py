@@ -254,3 +254,12 @@ def test_batch_fits_each_log_and_says_what_it_used(tmp_path) -> None:  # noqa: A
     row = process_log(ald, tmp_path / "ald0.csv", BatchOptions(rate_hz=5.0))
     assert row["soft_iron_half_diff"] == 0.0
     assert fitted_yaw < row["rms_yaw_deg"] - 0.3  # closer to the autopilot's EKF2 with the fit
+
+
+def test_export_takes_mag_cal_too(tmp_path) -> None:  # noqa: ANN001
+    """report and export share replay's filter options (commands/_solve.py)."""
+    res = run_cli_in_process("export", str(shared_log("ALD_log_0036_mechanical_failure.bin")), "--mag-cal",
+                             "--kml", str(tmp_path / "a.kml"), "--rate", "2")
+    assert res.returncode == 0, res.stderr
+    assert any(ln.startswith("soft iron:") and ln.endswith("applied") for ln in res.stderr.splitlines())
+    assert (tmp_path / "a.kml").stat().st_size > 0
