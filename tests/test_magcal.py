@@ -263,3 +263,27 @@ def test_export_takes_mag_cal_too(tmp_path) -> None:  # noqa: ANN001
     assert res.returncode == 0, res.stderr
     assert any(ln.startswith("soft iron:") and ln.endswith("applied") for ln in res.stderr.splitlines())
     assert (tmp_path / "a.kml").stat().st_size > 0
+
+
+def test_two_halves_of_a_real_flight_agree() -> None:
+    """A check on real data that needs no onboard estimate: the ERLE copter's compass
+    fitted on the first and on the second half of its flight gives the same soft iron
+    within 3 of their combined 1-sigma, with the same signs (measured -0.023 / +0.040
+    and -0.049 / +0.021, 1-sigma 0.012 and 0.005: 2.0 and 1.5 sigma apart). A soft iron
+    that came from the reference attitude's errors would not repeat like that."""
+    from strapnav.io import open_log
+    from strapnav.sensors import SensorLog
+
+    log = open_log(shared_log("ERLE_pxf_copter_5-12-2014_218.BIN"), quiet=True)
+
+    def part(a: int, b: int) -> SensorLog:
+        return SensorLog(imu=log.imu.between(a, b), gps=log.gps.between(a, b), mag=log.mag.between(a, b),
+                         baro=log.baro.between(a, b), reference=log.reference, meta=log.meta)
+
+    mid = (log.t0_us + log.t1_us) // 2
+    first, second = fit_soft_iron(part(log.t0_us, mid)), fit_soft_iron(part(mid - 30_000_000, log.t1_us))
+    assert first.determined and second.determined
+    for a, s in (("half_diff", "sd_half_diff"), ("xy", "sd_xy")):
+        va, vb = getattr(first, a), getattr(second, a)
+        assert np.sign(va) == np.sign(vb)
+        assert abs(va - vb) <= 3.0 * np.hypot(getattr(first, s), getattr(second, s)), (a, va, vb)
