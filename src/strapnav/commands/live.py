@@ -52,7 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..io.live import parse_connection, signing_key
     from ..paths import refuse_overwrite
-    from .replay import load_params, params_path, parse_origin
+    from .replay import load_params, params_path, parse_origin, soft_iron_note
 
     # a bad CONNECTION or --forward fails here, before the filter's imports (about 1 s)
     parse_connection(args.connection, args.baud)
@@ -89,7 +89,6 @@ def run(args: argparse.Namespace) -> int:
 
     if will_compile(fuse):  # the filterpy engine's steps compile at the first samples
         note(COMPILE_NOTICE, args.quiet)
-    if params.mag.use and (params.mag.soft_iron_half_diff or params.mag.soft_iron_xy):
-        note(f"magnetometer: the params' soft iron is taken out (half_diff {params.mag.soft_iron_half_diff:+.4f}, "
-             f"xy {params.mag.soft_iron_xy:+.4f})", args.quiet)
+    if soft_iron_note(params):
+        note(soft_iron_note(params), args.quiet)
     return LiveSession(cfg).run()

@@ -125,6 +125,15 @@ def fit_mag_cal(log, params, quiet: bool = False):  # noqa: ANN001, ANN201 - Sen
     return fit.apply(params)
 
 
+def soft_iron_note(params) -> str:  # noqa: ANN001 - FilterParams
+    """The line replay and live print when the params hold a soft iron (else "")."""
+    m = params.mag
+    if not (m.use and (m.soft_iron_half_diff or m.soft_iron_xy)):
+        return ""
+    return (f"magnetometer: the params' soft iron is taken out (half_diff {m.soft_iron_half_diff:+.4f}, "
+            f"xy {m.soft_iron_xy:+.4f})")
+
+
 def parse_origin(text: str | None) -> np.ndarray | None:
     if not text:
         return None
@@ -205,9 +214,8 @@ def run(args: argparse.Namespace) -> int:
         params = fit_gps_delay(log, params, args.quiet)
     if args.mag_cal:
         params = fit_mag_cal(log, params, args.quiet)
-    elif log.mag is not None and params.mag.use and (params.mag.soft_iron_half_diff or params.mag.soft_iron_xy):
-        note(f"magnetometer: the params' soft iron is taken out (half_diff {params.mag.soft_iron_half_diff:+.4f}, "
-             f"xy {params.mag.soft_iron_xy:+.4f})", args.quiet)
+    elif log.mag is not None and soft_iron_note(params):
+        note(soft_iron_note(params), args.quiet)
     with Progress("filtering", 1.0, quiet=args.quiet) as prog:
         sol = replay(log, params, rate_hz=args.rate, engine=args.engine, origin_llh=origin,
                      progress=prog.update, smooth=args.smooth)
