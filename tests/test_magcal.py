@@ -287,3 +287,23 @@ def test_two_halves_of_a_real_flight_agree() -> None:
         va, vb = getattr(first, a), getattr(second, a)
         assert np.sign(va) == np.sign(vb)
         assert abs(va - vb) <= 3.0 * np.hypot(getattr(first, s), getattr(second, s)), (a, va, vb)
+
+
+def test_info_reads_px4s_compass_calibration() -> None:
+    """PX4: CAL_MAGn_{X,Y,Z}SCALE / ODIAG; CAL_MAG_PRIME (a device id) picks the compass
+    in use where the firmware logs it; disabled compasses (CAL_MAGn_EN 0) are left out.
+    On PXRS (PX4 1.9) the primary is CAL_MAG0, scale 0.977/0.985/1.039."""
+    from strapnav.commands.info import onboard_soft_iron
+
+    base = {f"CAL_MAG{n}_{a}SCALE": 1.0 for n in range(2) for a in "XYZ"} | {"CAL_MAG0_ID": 7, "CAL_MAG1_ID": 9}
+    assert onboard_soft_iron(base).startswith("none applied onboard")
+    two = base | {"CAL_MAG0_XSCALE": 1.1, "CAL_MAG1_YSCALE": 0.9}
+    got = onboard_soft_iron(two)
+    assert "CAL_MAG0 scale 1.100/1.000/1.000" in got and "CAL_MAG1 scale 1.000/0.900/1.000" in got
+    assert "not in the parameters" in got
+    got = onboard_soft_iron(two | {"CAL_MAG_PRIME": 9})
+    assert "CAL_MAG1" in got and "CAL_MAG0" not in got and "CAL_MAG_PRIME" in got
+    assert "CAL_MAG1" not in onboard_soft_iron(two | {"CAL_MAG1_EN": 0.0})
+    res = run_cli_in_process("info", str(shared_log("PXRS_esc_status_log.ulg")))
+    line = next(ln for ln in res.stdout.splitlines() if "soft iron" in ln)
+    assert "CAL_MAG0 scale 0.977/0.985/1.039; the primary compass" in line

@@ -150,6 +150,8 @@ def onboard_soft_iron(prm: dict, instance: int = 0) -> str:
     to the logged field of compass ``instance``: ArduPilot's onboard calibration writes
     the diagonal ``COMPASS_DIA*`` and off-diagonal ``COMPASS_ODI*`` terms (instance 0:
     no digit, 1: ``2``, 2: ``3``) and applies them before the field is logged."""
+    if "COMPASS_DIA_X" not in prm and "CAL_MAG0_XSCALE" in prm:
+        return _px4_soft_iron(prm)
     k = "" if instance == 0 else str(instance + 1)
     try:
         dia = [float(prm[f"COMPASS_DIA{k}_{a}"]) for a in "XYZ"]
@@ -160,3 +162,29 @@ def onboard_soft_iron(prm: dict, instance: int = 0) -> str:
         return f"none applied onboard (COMPASS_DIA{k}_* 1, COMPASS_ODI{k}_* 0)"
     return (f"the autopilot's calibration is applied to the logged field (COMPASS_DIA{k} "
             f"{'/'.join(f'{v:.3f}' for v in dia)}, COMPASS_ODI{k} {'/'.join(f'{v:+.3f}' for v in odi)})")
+
+
+def _px4_soft_iron(prm: dict) -> str:
+    """PX4 applies each compass's CAL_MAGn_{X,Y,Z}SCALE and (since v1.12) _{X,Y,Z}ODIAG to
+    the field it publishes. Older firmware names the compass in use (CAL_MAG_PRIME, a
+    device id); otherwise every enabled compass with terms off identity is named."""
+    with_terms = []
+    prime = prm.get("CAL_MAG_PRIME")  # older PX4: the device id of the compass in use
+    ids = {n: prm.get(f"CAL_MAG{n}_ID") for n in range(4)}
+    only = [n for n, i in ids.items() if prime and i == prime]
+    for n in only or range(4):
+        try:
+            scale = [float(prm[f"CAL_MAG{n}_{a}SCALE"]) for a in "XYZ"]
+        except (KeyError, TypeError, ValueError):
+            continue
+        if not ids[n] or prm.get(f"CAL_MAG{n}_EN", 1.0) == 0.0:  # no device, or disabled
+            continue
+        odiag = [float(prm.get(f"CAL_MAG{n}_{a}ODIAG", 0.0) or 0.0) for a in "XYZ"]
+        if any(abs(v - 1.0) > 1e-6 for v in scale) or any(abs(v) > 1e-6 for v in odiag):
+            with_terms.append(f"CAL_MAG{n} scale {'/'.join(f'{v:.3f}' for v in scale)}"
+                              + (f", off-diagonal {'/'.join(f'{v:+.3f}' for v in odiag)}" if any(odiag) else ""))
+    if not with_terms:
+        return "none applied onboard (every CAL_MAGn scale 1, off-diagonal 0)"
+    which = ("the primary compass, CAL_MAG_PRIME" if only else
+             "which compass the field is from is not in the parameters")
+    return "PX4's calibration is applied to the logged field (" + "; ".join(with_terms) + f"; {which})"
