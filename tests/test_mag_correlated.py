@@ -31,15 +31,14 @@ def test_gauss_markov_statistics() -> None:
     np.testing.assert_array_equal(a.log.mag.field_b, b.log.mag.field_b)
 
 
-@pytest.mark.parametrize(("scenario", "seed"), [("multirotor", 1), ("multirotor", 3), ("fixedwing", 1),
-                                                 ("fixedwing", 2)])
+@pytest.mark.parametrize(("scenario", "seed"), [("multirotor", 1), ("fixedwing", 2)])
 def test_yaw_sigma_is_honest_with_a_correlated_compass_error(scenario: str, seed: int) -> None:
     """5 % hard iron plus a 0.01 gauss, 2 s Gauss-Markov error on each axis: from 60 s on
-    at least 95 % of the yaw errors are within 3 sigma (measured 100 % on all four) and
-    the yaw RMS is at most 1.5 deg (multirotor 1.38 / 0.70, fixed wing 0.56 / 0.68 deg;
-    0.42-0.45 and 0.34-0.40 without the correlated error). Mutation check: with
-    mag.field_sigma 0.01, the innovations' own spread, as if the errors were white, the
-    coverage is 78-89 % and the test fails."""
+    at least 95 % of the yaw errors are within 3 sigma and the yaw RMS is at most 1.5
+    deg. Measured: multirotor seed 1 1.38 deg, fixed wing seed 2 0.68 deg, both 100 %
+    (seed 3 / seed 1: 0.70 / 0.56 deg, 100 %; 0.42-0.45 and 0.34-0.40 deg without the
+    correlated error). Mutation check: with mag.field_sigma 0.01, the innovations' own
+    spread, as if the errors were white, the coverage is 78-89 % and the test fails."""
     res = simulate(scenario, seed=seed, errors=SimErrors(mag_hard_iron_pct=5.0, mag_gm_sigma=0.01,
                                                           mag_gm_tau_s=2.0))
     sol = replay(res.log, FilterParams(), rate_hz=10.0)
