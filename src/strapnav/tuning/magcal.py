@@ -212,13 +212,20 @@ def _fit_once(log: SensorLog, p: FilterParams, max_sigma: float) -> SoftIronFit:
         r = (m - model(th)) / sig[:, None]
         return np.concatenate([r.ravel(), th[:2] / PRIOR_SOFT_IRON, th[2:5] / PRIOR_BIAS_GAUSS])
 
-    out = least_squares(residuals, np.concatenate([[0.0, 0.0, 0.0, 0.0, 0.0], m_n0]))
+    if not (np.all(np.isfinite(C)) and np.all(np.isfinite(sig))):
+        return _none("the reference attitude is not finite", n)
+    try:
+        out = least_squares(residuals, np.concatenate([[0.0, 0.0, 0.0, 0.0, 0.0], m_n0]))
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        return _none(f"the least-squares fit failed ({exc})", n)
     th = out.x
     r = (m - model(th)) / sig[:, None]
     dof = max(r.size - th.size, 1)
     scale = max(float(np.sum(r * r)) / dof, 1e-12)
-    rho = np.nanmean([np.corrcoef(r[:-1, c], r[1:, c])[0, 1] for c in range(3)]) if n > 3 else 0.0
-    rho = float(np.clip(rho if np.isfinite(rho) else 0.0, 0.0, 0.95))
+    with np.errstate(all="ignore"):  # a constant residual has no correlation: left out
+        lag1 = [np.corrcoef(r[:-1, c], r[1:, c])[0, 1] for c in range(3)] if n > 3 else []
+    lag1 = [v for v in lag1 if np.isfinite(v)]
+    rho = float(np.clip(np.mean(lag1), 0.0, 0.95)) if lag1 else 0.0
     J = out.jac
     try:
         cov = np.linalg.inv(J.T @ J) * scale * (1.0 + rho) / (1.0 - rho)
