@@ -307,3 +307,16 @@ def test_info_reads_px4s_compass_calibration() -> None:
     res = run_cli_in_process("info", str(shared_log("PXRS_esc_status_log.ulg")))
     line = next(ln for ln in res.stdout.splitlines() if "soft iron" in ln)
     assert "CAL_MAG0 scale 0.977/0.985/1.039; the primary compass" in line
+
+
+def test_a_compass_that_does_not_turn_is_not_fitted() -> None:
+    """A stuck compass (the same reading throughout) fits perfectly with a vanishing
+    earth field and a bias equal to the reading; the fit says so instead of applying
+    terms. Zero readings are unusable samples, as in the filter."""
+    res = simulate("fixedwing", seed=1, duration_s=120.0, imu_rate_hz=50.0)
+    m = res.log.mag
+    stuck = dataclasses.replace(res.log, mag=dataclasses.replace(m, field_b=np.tile([0.2, 0.0, 0.4], (len(m), 1))))
+    fit = fit_soft_iron(stuck)
+    assert not fit.determined and "does not follow the vehicle's turns" in fit.message
+    zero = dataclasses.replace(res.log, mag=dataclasses.replace(m, field_b=np.zeros_like(m.field_b)))
+    assert "0 magnetometer samples" in fit_soft_iron(zero).message

@@ -60,6 +60,9 @@ PRIOR_SOFT_IRON = 0.1
 PRIOR_BIAS_GAUSS = 0.5
 #: fewer samples than this: not determined
 MIN_SAMPLES = 30
+#: the fitted earth-field strength must lie within these multiples of the WMM's (the
+#: ERLE copter's compass reads 0.67 of it)
+FIELD_RATIO = (0.5, 2.0)
 #: fits, each against a reference replayed with the previous one's terms
 ITERATIONS = 2
 #: the most memory the smoothed reference may record; a longer log is fitted against
@@ -154,7 +157,7 @@ def _fit_once(log: SensorLog, p: FilterParams, max_sigma: float) -> SoftIronFit:
     from scipy.optimize import least_squares
 
     from .. import frames, geomag
-    from ..ekf.aiding.mag import compensate_lag, rate_at, soft_iron_matrix
+    from ..ekf.aiding.mag import MIN_FIELD_NORM, compensate_lag, rate_at, soft_iron_matrix
     from ..pipeline import replay
     from ..pipeline.profile import log_specific
 
@@ -179,7 +182,8 @@ def _fit_once(log: SensorLog, p: FilterParams, max_sigma: float) -> SoftIronFit:
         return _none("the vehicle never moved faster than mag.takeoff_speed")
     t_air = int(ts[moving[0]])
     tm = log.mag.t_us
-    inside = np.flatnonzero((tm >= t_air) & (tm <= ts[-1]) & np.all(np.isfinite(log.mag.field_b), axis=1))
+    usable = np.all(np.isfinite(log.mag.field_b), axis=1) & (np.linalg.norm(log.mag.field_b, axis=1) > MIN_FIELD_NORM)
+    inside = np.flatnonzero((tm >= t_air) & (tm <= ts[-1]) & usable)
     if inside.size < MIN_SAMPLES:
         return _none(f"{inside.size} magnetometer samples in flight", int(inside.size))
     grid = np.arange(int(tm[inside[0]]), int(tm[inside[-1]]) + 1, int(1e6 / THIN_HZ))
@@ -219,6 +223,12 @@ def _fit_once(log: SensorLog, p: FilterParams, max_sigma: float) -> SoftIronFit:
     except (ValueError, np.linalg.LinAlgError) as exc:
         return _none(f"the least-squares fit failed ({exc})", n)
     th = out.x
+    strength = float(np.linalg.norm(th[5:8]))
+    if not (FIELD_RATIO[0] * F <= strength <= FIELD_RATIO[1] * F):
+        # a compass that does not turn with the vehicle (stuck, saturated, or not a
+        # magnetometer at all) fits a vanishing earth field and a bias that is the reading
+        return _none(f"the fitted earth field is {strength:.3g} gauss against the WMM's {F:.3g}: "
+                     "the compass does not follow the vehicle's turns", n)
     r = (m - model(th)) / sig[:, None]
     dof = max(r.size - th.size, 1)
     scale = max(float(np.sum(r * r)) / dof, 1e-12)
