@@ -170,20 +170,25 @@ def test_live_refuses_mag_cal() -> None:
     assert len(res.stderr.strip().splitlines()) == 1
 
 
-def test_ald_yaw_within_2_deg_of_ekf2_with_mag_cal(tmp_path) -> None:  # noqa: ANN001
+def test_ald_yaw_within_2_deg_of_ekf2_with_mag_cal() -> None:
     """Issue 9's ALD_0036 gate (yaw vs NKF1 <= 2 deg RMS over docs/compare.md's window)
-    with ``replay --mag-cal`` and otherwise default parameters: the log determines a
-    soft iron of about -6.2 % / -4.4 % (1-sigma 1.5 %) over 100 deg of heading, and the
-    yaw difference goes from 2.78 to 1.26 deg."""
-    log = shared_log("ALD_log_0036_mechanical_failure.bin")
-    out = tmp_path / "ald.csv"
-    res = run_cli_in_process("replay", str(log), "--mag-cal", "--compare", "-o", str(out))
-    assert res.returncode == 0, res.stderr
-    line = next(ln for ln in res.stderr.splitlines() if ln.startswith("soft iron:"))
-    assert line.endswith("applied")
-    stats = {r.split(",")[0]: r.split(",") for r in (tmp_path / "ald_compare_stats.csv").read_text().splitlines()}
-    yaw_rms = float(stats["yaw_deg"][1])
-    assert yaw_rms <= 2.0, line
+    with the soft iron fitted from the log (``replay --mag-cal``: :func:`fit_mag_cal`)
+    and otherwise default parameters: the log determines a soft iron of about
+    -6.2 % / -4.4 % (1-sigma 1.5 %) over 100 deg of heading, and the yaw difference goes
+    from 2.78 to 1.26 deg."""
+    from strapnav.commands.replay import fit_mag_cal
+    from strapnav.compare import compare, comparison_window
+    from strapnav.io import open_log
+
+    log = open_log(shared_log("ALD_log_0036_mechanical_failure.bin"), quiet=True)
+    p = fit_mag_cal(log, FilterParams(), quiet=True)
+    assert p.mag.soft_iron_half_diff == pytest.approx(-0.062, abs=0.005)
+    assert p.mag.soft_iron_xy == pytest.approx(-0.044, abs=0.005)
+    sol = replay(log, p)
+    w = comparison_window(sol, log)
+    st = compare(sol, log, skip_s=w.skip_s, until_s=w.until_s).stats()
+    assert st["yaw_deg"][3] > 1000
+    assert st["yaw_deg"][0] <= 2.0, f"ALD yaw vs NKF1 {st['yaw_deg'][0]:.2f} deg RMS with --mag-cal"
 
 
 def test_vertical_flight_is_not_fitted() -> None:
@@ -235,6 +240,10 @@ def test_replay_says_it_takes_a_params_files_soft_iron_out(tmp_path) -> None:  #
                              "-o", str(tmp_path / "o.csv"))
     assert res.returncode == 0, res.stderr
     assert "soft iron is taken out (half_diff +0.0300, xy -0.0100)" in res.stderr
+    res = run_cli_in_process("replay", str(ROOT / "data" / "demo.tlog"), "--mag-cal", "--rate", "2",
+                             "-o", str(tmp_path / "o2.csv"))
+    assert res.returncode == 0, res.stderr
+    assert "(--mag-cal) ..." in res.stderr and any(ln.startswith("soft iron: half_diff") for ln in res.stderr.splitlines())
 
 
 def test_batch_fits_each_log_and_says_what_it_used(tmp_path) -> None:  # noqa: ANN001
