@@ -28,6 +28,7 @@ from strapnav.io import open_log
 from strapnav.params import FilterParams
 from strapnav.pipeline import replay
 from strapnav.sim import SimErrors, simulate
+from strapnav.tuning.fit import innovation_stats
 from strapnav.tuning.magcal import fit_soft_iron
 
 SOFT = (1.07, 0.93, 1.0, 0.04, 0.0, 0.0)
@@ -46,13 +47,8 @@ def yaw_rms(res, params: FilterParams) -> float:  # noqa: ANN001 - SimResult
 
 
 def gps_vel_nll(sol) -> float:  # noqa: ANN001 - Solution
-    il = sol.innovations
-    sel = np.flatnonzero(il.used & (il.kind == K_GPS_VEL))
-    out = 0.0
-    for i in sel:
-        m = int(il.dof[i])
-        out += 0.5 * (il.nis[i] + np.log(np.linalg.det(il.S[i, :m, :m])) + m * np.log(2 * np.pi))
-    return float(out)
+    """The GPS-velocity innovation NLL of the run, as ``strapnav tune`` sums it."""
+    return float(innovation_stats(sol.innovations).nll[K_GPS_VEL])
 
 
 def sim_part(seeds: list[int]) -> None:

@@ -178,9 +178,9 @@ def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, eng
     params = log_specific(params or FilterParams(), log)
     if engine != "kernel":
         raise ValueError(f"unknown engine {engine!r}")
-    mp = params.mag
-    if log.mag is not None and (mp.soft_iron_half_diff or mp.soft_iron_xy):
-        log = replace(log, mag=mag_source.without_soft_iron(log.mag, mp.soft_iron_half_diff, mp.soft_iron_xy))
+    mag = mag_source.without_soft_iron(log.mag, params.mag.soft_iron_half_diff, params.mag.soft_iron_xy)
+    if mag is not log.mag:
+        log = replace(log, mag=mag)
     dt_all, gm_all, am_all = imu_increments(log.imu)
     if progress:
         progress(0.0)

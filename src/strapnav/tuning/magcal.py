@@ -157,9 +157,9 @@ def _fit_once(log: SensorLog, p: FilterParams, max_sigma: float) -> SoftIronFit:
     from scipy.optimize import least_squares
 
     from .. import frames, geomag
-    from ..ekf.aiding.mag import MIN_FIELD_NORM, compensate_lag, rate_at, soft_iron_matrix
+    from ..ekf.aiding.mag import compensate_lag, rate_at, soft_iron_matrix, usable_fields
     from ..pipeline import replay
-    from ..pipeline.profile import log_specific
+    from ..pipeline.profile import configured_mag_delay
 
     assert log.mag is not None
     reference = "smoothed"
@@ -182,8 +182,7 @@ def _fit_once(log: SensorLog, p: FilterParams, max_sigma: float) -> SoftIronFit:
         return _none("the vehicle never moved faster than mag.takeoff_speed")
     t_air = int(ts[moving[0]])
     tm = log.mag.t_us
-    usable = np.all(np.isfinite(log.mag.field_b), axis=1) & (np.linalg.norm(log.mag.field_b, axis=1) > MIN_FIELD_NORM)
-    inside = np.flatnonzero((tm >= t_air) & (tm <= ts[-1]) & usable)
+    inside = np.flatnonzero((tm >= t_air) & (tm <= ts[-1]) & usable_fields(log.mag.field_b))
     if inside.size < MIN_SAMPLES:
         return _none(f"{inside.size} magnetometer samples in flight", int(inside.size))
     grid = np.arange(int(tm[inside[0]]), int(tm[inside[-1]]) + 1, int(1e6 / THIN_HZ))
@@ -200,7 +199,7 @@ def _fit_once(log: SensorLog, p: FilterParams, max_sigma: float) -> SoftIronFit:
     # the samples as the filter takes them, turned over the compass lag the run
     # compensates (strapnav.ekf.aiding.mag.compensate_lag), so a turn's lag does not
     # read as a field error
-    delay = log_specific(p, log).mag.delay_s
+    delay = configured_mag_delay(p, log.meta.get("mag_lag_s"))
     m = compensate_lag(np.asarray(log.mag.field_b, np.float64)[idx][ok], rate_at(log.imu, t[ok]), delay)
     C = frames.C_b_nv(eul[ok])
     lat, lon, h = (float(v) for v in sol.origin_llh)

@@ -69,6 +69,7 @@ deg of the expected field).
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -145,6 +146,14 @@ def soft_iron_matrix(half_diff: float, xy: float) -> np.ndarray:
     return np.array([[1.0 + half_diff, xy, 0.0], [xy, 1.0 - half_diff, 0.0], [0.0, 0.0, 1.0]])
 
 
+@lru_cache(maxsize=8)
+def _soft_iron_inverse_t(half_diff: float, xy: float) -> np.ndarray:
+    """``(S^-1)^T``, once per parameter pair (the live link corrects every sample)."""
+    out = np.linalg.inv(soft_iron_matrix(half_diff, xy)).T
+    out.flags.writeable = False
+    return out
+
+
 def remove_soft_iron(field_b: np.ndarray, half_diff: float, xy: float) -> np.ndarray:
     """Body-field samples (n, 3) or one (3,) with the soft iron taken out: ``S^-1 m``
     (:func:`soft_iron_matrix`). The hard iron then reads ``S^-1 b``, still a constant
@@ -152,8 +161,7 @@ def remove_soft_iron(field_b: np.ndarray, half_diff: float, xy: float) -> np.nda
     as they are."""
     if half_diff == 0.0 and xy == 0.0:
         return field_b
-    m = np.asarray(field_b, np.float64)
-    return m @ np.linalg.inv(soft_iron_matrix(half_diff, xy)).T
+    return np.asarray(field_b, np.float64) @ _soft_iron_inverse_t(float(half_diff), float(xy))
 
 
 def without_soft_iron(mag: MagSamples | None, half_diff: float, xy: float) -> MagSamples | None:
@@ -230,12 +238,18 @@ def at_step(kind: int, z: np.ndarray, gyro: np.ndarray, delay_s: float) -> np.nd
     return compensate_lag(z, gyro, delay_s).reshape(np.shape(z))
 
 
+def usable_fields(field_b: np.ndarray) -> np.ndarray:
+    """Which samples of ``field_b`` (n, 3) are finite with a norm above
+    :data:`MIN_FIELD_NORM` (:func:`usable_field` for a whole log)."""
+    return np.all(np.isfinite(field_b), axis=1) & (np.linalg.norm(field_b, axis=1) > MIN_FIELD_NORM)
+
+
 def events_from(t_us: np.ndarray, field_b: np.ndarray) -> Events:
     """Every finite body-frame field sample with a usable norm, once for each of the two
     magnetometer sources (heading and 3-axis: which one fuses it is decided in the
     filter)."""
     n = t_us.shape[0]
-    ok = np.all(np.isfinite(field_b), axis=1) & (np.linalg.norm(field_b, axis=1) > MIN_FIELD_NORM)
+    ok = usable_fields(field_b)
     one = Events(np.full(n, K_MAG, np.int64), t_us, field_b, np.zeros((n, 3)), np.ones(n, np.int64)).select(ok)
     m = len(one)
     three = Events(np.full(m, K_MAG3, np.int64), one.t_us, one.z, np.zeros((m, 3)), np.full(m, 3, np.int64))
