@@ -64,23 +64,26 @@ def require(module: str, what: str = "") -> Any:
 
 
 def open_log(path: str | Path, imu: int | None = None, gps: int | None = None,
-             quiet: bool = True) -> SensorLog:
-    """Read a DataFlash ``.bin``, MAVLink ``.tlog`` or PX4 ``.ulg`` into a
-    :class:`~strapnav.sensors.SensorLog` (recognised by content)."""
+             quiet: bool = True, mag: int | None = None) -> SensorLog:
+    """Read a DataFlash ``.bin``, MAVLink ``.tlog``, PX4 ``.ulg`` or legacy ``.px4log``
+    into a :class:`~strapnav.sensors.SensorLog` (recognised by content); ``imu``,
+    ``gps``, ``mag``: sensor instances (default: the primary ones)."""
     from .io import open_log as _open
 
-    return _open(path, imu=imu, gps=gps, quiet=quiet)
+    return _open(path, imu=imu, gps=gps, quiet=quiet, mag=mag)
 
 
 def replay(log_or_path: SensorLog | str | Path, params: FilterParams | str | Path | None = None,
            smooth: bool = False, rate_hz: float = 50.0, engine: str = "kernel",
            origin_llh: np.ndarray | None = None, imu: int | None = None,
-           gps: int | None = None, progress: Callable[[float], None] | None = None) -> Solution:
+           gps: int | None = None, progress: Callable[[float], None] | None = None,
+           mag: int | None = None) -> Solution:
     """Run the filter over a log (a :class:`SensorLog` or a path) and return the
     :class:`Solution`.
 
     ``params`` is a :class:`~strapnav.params.FilterParams`, a path to a params TOML or
-    None (defaults). ``smooth`` gives the Rauch-Tung-Striebel smoothed rows. The
+    None (defaults). ``imu``/``gps``/``mag``: sensor instances when a path is given.
+    ``smooth`` gives the Rauch-Tung-Striebel smoothed rows. The
     solution keeps the log and the parameters it ran with in ``meta["log"]`` and
     ``meta["params"]`` (what :meth:`Solution.comparison`, the report and the exports
     read).
@@ -89,7 +92,8 @@ def replay(log_or_path: SensorLog | str | Path, params: FilterParams | str | Pat
     from .pipeline import replay as _replay
     from .pipeline.profile import log_specific
 
-    log = open_log(log_or_path, imu=imu, gps=gps) if isinstance(log_or_path, (str, Path)) else log_or_path
+    log = (open_log(log_or_path, imu=imu, gps=gps, mag=mag) if isinstance(log_or_path, (str, Path))
+           else log_or_path)
     if params is None:
         p = FilterParams()
     elif isinstance(params, (str, Path)):

@@ -55,6 +55,7 @@ class BatchOptions:
     report: bool = False
     imu: int | None = None
     gps: int | None = None
+    mag: int | None = None
     #: fit each log's compass soft iron before its run (``replay --mag-cal``)
     mag_cal: bool = False
 
@@ -126,7 +127,7 @@ def _process(path: Path, out: Path, opts: BatchOptions, row: dict[str, Any]) -> 
     from .compare import compare
     from .output import write_solution_csv
 
-    log = api.open_log(path, imu=opts.imu, gps=opts.gps)
+    log = api.open_log(path, imu=opts.imu, gps=opts.gps, mag=opts.mag)
     meta = log.meta
     row["format"] = str(meta.get("format", ""))
     row["vehicle"] = str(meta.get("vehicle_type") or meta.get("firmware") or "")

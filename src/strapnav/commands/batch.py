@@ -12,7 +12,7 @@ HELP = "reprocess many logs (files or folders): one output per log plus summary.
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from .replay import add_filter_arguments
+    from .replay import MAG_HELP, add_filter_arguments
 
     p.add_argument("inputs", nargs="+", metavar="LOG|DIR",
                    help="logs, or folders searched for .bin/.tlog/.ulg/.px4log files")
@@ -29,6 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--smooth", action="store_true", help="RTS-smoothed solutions")
     p.add_argument("--imu", type=int, metavar="N", help="IMU instance (default: primary)")
     p.add_argument("--gps", type=int, metavar="N", help="GPS instance (default: primary)")
+    p.add_argument("--mag", type=int, metavar="N", help=MAG_HELP)
     add_filter_arguments(p)
 
 
@@ -49,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         require("pyarrow" if args.format == "parquet" else "plotly",
                 "--format parquet" if args.format == "parquet" else "--report")
     opts = BatchOptions(out_format=args.format, rate_hz=args.rate, smooth=args.smooth,
-                        params=load_params(args, mag_cal=True), report=args.report, imu=args.imu, gps=args.gps,
+                        params=load_params(args, mag_cal=True), report=args.report, imu=args.imu, gps=args.gps, mag=args.mag,
                         mag_cal=args.mag_cal)
     rows = run_batch(args.inputs, args.output, opts, jobs=args.jobs, scheduler=args.scheduler,
                      quiet=args.quiet)

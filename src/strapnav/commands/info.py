@@ -68,7 +68,7 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
         rows.append((f"{mark}BARO {i}", s, s.source))
     for name, s, src in rows:
         lines.append(f"   {name:7s} {len(s):7d} {s.rate_hz:7.2f} Hz  {_span(s.t_us)}  {src}{_gaps(s.t_us)}")
-    lines.append("   (* = used by default; choose others with --imu N / --gps N)")
+    lines.append("   (* = used by default; choose others with --imu N / --gps N / --mag N)")
     g = log.gps
     if len(g):
         fx = Counter(int(v) for v in g.fix_type)

@@ -11,6 +11,8 @@ import numpy as np
 from ..errors import InputError
 
 HELP = "run the filter over a flight log (default: the demo flight) and write the solution CSV"
+#: ``--mag N`` (replay, report, export, tune, batch)
+MAG_HELP = "magnetometer instance (default: primary; `strapnav info LOG` lists them)"
 
 
 def demo_log_path() -> Path:
@@ -155,6 +157,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", metavar="OUT.png", help="also save a plot of the solution")
     p.add_argument("--imu", type=int, metavar="N", help="IMU instance (default: primary)")
     p.add_argument("--gps", type=int, metavar="N", help="GPS instance (default: primary)")
+    p.add_argument("--mag", type=int, metavar="N", help=MAG_HELP)
     p.add_argument("--engine", choices=("kernel", "filterpy"), default="kernel",
                    help="compiled kernel (default) or the step-by-step filterpy engine")
     p.add_argument("--smooth", action="store_true",
@@ -193,7 +196,9 @@ def run(args: argparse.Namespace) -> int:
     if args.compare:
         outputs += [("--compare", p) for p in compare_paths(out)]
     refuse_overwrite([("LOG", log_path), ("--params", args.params and params_path(args.params))], outputs)
-    log = open_log(log_path, imu=args.imu, gps=args.gps, quiet=args.quiet)
+    log = open_log(log_path, imu=args.imu, gps=args.gps, quiet=args.quiet, mag=args.mag)
+    if args.mag is not None:
+        note(f"magnetometer {log.mag.instance}: {log.mag.source}", args.quiet)
     if args.compare:
         problem = reference_problem(log)
         if problem is not None:  # checked before anything is written (issue 10, case 8)

@@ -18,7 +18,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import InputError
-from .replay import add_filter_arguments, load_params
+from .replay import MAG_HELP, add_filter_arguments, load_params
 
 HELP = "fit the filter's noise parameters and GPS delay to flight logs (writes a params file)"
 EPILOG = ("Parameters the logs do not determine (1-sigma worse than a factor 3) are kept at "
@@ -44,6 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="worker processes (default: the CPUs available)")
     p.add_argument("--imu", type=int, metavar="N", help="IMU instance (default: primary)")
     p.add_argument("--gps", type=int, metavar="N", help="GPS instance (default: primary)")
+    p.add_argument("--mag", type=int, metavar="N", help=MAG_HELP)
     p.add_argument("--fit", metavar="NAMES", default=",".join(DEFAULT_TUNABLES),
                    help="comma-separated parameters to fit (default: all of "
                         f"{', '.join(DEFAULT_TUNABLES)})")
@@ -108,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     res = tune(paths, start, tunables=_names(args.fit, "tunables"), sources=_names(args.sources, "sources"),
                fit_delay=not args.no_delay, fit_soft_iron=not args.no_soft_iron, delay_max_s=args.delay_max, delay_step_s=args.delay_step,
                motion=args.motion, jobs=jobs, skip_s=args.skip, max_evals=args.max_evals,
-               imu=args.imu, gps=args.gps, joint=args.joint,
+               imu=args.imu, gps=args.gps, mag=args.mag, joint=args.joint,
                progress=lambda m: note(m, args.quiet))
     for line in res.lines():
         print(line)

@@ -50,15 +50,35 @@ def detect_format(path: str | Path) -> str:
     raise InputError(f"{p}: {what} (unrecognised content at byte 0)")
 
 
+def _with_mag(log: SensorLog, instance: int, path: str) -> SensorLog:
+    """``log`` with magnetometer ``instance`` as the one the filter fuses (``--mag N``),
+    in each boot segment that has it; the log itself must."""
+    from dataclasses import replace
+
+    from ._common import pick_instance
+
+    chosen = pick_instance(log.mags, instance, "MAG", path)
+    segs = [seg if seg is log else
+            (replace(seg, mag=next(m for m in seg.mags if m.instance == instance))
+             if any(m.instance == instance for m in seg.mags) else seg)
+            for seg in log.boot_segments]
+    out = replace(log, mag=chosen)
+    out.boot_segments = [out if seg is log else seg for seg in segs]
+    return out
+
+
 def open_log(
     path: str | Path,
     imu: int | None = None,
     gps: int | None = None,
     quiet: bool = False,
+    mag: int | None = None,
 ) -> SensorLog:
     """Read any supported log into a :class:`~strapnav.sensors.SensorLog`.
 
-    ``imu``/``gps`` choose sensor instances (default: the primary ones).
+    ``imu``/``gps``/``mag`` choose sensor instances (default: the primary ones; the
+    instances are the ones ``strapnav info`` lists). An absent instance is an
+    :class:`~strapnav.errors.InputError` that names the ones the log has.
     """
     import numpy as np
 
@@ -85,6 +105,8 @@ def open_log(
             from .ulog import read_ulog
 
             log = read_ulog(path, imu=imu, gps=gps, progress=prog.update)
+    if mag is not None:
+        log = _with_mag(log, mag, str(path))
     main = clean_log(log)
     segs = [main if seg is log else clean_log(seg) for seg in log.boot_segments]
     log = main

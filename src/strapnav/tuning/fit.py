@@ -260,12 +260,12 @@ def _light(log: SensorLog) -> SensorLog:
     return SensorLog(imu=log.imu, gps=log.gps, mag=log.mag, baro=log.baro, meta=meta)
 
 
-def _load(src: LogSource, imu: int | None, gps: int | None) -> SensorLog:
+def _load(src: LogSource, imu: int | None, gps: int | None, mag: int | None = None) -> SensorLog:
     if isinstance(src, SensorLog):
         return _light(src)
     from ..io import open_log
 
-    return _light(open_log(src, imu=imu, gps=gps, quiet=True))
+    return _light(open_log(src, imu=imu, gps=gps, quiet=True, mag=mag))
 
 
 _WORKER_LOGS: list[SensorLog] = []
@@ -283,10 +283,10 @@ def _warm_up() -> None:
     replay(simulate("multirotor", seed=0, duration_s=8.0, imu_rate_hz=50.0).log, FilterParams(), rate_hz=1.0)
 
 
-def _init_worker(sources: list[LogSource], imu: int | None, gps: int | None) -> None:
+def _init_worker(sources: list[LogSource], imu: int | None, gps: int | None, mag: int | None = None) -> None:
     global _WORKER_LOGS, _WORKER_ERROR
     try:
-        _WORKER_LOGS = [_load(s, imu, gps) for s in sources]
+        _WORKER_LOGS = [_load(s, imu, gps, mag) for s in sources]
     except InputError as exc:
         _WORKER_ERROR = exc
 
@@ -401,7 +401,8 @@ class Evaluator:
     """
 
     def __init__(self, logs: Sequence[LogSource], jobs: int = 1, imu: int | None = None,
-                 gps: int | None = None, skip_s: float = 5.0, delay_max_s: float = 0.4) -> None:
+                 gps: int | None = None, skip_s: float = 5.0, delay_max_s: float = 0.4,
+                 mag: int | None = None) -> None:
         if not logs:
             raise InputError("tune: no logs given")
         self.n_logs = len(logs)
@@ -422,10 +423,10 @@ class Evaluator:
             if ctx is not None:
                 _warm_up()  # compile (or load) the kernel once, before the workers fork
             self._pool = ProcessPoolExecutor(self.jobs, mp_context=ctx, initializer=_init_worker,
-                                             initargs=(list(logs), imu, gps))
+                                             initargs=(list(logs), imu, gps, mag))
             self.meta = [{"path": str(s)} if not isinstance(s, SensorLog) else dict(s.meta) for s in logs]
         else:
-            self._logs = [_load(s, imu, gps) for s in logs]
+            self._logs = [_load(s, imu, gps, mag) for s in logs]
             self.meta = [dict(lg.meta) for lg in self._logs]
 
     def __enter__(self) -> Evaluator:
@@ -818,6 +819,7 @@ def tune(
     imu: int | None = None,
     gps: int | None = None,
     progress: ProgressFn | None = None,
+    mag: int | None = None,
 ) -> TuneResult:
     """Fit ``tunables`` (and, with ``fit_delay``, ``gps.delay_s`` over 0..``delay_max_s``)
     to ``logs`` (paths or :class:`SensorLog`) by minimising the innovation NLL of
@@ -874,7 +876,7 @@ def tune(
             progress(msg)
 
     ev = Evaluator(logs, jobs=jobs, imu=imu, gps=gps, skip_s=skip_s,
-                   delay_max_s=delay_max_s if fit_delay else 0.0)
+                   delay_max_s=delay_max_s if fit_delay else 0.0, mag=mag)
     with ev:
         # the start as the user gave it (this run also fixes the windows)
         before_ev = ev.evaluate(start)

@@ -1,0 +1,78 @@
+"""``--mag N``: the magnetometer instance the filter fuses (as ``--imu N`` / ``--gps N``).
+
+A vehicle with an internal and an external compass logs both; which one the filter
+fuses changes its heading (DKLA's second compass: yaw against EKF1 2.26 -> 2.52 deg).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from conftest import run_cli_in_process, shared_log
+from strapnav.io import open_log
+from strapnav.params import FilterParams
+from strapnav.pipeline import replay
+
+
+def test_the_chosen_compass_is_the_one_the_filter_fuses() -> None:
+    path = shared_log("DKLA_log171.bin")
+    default = open_log(path, quiet=True)
+    chosen = open_log(path, quiet=True, mag=1)
+    assert [m.instance for m in default.mags] == [0, 1, 2]
+    assert default.mag.instance == 0 and chosen.mag.instance == 1
+    assert "MAG2" in chosen.mag.source  # DataFlash's second compass
+    np.testing.assert_array_equal(chosen.mag.field_b, default.mags[1].field_b)
+    # everything else is the same log
+    np.testing.assert_array_equal(chosen.imu.accel, default.imu.accel)
+    np.testing.assert_array_equal(chosen.gps.lat, default.gps.lat)
+    p = FilterParams()
+    sol = replay(chosen, p, rate_hz=5.0)
+    same = replay(replace(default, mag=default.mags[1]), p, rate_hz=5.0)
+    np.testing.assert_array_equal(sol.x, same.x)
+    other = replay(default, p, rate_hz=5.0)
+    assert sol.x.shape == other.x.shape
+    dyaw = np.degrees(np.angle(np.exp(1j * (sol.yaw - other.yaw))))
+    assert np.mean(np.abs(dyaw)) > 0.2  # the compass matters: it is not ignored
+
+
+def test_each_boot_segment_takes_the_chosen_compass() -> None:
+    path = shared_log("PHX_2018-09-17_16-44-06.tlog")  # an autopilot reboot: two segments
+    log = open_log(path, quiet=True, mag=1)
+    assert len(log.boot_segments) == 2 and log.mag.instance == 1
+    for seg in log.boot_segments:
+        assert [m.instance for m in seg.mags] == [0, 1, 2]  # RAW_IMU, SCALED_IMU2, SCALED_IMU3
+        assert seg.mag.instance == 1, seg.mag.source
+
+
+@pytest.mark.parametrize("command", ["replay", "tune"])
+def test_an_absent_compass_is_one_line_and_nothing_is_written(command: str, tmp_path) -> None:  # noqa: ANN001
+    path = shared_log("ALD_log_0036_mechanical_failure.bin")
+    out = tmp_path / ("out.csv" if command == "replay" else "out.toml")
+    extra = ("-j", "1") if command == "tune" else ()
+    r = run_cli_in_process(command, str(path), "--mag", "3", "-o", str(out), *extra)
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert lines[-1].endswith("no MAG instance 3 (have 0, 1)"), r.stderr
+    assert "Traceback" not in r.stderr
+    assert not out.exists()
+
+
+def test_replay_says_which_compass(tmp_path) -> None:  # noqa: ANN001
+    path = shared_log("ALD_log_0036_mechanical_failure.bin")
+    r = run_cli_in_process("replay", str(path), "--mag", "1", "--rate", "1", "-o", str(tmp_path / "a.csv"))
+    assert r.returncode == 0, r.stderr
+    assert "magnetometer 1: DataFlash MAG2" in r.stderr
+
+
+def test_tune_and_the_api_read_the_chosen_compass() -> None:
+    from strapnav import api
+    from strapnav.tuning.fit import Evaluator
+
+    path = shared_log("DKLA_log171.bin")
+    with Evaluator([path], mag=2) as ev:
+        assert [lg.mag.instance for lg in ev._logs] == [2]
+    sol = api.replay(path, mag=2, rate_hz=5.0)
+    assert sol.meta["log"].mag.instance == 2
