@@ -79,6 +79,34 @@ def align_case(scenario: str, seed: int) -> dict:
             "resets": sol.yaw_resets, "in3": float(np.mean(np.abs(e[:, 2]) <= 3.0 * sd))}  # fmt: skip
 
 
+def tilt_floor_deg(e: SimErrors, gps_rate_hz: float = 5.0, g: float = 9.81) -> float:
+    """The 1-sigma tilt error [deg] a causal filter cannot beat on the simulator's
+    sensors, even with the accelerometer bias known: one horizontal axis, states
+    (velocity, tilt, gyro bias), driven by the accelerometer and gyro white noise and the
+    gyro bias walk, observed by the GPS velocity's white error at ``gps_rate_hz``; the
+    steady-state posterior of that Kalman filter (discrete Riccati equation, Van Loan
+    discretisation). What the forward filter's roll/pitch error has above it is the
+    accelerometer bias it is still learning (the smoother, which sees the whole flight,
+    gets close to it)."""
+    from scipy.linalg import expm, solve_discrete_are
+
+    dt = 1.0 / gps_rate_hz
+    a = np.array([[0.0, g, 0.0], [0.0, 0.0, -1.0], [0.0, 0.0, 0.0]])
+    qc = np.diag([e.accel_noise**2, e.gyro_noise**2, e.gyro_bias_walk**2])
+    n = a.shape[0]
+    m = np.zeros((2 * n, 2 * n))
+    m[:n, :n], m[:n, n:], m[n:, n:] = -a, qc, a.T
+    em = expm(m * dt)
+    phi = em[n:, n:].T
+    q = phi @ em[:n, n:]
+    h = np.array([[1.0, 0.0, 0.0]])
+    r = np.array([[e.gps_vel_white**2]])
+    prior = solve_discrete_are(phi.T, h.T, q, r)
+    k = prior @ h.T / (h @ prior @ h.T + r)
+    post = (np.eye(n) - k @ h) @ prior
+    return float(np.degrees(np.sqrt(post[1, 1])))
+
+
 def fault_case(scenario: str, seed: int, t_fail: float, deg: float) -> dict:
     res = simulate(scenario, seed=seed, errors=SimErrors(mag_failure_s=t_fail, mag_failure_deg=deg))
     sol = replay(res.log, FilterParams(), rate_hz=RATE_HZ)
@@ -129,6 +157,8 @@ def main() -> int:
                       f"{r['yaw']:>6.2f}{r['roll']:>6.2f}{r['pitch']:>6.2f}{r['yaw_1st']:>8.2f}{r['yaw_2nd']:>8.2f}"
                       f"{r['max']:>6.2f}{r['resets']:>7d}{100 * r['in3']:>6.1f}%"
                       f"{r['s_yaw']:>7.2f}{r['s_roll']:>7.2f}{r['s_pitch']:>8.2f}")  # fmt: skip
+        print(f"causal floor of the roll/pitch error on these sensors, accelerometer bias known: "
+              f"{tilt_floor_deg(SimErrors()):.2f} deg (tilt_floor_deg)")
     if "fault" in args.parts:
         for t_fail, deg in args.fault or [(0.0, 90.0), (60.0, 45.0)]:
             print(f"\nmagnetometer failure: {deg:g} deg from t = {t_fail:g} s (default fusion: 3-axis in flight)")
