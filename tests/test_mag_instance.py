@@ -76,3 +76,26 @@ def test_tune_and_the_api_read_the_chosen_compass() -> None:
         assert [lg.mag.instance for lg in ev._logs] == [2]
     sol = api.replay(path, mag=2, rate_hz=5.0)
     assert sol.meta["log"].mag.instance == 2
+
+
+def test_live_takes_the_chosen_compass_as_replay_does() -> None:
+    """``live --mag N``: the real SITL tlog's records through the live fusion (in record
+    order) give replay's rows with the same compass, and those differ from the
+    default's."""
+    from strapnav.io.tlog import iter_tlog
+    from strapnav.pipeline.live import LiveFusion
+
+    path = shared_log("UAVLV_vtol.tlog")  # RAW_IMU and SCALED_IMU2 carry a compass each
+    msgs = list(iter_tlog(path.read_bytes()))
+    runs = {}
+    for want in (None, 1):
+        rows = []
+        f = LiveFusion(on_final=rows.append, mag_instance=want)
+        for ts, m in msgs:
+            f.add(m, ts)
+        f.finish()
+        runs[want] = np.array([r.x for r in rows])
+        sol = replay(open_log(path, quiet=True, mag=want))
+        assert runs[want].shape == sol.x.shape
+        np.testing.assert_allclose(runs[want], sol.x, rtol=0, atol=1e-9)
+    assert runs[None].shape != runs[1].shape or not np.allclose(runs[None], runs[1])

@@ -25,6 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sysid", type=int, metavar="N", help="vehicle system id (default: first autopilot seen)")
     p.add_argument("--imu", type=int, metavar="N", help="IMU instance (default: primary)")
     p.add_argument("--gps", type=int, metavar="N", help="GPS instance (default: primary)")
+    p.add_argument("--mag", type=int, metavar="N",
+                   help="magnetometer instance (default: the chosen IMU's own, else the primary)")
     p.add_argument("--forward", metavar="URL",
                    help="publish the fused state as MAVLink to URL (e.g. udpout:127.0.0.1:14551)")
     p.add_argument("--forward-format", choices=("gpi", "odometry"), default="gpi",
@@ -74,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = LiveConfig(
         connection=args.connection, baud=args.baud, output=args.output, duration_s=args.duration,
-        sysid=args.sysid, imu=args.imu, gps=args.gps, rate_hz=args.rate, params=params,
+        sysid=args.sysid, imu=args.imu, gps=args.gps, mag=args.mag, rate_hz=args.rate, params=params,
         origin_llh=parse_origin(args.origin), forward=args.forward, forward_sysid=args.forward_sysid,
         forward_compid=args.forward_compid, forward_format=args.forward_format,
         forward_rate_hz=args.forward_rate, heartbeat_timeout_s=args.heartbeat_timeout,

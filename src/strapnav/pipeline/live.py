@@ -149,20 +149,23 @@ class LiveFusion:
     ``add(msg, t_arrival_us, arrival_ns)`` returns the output row this message produced
     or changed (or None). ``on_final(row)`` is called once per row when it can no longer
     change; :meth:`finish` flushes the last one. ``sysid`` selects the vehicle (default:
-    the first autopilot heartbeat); ``imu_instance``/``gps_instance`` as in replay.
+    the first autopilot heartbeat); ``imu_instance``/``gps_instance``/``mag_instance``
+    as in replay (default: the primary ones; the magnetometer is the chosen IMU's own
+    where it has one).
     """
 
     def __init__(self, params: FilterParams | None = None, rate_hz: float = 50.0,
                  origin_llh: np.ndarray | None = None, sysid: int | None = None,
                  imu_instance: int | None = None, gps_instance: int | None = None,
                  on_final: Callable[[OutputRow], None] | None = None,
-                 record_latency: bool = False) -> None:
+                 record_latency: bool = False, mag_instance: int | None = None) -> None:
         self.params = (params or FilterParams()).validate()
         self.rate_hz = float(rate_hz)
         self.origin_llh = origin_llh
         self.want_sysid = sysid
         self.imu_instance = imu_instance
         self.gps_instance = gps_instance
+        self.mag_instance = mag_instance
         self.on_final = on_final
         self.record_latency = record_latency
         self.vehicle_sysid: int | None = None
@@ -350,11 +353,13 @@ class LiveFusion:
                 self._new_nav()  # a better IMU stream appeared before alignment
             self._chosen["IMU"] = imu
         mag = None
-        if imu is not None:
+        if self.mag_instance is not None:
+            mag = best("MAG", self.mag_instance)
+        elif imu is not None:
             same = "MAG:" + imu.split(":", 1)[1]
             if same in self._seen:
                 mag = same
-        self._chosen["MAG"] = mag or best("MAG", None)
+        self._chosen["MAG"] = mag or (best("MAG", None) if self.mag_instance is None else None)
         self._chosen["BARO"] = best("BARO", None, baro=True)
         self._chosen["GPS"] = best("GPS", self.gps_instance)
 
@@ -710,6 +715,7 @@ class LiveConfig:
     sysid: int | None = None
     imu: int | None = None
     gps: int | None = None
+    mag: int | None = None
     rate_hz: float = 50.0
     params: FilterParams | None = None
     origin_llh: np.ndarray | None = None
@@ -764,7 +770,7 @@ class LiveSession:
         self._pending: list[OutputRow] = []
         self.fusion = LiveFusion(cfg.params, cfg.rate_hz, cfg.origin_llh, cfg.sysid, cfg.imu, cfg.gps,
                                  on_final=self._on_final,
-                                 record_latency=cfg.record_latency)
+                                 record_latency=cfg.record_latency, mag_instance=cfg.mag)
         self.link: Link | None = None
         self.fwd: Forwarder | None = None
         self.events: list[str] = []
