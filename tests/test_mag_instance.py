@@ -99,3 +99,45 @@ def test_live_takes_the_chosen_compass_as_replay_does() -> None:
         assert runs[want].shape == sol.x.shape
         np.testing.assert_allclose(runs[want], sol.x, rtol=0, atol=1e-9)
     assert runs[None].shape != runs[1].shape or not np.allclose(runs[None], runs[1])
+
+
+# ----------------------------------------------- the compass the autopilot fused (DataFlash)
+def _dkla_with(tmp_path, **values: float):  # noqa: ANN001, ANN202
+    """A copy of DKLA with some PARM values patched (the input is never written)."""
+    import struct
+
+    data = bytearray(shared_log("DKLA_log171.bin").read_bytes())
+    for name, v in values.items():
+        i = data.find(name.encode() + b"\x00")  # PARM: Name char[16], then Value float
+        assert i > 0 and data[i - 1] == 0x81, name
+        data[i + 16:i + 20] = struct.pack("<f", v)
+    path = tmp_path / "dkla_patched.bin"
+    path.write_bytes(bytes(data))
+    return path
+
+
+def test_compass_primary_picks_the_compass_the_autopilot_fused(tmp_path) -> None:  # noqa: ANN001
+    path = _dkla_with(tmp_path, COMPASS_PRIMARY=1.0)
+    log = open_log(path, quiet=True)
+    assert log.mag.instance == 1 and "MAG2" in log.mag.source
+    assert log.meta["autopilot_compass"] == {"instance": 1, "why": "COMPASS_PRIMARY = 1"}
+    assert open_log(path, quiet=True, mag=0).mag.instance == 0  # --mag overrides it
+    r = run_cli_in_process("info", str(path))
+    assert "MAG 1 is the compass the autopilot fused (COMPASS_PRIMARY = 1)" in r.stdout, r.stdout
+    assert "*MAG 1" in r.stdout and " MAG 0" in r.stdout
+    # a primary that is not used for yaw: the first compass that is
+    unused = _dkla_with(tmp_path, COMPASS_PRIMARY=1.0, COMPASS_USE2=0.0)
+    log = open_log(unused, quiet=True)
+    assert log.mag.instance == 0 and "autopilot_compass" not in log.meta
+
+
+def test_autopilot_compass_rules() -> None:
+    from strapnav.io.ardupilot import autopilot_compass
+
+    assert autopilot_compass({}, [0, 1, 2]) is None  # no COMPASS_PRIMARY: the first
+    assert autopilot_compass({"COMPASS_PRIMARY": 0.0}, [0, 1]) is None
+    assert autopilot_compass({"COMPASS_PRIMARY": 2.0}, [0, 1, 2]) == (2, "COMPASS_PRIMARY = 2")
+    got = autopilot_compass({"COMPASS_PRIMARY": 0.0, "COMPASS_USE": 0.0}, [0, 1])
+    assert got is not None and got[0] == 1 and "COMPASS_USE = 0" in got[1]
+    assert autopilot_compass({"COMPASS_PRIMARY": 1.0}, [0]) is None  # only compass 0 logged
+    assert autopilot_compass({"COMPASS_PRIMARY": 0.0, "COMPASS_USE": 0.0, "COMPASS_USE2": 0.0}, [0, 1]) is None

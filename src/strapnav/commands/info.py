@@ -69,6 +69,9 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
     for name, s, src in rows:
         lines.append(f"   {name:7s} {len(s):7d} {s.rate_hz:7.2f} Hz  {_span(s.t_us)}  {src}{_gaps(s.t_us)}")
     lines.append("   (* = used by default; choose others with --imu N / --gps N / --mag N)")
+    if meta.get("autopilot_compass"):
+        ac = meta["autopilot_compass"]
+        lines.append(f"   MAG {ac['instance']} is the compass the autopilot fused ({ac['why']})")
     g = log.gps
     if len(g):
         fx = Counter(int(v) for v in g.fix_type)

@@ -51,6 +51,32 @@ def autopilot_gps_delay(params: dict[str, float], messages: list[str]) -> tuple[
     return None
 
 
+#: ArduPilot's per-compass "use for yaw" flags, by compass index (``MAG``, ``MAG2``,
+#: ``MAG3`` in a DataFlash log)
+COMPASS_USE = ("COMPASS_USE", "COMPASS_USE2", "COMPASS_USE3")
+
+
+def autopilot_compass(params: dict[str, float], instances: list[int]) -> tuple[int, str] | None:
+    """(instance, why) of the compass ArduPilot's EKF fused, when the log's parameters
+    name one other than the first of ``instances``; else None (the first is used).
+
+    ``COMPASS_PRIMARY`` (ArduPilot to 4.0, 0-based: compass 0 is ``MAG``, 1 ``MAG2``)
+    names it; a compass whose ``COMPASS_USE`` flag is 0 is not fused, and the first one
+    that is is taken instead. Later firmware has no ``COMPASS_PRIMARY`` (it orders its
+    compasses by ``COMPASS_PRIOn_ID``) and gets None."""
+    prim = params.get("COMPASS_PRIMARY")
+    if prim is None or not instances:
+        return None
+    used = [i for i in instances if i >= len(COMPASS_USE) or params.get(COMPASS_USE[i], 1.0) != 0.0]
+    if int(prim) in used:
+        pick, why = int(prim), f"COMPASS_PRIMARY = {int(prim)}"
+    elif used:
+        pick, why = used[0], f"COMPASS_PRIMARY = {int(prim)} is not used for yaw ({COMPASS_USE[min(int(prim), 2)]} = 0)"
+    else:
+        return None
+    return (pick, why) if pick != instances[0] else None
+
+
 def px4_gps_delay(params: dict[str, float]) -> tuple[float, str] | None:
     """PX4's ``EKF2_GPS_DELAY`` [ms] as (delay [s], "EKF2_GPS_DELAY"), or None."""
     d = params.get("EKF2_GPS_DELAY")

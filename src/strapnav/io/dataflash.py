@@ -65,7 +65,7 @@ from strapnav.earth import geodetic_to_ned, ned_to_geodetic
 from strapnav.errors import InputError
 from strapnav.frames import wrap_pi
 from strapnav.io._common import describe_instances, pick_instance, report_progress
-from strapnav.io.ardupilot import MAG_LAG_S, autopilot_gps_delay
+from strapnav.io.ardupilot import MAG_LAG_S, autopilot_compass, autopilot_gps_delay
 from strapnav.sensors import (
     BaroSamples,
     GpsSamples,
@@ -902,6 +902,11 @@ def read_dataflash(
         if utc_off is not None:
             meta["utc_minus_boot_us"] = utc_off
             meta["utc_source"] = "GPS week/time of week"
+        prim_mag = pick_instance(mags, None, "MAG", p) if mags else None
+        chosen = autopilot_compass(params or {}, [m.instance for m in mags])
+        if chosen is not None:  # the compass the autopilot's EKF fused, not the first
+            prim_mag = pick_instance(mags, chosen[0], "MAG", p)
+            meta["autopilot_compass"] = {"instance": chosen[0], "why": chosen[1]}
         report_progress(progress, 0.8, size)
         refs = _references(log, prim_gps, meta)
         warnings = list(log.warnings)
@@ -911,7 +916,7 @@ def read_dataflash(
     return SensorLog(
         imu=prim_imu,
         gps=prim_gps,
-        mag=pick_instance(mags, None, "MAG", p) if mags else None,
+        mag=prim_mag,
         baro=pick_instance(baros, None, "BARO", p) if baros else None,
         imus=imus,
         gpss=gpss,
