@@ -196,7 +196,7 @@ def _true_params(e: SimErrors) -> FilterParams:
 @pytest.mark.slow
 def test_tune_recovers_simulated_noise_and_delay() -> None:
     """The issue's acceptance criteria on two simulated flights (seeds 1-2, 90 s each at 50 Hz,
-    tuned together as ``strapnav tune LOG LOG --jobs 2`` does; measured: accel / gyro noise
+    tuned together as ``strapnav tune LOG LOG`` does; measured: accel / gyro noise
     1.18 / 1.03x the truth, delay 0.8 ms off, NIS / dof 0.99-1.06, position RMS 0.99-1.01x
     the true parameters'; seeds 1-3 took 100 s on a 2-core CI machine): every tunable starts
     10x off and the delay at 0; white-noise densities within a factor 1.5 of the truth,
@@ -218,7 +218,11 @@ def test_tune_recovers_simulated_noise_and_delay() -> None:
     # the tunables this test was written for; the GPS error model (Gauss-Markov sigma and
     # tau) has its own test in tests/test_tune_gps.py (fitting it here doubles the time)
     # (the soft-iron stage has its own checks: test_cli_tune_... below, tests/test_magcal.py)
-    res = tune([r.log for r in sims], start, jobs=2, tunables=tuple(_true_values(e)), fit_soft_iron=False)
+    # in this process (the worker pool gives the same numbers: test_parallel_evaluation_...
+    # below) and on a 40 ms delay grid (the profile's minimum is interpolated: 121.5 ms
+    # here against 121.4 on the CLI's 20 ms grid), for a third less CPU
+    res = tune([r.log for r in sims], start, jobs=1, delay_step_s=0.04, tunables=tuple(_true_values(e)),
+               fit_soft_iron=False)
     info = "\n".join(res.lines())
     for name, true in (("imu.accel_noise", e.accel_noise), ("imu.gyro_noise", e.gyro_noise)):
         got = get_param(res.params, name)
