@@ -141,3 +141,19 @@ def test_autopilot_compass_rules() -> None:
     assert got is not None and got[0] == 1 and "COMPASS_USE = 0" in got[1]
     assert autopilot_compass({"COMPASS_PRIMARY": 1.0}, [0]) is None  # only compass 0 logged
     assert autopilot_compass({"COMPASS_PRIMARY": 0.0, "COMPASS_USE": 0.0, "COMPASS_USE2": 0.0}, [0, 1]) is None
+
+
+def test_live_says_when_the_chosen_compass_never_came() -> None:
+    from strapnav.io.tlog import iter_tlog
+    from strapnav.pipeline.live import LiveFusion
+
+    path = shared_log("UAVLV_vtol.tlog")
+    f = LiveFusion(mag_instance=5)
+    for k, (ts, m) in enumerate(iter_tlog(path.read_bytes())):
+        f.add(m, ts)
+        if k > 3000:
+            break
+    f.finish()
+    text = "\n".join(f.summary_lines(1.0))
+    assert "no MAG instance 5 on the link (have 0, 1)" in text, text
+    assert "MAG MAG:" not in text  # and no compass fused in its place

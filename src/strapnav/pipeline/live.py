@@ -568,6 +568,10 @@ class LiveFusion:
             lines.append("no output rows (the filter never initialised: no good GPS fix with IMU data?)")
         used = ", ".join(f"{k} {v}" for k, v in self._chosen.items() if v)
         lines.append(f"streams used: {used or 'none'}")
+        for kind, want in (("IMU", self.imu_instance), ("GPS", self.gps_instance), ("MAG", self.mag_instance)):
+            if want is not None and self._chosen.get(kind) is None:
+                have = sorted({v[0] for k, v in self._seen.items() if k.startswith(kind + ":")})
+                lines.append(f"  no {kind} instance {want} on the link (have {', '.join(map(str, have)) or 'none'})")
         lines.append(
             f"link: {sum(s.messages.values())} vehicle messages, {s.seq_lost} lost (sequence gaps), "
             f"{s.bad_packets} malformed, {s.duplicates} duplicates, {s.reordered} reordered, "
