@@ -429,6 +429,7 @@ def udp_noloss(flight, tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN00
     csv = d / "live.csv"
     fwd_port = _free_port()
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)  # capped by net.core.rmem_max
     rx.bind(("127.0.0.1", fwd_port))
     rx.settimeout(0.2)
     packets: list[bytes] = []
@@ -502,21 +503,23 @@ def test_low_rate_real_tlog_streamed_live_equals_replay(name: str, tmp_path: Pat
 
 def test_udp_forward_publishes_the_fused_state(flight, udp_noloss) -> None:  # noqa: ANN001
     parser = mav2.MAVLink(None)
-    gpi, att = [], []
+    gpi, att = {}, {}  # by time_boot_ms: the pair of a row (a datagram each; UDP may drop one)
     for p in udp_noloss["forward"]:
         for m in parser.parse_buffer(bytearray(p)) or []:
             if m.get_srcSystem() != 250 or m.get_srcComponent() != 197:
                 continue
             if m.get_type() == "GLOBAL_POSITION_INT":
-                gpi.append(m)
+                gpi[m.time_boot_ms] = m
             elif m.get_type() == "ATTITUDE":
-                att.append(m)
-    assert len(gpi) > 0.9 * len(flight["replay"]) and len(att) == len(gpi)
+                att[m.time_boot_ms] = m
     sol = flight["replay"]
+    both = sorted(set(gpi) & set(att))
+    assert len(both) > 0.9 * len(sol), (len(gpi), len(att), len(sol))
     t_ms = sol.t_us // 1000
-    for m, a in zip(gpi[::50], att[::50], strict=True):
-        k = int(np.searchsorted(t_ms, m.time_boot_ms))
-        assert t_ms[k] == m.time_boot_ms == a.time_boot_ms
+    for t in both[::50]:
+        m, a = gpi[t], att[t]
+        k = int(np.searchsorted(t_ms, t))
+        assert t_ms[k] == t
         assert abs(m.lat * 1e-7 - math.degrees(sol.lat[k])) < 1.1e-7
         assert abs(m.lon * 1e-7 - math.degrees(sol.lon[k])) < 1.1e-7
         assert abs(m.alt * 1e-3 - sol.height[k]) < 1.1e-3
