@@ -86,19 +86,17 @@ def test_live_takes_the_chosen_compass_as_replay_does() -> None:
     from strapnav.pipeline.live import LiveFusion
 
     path = shared_log("UAVLV_vtol.tlog")  # RAW_IMU and SCALED_IMU2 carry a compass each
-    msgs = list(iter_tlog(path.read_bytes()))
-    runs = {}
-    for want in (None, 1):
-        rows = []
-        f = LiveFusion(on_final=rows.append, mag_instance=want)
-        for ts, m in msgs:
-            f.add(m, ts)
-        f.finish()
-        runs[want] = np.array([r.x for r in rows])
-        sol = replay(open_log(path, quiet=True, mag=want))
-        assert runs[want].shape == sol.x.shape
-        np.testing.assert_allclose(runs[want], sol.x, rtol=0, atol=1e-9)
-    assert runs[None].shape != runs[1].shape or not np.allclose(runs[None], runs[1])
+    rows = []
+    f = LiveFusion(on_final=rows.append, mag_instance=1)
+    for ts, m in iter_tlog(path.read_bytes()):
+        f.add(m, ts)
+    f.finish()
+    got = np.array([r.x for r in rows])
+    sol = replay(open_log(path, quiet=True, mag=1))
+    assert got.shape == sol.x.shape
+    np.testing.assert_allclose(got, sol.x, rtol=0, atol=1e-9)
+    default = replay(open_log(path, quiet=True))  # (live equals replay by default: test_live.py)
+    assert default.x.shape != got.shape or not np.allclose(default.x, got)
 
 
 # ----------------------------------------------- the compass the autopilot fused (DataFlash)
