@@ -155,3 +155,31 @@ def test_live_says_when_the_chosen_compass_never_came() -> None:
     text = "\n".join(f.summary_lines(1.0))
     assert "no MAG instance 5 on the link (have 0, 1)" in text, text
     assert "MAG MAG:" not in text  # and no compass fused in its place
+
+
+def test_info_gives_each_compass_strength_against_the_wmm() -> None:
+    """DKLA's third compass (no calibrated offsets) reads 1.3x the WMM's field: what a
+    user looks at before choosing --mag. Checked against pygeomag directly."""
+    import re
+
+    from pygeomag import GeoMag
+
+    from strapnav.geomag import log_year
+
+    path = shared_log("DKLA_log171.bin")
+    log = open_log(path, quiet=True)
+    g = log.gps.select(log.gps.good())
+    year = log_year(log)
+    wmm = GeoMag(coefficients_file="wmm/WMM_2015.COF").calculate(
+        glat=float(np.degrees(g.lat[0])), glon=float(np.degrees(g.lon[0])), alt=float(g.alt_m[0]) / 1000.0,
+        time=year, allow_date_outside_lifespan=True).f * 1e-5
+    assert 2015.0 <= year < 2020.0
+    r = run_cli_in_process("info", str(path))
+    line = next(ln for ln in r.stdout.splitlines() if "compass field strength" in ln)
+    assert f"WMM's {wmm:.3f} gauss" in line, line
+    got = {int(i): (float(b), float(x)) for i, b, x in re.findall(r"MAG (\d) ([\d.]+) \(([\d.]+)x\)", line)}
+    assert sorted(got) == [0, 1, 2]
+    for i, m in enumerate(log.mags):
+        b = float(np.median(np.linalg.norm(m.field_b, axis=1)))
+        assert got[i][0] == pytest.approx(b, abs=6e-4) and got[i][1] == pytest.approx(b / wmm, abs=6e-3)
+    assert got[2][1] > 1.25 and 0.85 < got[0][1] < 1.15

@@ -11,6 +11,27 @@ import numpy as np
 HELP = "describe a log: format, vehicle, sensors and their rates, GPS fix quality, onboard estimates"
 
 
+
+def _compass_strengths(log, lat: float, lon: float, alt_m: float) -> str | None:  # noqa: ANN001
+    """One line: each compass's median field strength against the WMM's at the first
+    fix (a compass far from 1x is uncalibrated, badly scaled or disturbed: see --mag)."""
+    from ..ekf.aiding.mag import usable_fields
+    from ..geomag import field, log_year
+
+    mags = log.mags or ([log.mag] if log.mag is not None else [])
+    if not mags:
+        return None
+    wmm, _, _ = field(lat, lon, alt_m, log_year(log))
+    parts = []
+    for i, m in enumerate(mags):
+        f = m.field_b[usable_fields(m.field_b)]
+        if f.shape[0]:
+            b = float(np.median(np.linalg.norm(f, axis=1)))
+            parts.append(f"MAG {i} {b:.3f} ({b / wmm:.2f}x)")
+    if not parts:
+        return None
+    return f"  compass field strength (median) against the WMM's {wmm:.3f} gauss: " + ", ".join(parts)
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog, PX4 .ulg or legacy PX4 .px4log")
 
@@ -90,6 +111,9 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
             hacc = gg.hacc[np.isfinite(gg.hacc)]
             if hacc.size:
                 lines.append(f"  reported horizontal accuracy: median {np.median(hacc):.2f} m")
+            strengths = _compass_strengths(log, float(gg.lat[0]), float(gg.lon[0]), float(gg.alt_m[0]))
+            if strengths:
+                lines.append(strengths)
             vel = "NED velocity" if np.isfinite(gg.vel_ned).all(axis=1).any() else "ground speed and course only"
             lines.append(f"  GPS velocity: {vel}")
             vd = vertical_velocity_bias(g)
