@@ -154,7 +154,8 @@ def test_live_says_when_the_chosen_compass_never_came() -> None:
     f.finish()
     text = "\n".join(f.summary_lines(1.0))
     assert "no MAG instance 5 on the link (have 0, 1)" in text, text
-    assert "MAG MAG:" not in text  # and no compass fused in its place
+    # and no other compass fused in its place (the default fuses mag3d from the start)
+    assert not any(name.startswith("mag") for name in f.stats.innov), f.stats.innov
 
 
 def test_info_gives_each_compass_strength_against_the_wmm() -> None:

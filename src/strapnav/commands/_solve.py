@@ -11,12 +11,10 @@ from ..errors import InputError
 
 
 def add_solve_arguments(p: argparse.ArgumentParser, rate: float) -> None:
-    from .replay import MAG_HELP, add_filter_arguments
+    from .replay import add_filter_arguments, add_instance_arguments
 
     p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog or PX4 .ulg")
-    p.add_argument("--imu", type=int, metavar="N", help="IMU instance (default: primary)")
-    p.add_argument("--gps", type=int, metavar="N", help="GPS instance (default: primary)")
-    p.add_argument("--mag", type=int, metavar="N", help=MAG_HELP)
+    add_instance_arguments(p)
     p.add_argument("--smooth", action="store_true", help="use the Rauch-Tung-Striebel smoothed solution")
     add_filter_arguments(p)
     p.set_defaults(rate=rate)
@@ -29,13 +27,11 @@ def solve(args: argparse.Namespace) -> Any:
     """(log, solution) for the command's LOG and filter options."""
     from .. import api
     from ..progress import Progress, note
-    from .replay import fit_gps_delay, fit_mag_cal, load_params, parse_origin
+    from .replay import fit_gps_delay, fit_mag_cal, load_params, open_chosen_log, parse_origin
 
     params = load_params(args, delay_from_log=True)
     origin = parse_origin(args.origin)
-    log = api.open_log(args.log, imu=args.imu, gps=args.gps, quiet=args.quiet, mag=args.mag)
-    if args.mag is not None:
-        note(f"magnetometer {log.mag.instance}: {log.mag.source}", args.quiet)
+    log = open_chosen_log(args.log, args)
     for w in log.warnings:
         note(f"warning: {w}", args.quiet)
     if args.gps_delay == "auto":

@@ -12,7 +12,7 @@ HELP = "reprocess many logs (files or folders): one output per log plus summary.
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from .replay import MAG_HELP, add_filter_arguments
+    from .replay import add_filter_arguments, add_instance_arguments
 
     p.add_argument("inputs", nargs="+", metavar="LOG|DIR",
                    help="logs, or folders searched for .bin/.tlog/.ulg/.px4log files")
@@ -27,9 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="per-log output format (default csv)")
     p.add_argument("--report", action="store_true", help="also write an HTML report per log")
     p.add_argument("--smooth", action="store_true", help="RTS-smoothed solutions")
-    p.add_argument("--imu", type=int, metavar="N", help="IMU instance (default: primary)")
-    p.add_argument("--gps", type=int, metavar="N", help="GPS instance (default: primary)")
-    p.add_argument("--mag", type=int, metavar="N", help=MAG_HELP)
+    add_instance_arguments(p)
     add_filter_arguments(p)
 
 

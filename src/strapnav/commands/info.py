@@ -11,7 +11,6 @@ import numpy as np
 HELP = "describe a log: format, vehicle, sensors and their rates, GPS fix quality, onboard estimates"
 
 
-
 def _compass_strengths(log, lat: float, lon: float, alt_m: float) -> str | None:  # noqa: ANN001
     """One line: each compass's median field strength against the WMM's at the first
     fix (a compass far from 1x is uncalibrated, badly scaled or disturbed: see --mag)."""
@@ -31,6 +30,7 @@ def _compass_strengths(log, lat: float, lon: float, alt_m: float) -> str | None:
     if not parts:
         return None
     return f"  compass field strength (median) against the WMM's {wmm:.3f} gauss: " + ", ".join(parts)
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog, PX4 .ulg or legacy PX4 .px4log")

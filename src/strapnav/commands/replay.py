@@ -11,8 +11,26 @@ import numpy as np
 from ..errors import InputError
 
 HELP = "run the filter over a flight log (default: the demo flight) and write the solution CSV"
-#: ``--mag N`` (replay, report, export, tune, batch)
-MAG_HELP = "magnetometer instance (default: primary; `strapnav info LOG` lists them)"
+
+
+def add_instance_arguments(p: argparse.ArgumentParser) -> None:
+    """``--imu N``, ``--gps N``, ``--mag N`` (replay, report, export, tune, batch)."""
+    p.add_argument("--imu", type=int, metavar="N", help="IMU instance (default: primary)")
+    p.add_argument("--gps", type=int, metavar="N", help="GPS instance (default: primary)")
+    p.add_argument("--mag", type=int, metavar="N",
+                   help="magnetometer instance (default: primary; `strapnav info LOG` lists them)")
+
+
+def open_chosen_log(path: str | Path, args: argparse.Namespace):  # noqa: ANN201 - SensorLog
+    """The log with the instances of :func:`add_instance_arguments`; says which compass
+    ``--mag`` gave."""
+    from ..io import open_log
+    from ..progress import note
+
+    log = open_log(path, imu=args.imu, gps=args.gps, quiet=args.quiet, mag=args.mag)
+    if args.mag is not None:
+        note(f"magnetometer {log.mag.instance}: {log.mag.source}", args.quiet)
+    return log
 
 
 def demo_log_path() -> Path:
@@ -155,9 +173,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="solution CSV, or Parquet when the name ends in .parquet "
                         "(default: strapnav_out/<log name>.csv); never one of the inputs")
     p.add_argument("--plot", metavar="OUT.png", help="also save a plot of the solution")
-    p.add_argument("--imu", type=int, metavar="N", help="IMU instance (default: primary)")
-    p.add_argument("--gps", type=int, metavar="N", help="GPS instance (default: primary)")
-    p.add_argument("--mag", type=int, metavar="N", help=MAG_HELP)
+    add_instance_arguments(p)
     p.add_argument("--engine", choices=("kernel", "filterpy"), default="kernel",
                    help="compiled kernel (default) or the step-by-step filterpy engine")
     p.add_argument("--smooth", action="store_true",
@@ -170,7 +186,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..io import open_log
     from ..output import summary_lines, write_solution_csv
     from ..pipeline import replay
     from ..progress import Progress, note
@@ -196,9 +211,7 @@ def run(args: argparse.Namespace) -> int:
     if args.compare:
         outputs += [("--compare", p) for p in compare_paths(out)]
     refuse_overwrite([("LOG", log_path), ("--params", args.params and params_path(args.params))], outputs)
-    log = open_log(log_path, imu=args.imu, gps=args.gps, quiet=args.quiet, mag=args.mag)
-    if args.mag is not None:
-        note(f"magnetometer {log.mag.instance}: {log.mag.source}", args.quiet)
+    log = open_chosen_log(log_path, args)
     if args.compare:
         problem = reference_problem(log)
         if problem is not None:  # checked before anything is written (issue 10, case 8)

@@ -18,7 +18,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import InputError
-from .replay import MAG_HELP, add_filter_arguments, load_params
+from .replay import add_filter_arguments, add_instance_arguments, load_params
 
 HELP = "fit the filter's noise parameters and GPS delay to flight logs (writes a params file)"
 EPILOG = ("Parameters the logs do not determine (1-sigma worse than a factor 3) are kept at "
@@ -42,9 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="params file to write (default: strapnav_out/<first log>_tuned.toml)")
     p.add_argument("--jobs", "-j", type=int, metavar="N",
                    help="worker processes (default: the CPUs available)")
-    p.add_argument("--imu", type=int, metavar="N", help="IMU instance (default: primary)")
-    p.add_argument("--gps", type=int, metavar="N", help="GPS instance (default: primary)")
-    p.add_argument("--mag", type=int, metavar="N", help=MAG_HELP)
+    add_instance_arguments(p)
     p.add_argument("--fit", metavar="NAMES", default=",".join(DEFAULT_TUNABLES),
                    help="comma-separated parameters to fit (default: all of "
                         f"{', '.join(DEFAULT_TUNABLES)})")

@@ -57,13 +57,12 @@ def _with_mag(log: SensorLog, instance: int, path: str) -> SensorLog:
 
     from ._common import pick_instance
 
-    chosen = pick_instance(log.mags, instance, "MAG", path)
-    segs = [seg if seg is log else
-            (replace(seg, mag=next(m for m in seg.mags if m.instance == instance))
-             if any(m.instance == instance for m in seg.mags) else seg)
-            for seg in log.boot_segments]
-    out = replace(log, mag=chosen)
-    out.boot_segments = [out if seg is log else seg for seg in segs]
+    out = replace(log, mag=pick_instance(log.mags, instance, "MAG", path))
+    segs = []
+    for seg in log.boot_segments:
+        mag = next((m for m in seg.mags if m.instance == instance), None)
+        segs.append(out if seg is log else seg if mag is None else replace(seg, mag=mag))
+    out.boot_segments = segs
     return out
 
 

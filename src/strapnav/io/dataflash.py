@@ -902,11 +902,10 @@ def read_dataflash(
         if utc_off is not None:
             meta["utc_minus_boot_us"] = utc_off
             meta["utc_source"] = "GPS week/time of week"
-        prim_mag = pick_instance(mags, None, "MAG", p) if mags else None
         chosen = autopilot_compass(params or {}, [m.instance for m in mags])
         if chosen is not None:  # the compass the autopilot's EKF fused, not the first
-            prim_mag = pick_instance(mags, chosen[0], "MAG", p)
             meta["autopilot_compass"] = {"instance": chosen[0], "why": chosen[1]}
+        prim_mag = pick_instance(mags, chosen and chosen[0], "MAG", p) if mags else None
         report_progress(progress, 0.8, size)
         refs = _references(log, prim_gps, meta)
         warnings = list(log.warnings)

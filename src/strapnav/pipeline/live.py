@@ -352,14 +352,11 @@ class LiveFusion:
             if self._chosen["IMU"] is not None:
                 self._new_nav()  # a better IMU stream appeared before alignment
             self._chosen["IMU"] = imu
-        mag = None
         if self.mag_instance is not None:
-            mag = best("MAG", self.mag_instance)
-        elif imu is not None:
-            same = "MAG:" + imu.split(":", 1)[1]
-            if same in self._seen:
-                mag = same
-        self._chosen["MAG"] = mag or (best("MAG", None) if self.mag_instance is None else None)
+            self._chosen["MAG"] = best("MAG", self.mag_instance)
+        else:  # the chosen IMU's own compass, else the best one
+            same = None if imu is None else "MAG:" + imu.split(":", 1)[1]
+            self._chosen["MAG"] = same if same in self._seen else best("MAG", None)
         self._chosen["BARO"] = best("BARO", None, baro=True)
         self._chosen["GPS"] = best("GPS", self.gps_instance)
 

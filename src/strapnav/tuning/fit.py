@@ -92,6 +92,7 @@ from ..errors import InputError
 from ..params import MAX_MAG_DELAY_S, FilterParams
 from ..pipeline.profile import configured_mag_delay
 from ..sensors import SensorLog
+from . import magcal
 from .delay import DelayProfile, delay_grid, profile_delay
 from .magcal import SoftIronFit
 
@@ -364,9 +365,7 @@ def run_one(log: SensorLog, params: FilterParams, window: tuple[int, int] | None
 def _soft_iron_task(i: int, params: FilterParams) -> SoftIronFit:
     if _WORKER_ERROR is not None:
         raise InputError(str(_WORKER_ERROR))
-    from .magcal import fit_soft_iron
-
-    return fit_soft_iron(_WORKER_LOGS[i], params)
+    return magcal.fit_soft_iron(_WORKER_LOGS[i], params)
 
 
 def _task(i: int, params: FilterParams, window: tuple[int, int] | None, skip_s: float,
@@ -471,10 +470,8 @@ class Evaluator:
     def soft_iron(self, params: FilterParams) -> list[SoftIronFit]:
         """Per log, the magnetometer's horizontal soft iron fitted with ``params``
         (:func:`strapnav.tuning.magcal.fit_soft_iron`)."""
-        from .magcal import fit_soft_iron
-
         if self._pool is None:
-            return [fit_soft_iron(lg, params) for lg in self._logs]
+            return [magcal.fit_soft_iron(lg, params) for lg in self._logs]
         futs = [self._pool.submit(_soft_iron_task, i, params) for i in range(self.n_logs)]
         return [f.result() for f in futs]
 
@@ -1154,10 +1151,8 @@ def tune(
         # either), pooled over the logs; written only when they determine it
         soft_iron = None
         if has_mag and fit_soft_iron:
-            from .magcal import pooled
-
             per_log = ev.soft_iron(out)
-            soft_iron = pooled(per_log)
+            soft_iron = magcal.pooled(per_log)
             for name_i, f in zip(ev.meta, per_log, strict=True):
                 say(f"{Path(str(name_i.get('path', 'log'))).name}: {f.message}")
             out = soft_iron.apply(out)
