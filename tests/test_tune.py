@@ -162,6 +162,14 @@ def test_delay_profile_finds_a_known_minimum() -> None:
     assert calls[0] == 21  # the grid is evaluated in one batch
     edge = profile_delay(lambda ds: [-d for d in ds], delay_grid(0.4, 0.02))
     assert edge.at_edge and edge.best_s == pytest.approx(0.4)
+    # a receiver with no delay: the minimum at 0 ms is the answer (a fix is never valid
+    # after its stamp), not an edge of the search; the same minimum below a search that
+    # starts at 100 ms is one
+    near0 = lambda ds: [0.5 * ((d - 0.004) / sig) ** 2 for d in ds]  # noqa: E731
+    zero = profile_delay(near0, delay_grid(0.4, 0.02))
+    assert not zero.at_edge and zero.determined and zero.best_s == pytest.approx(0.004, abs=0.002)
+    late = profile_delay(near0, delay_grid(0.4, 0.02, delay_min_s=0.1))
+    assert late.at_edge and not late.determined
 
 
 def test_sim_gps_delay_stamps_late() -> None:

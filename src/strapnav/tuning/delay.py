@@ -102,7 +102,11 @@ def profile_delay(
     if not np.isfinite(f).any():
         raise RuntimeError("every filter run of the delay profile failed")
     i = int(np.nanargmin(f))
-    at_edge = i in (0, g.size - 1) and g.size > 2
+    # the upper end is an edge: the delay may lie beyond it. The lower end is one only
+    # when the search starts above 0 ms; a fix cannot be valid after its time stamp, so
+    # a minimum at 0 (or between 0 and the next grid point) is an answer, not a hint
+    # that the range was too short
+    at_edge = g.size > 2 and (i == g.size - 1 or (i == 0 and g[0] > 0.0))
     best_s, best_f = float(g[i]), float(f[i])
     # curvature from the grid points around the minimum
     lo, hi = max(0, i - 2), min(g.size, i + 3)
