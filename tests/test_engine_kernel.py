@@ -45,6 +45,39 @@ def test_filterpy_engine_matches_kernel() -> None:
     np.testing.assert_array_equal(ik.accepted[sel], jf.accepted[jf.used])
 
 
+def test_the_solution_does_not_depend_on_the_output_rate() -> None:
+    """Rows are read off the filter; asking for more or fewer of them does not step it
+    differently. The covariance is propagated at the boot-clock bins of
+    ``covariance_rate_hz`` (50 Hz) and at the measurements, both fixed by the log, so
+    runs at 10, 30 (a rate that does not divide 50), 50 and 200 Hz agree wherever they
+    share a row, on both paths, filtered and smoothed. (When every row propagated the
+    covariance, ``--rate 10`` moved the demo flight's yaw by up to 1.5 deg from the
+    default, and ASCEND's by 2.5 deg.)"""
+    r = simulate("multirotor", seed=4, duration_s=40.0, imu_rate_hz=200.0)
+    p = FilterParams()
+    ref = replay(r.log, p, rate_hz=50.0)
+    for rate, engine in ((10.0, "kernel"), (30.0, "kernel"), (200.0, "kernel"), (10.0, "filterpy")):
+        sol = replay(r.log, p, rate_hz=rate, engine=engine)
+        _, i, j = np.intersect1d(sol.t_us, ref.t_us, return_indices=True)
+        assert i.size > 200 and i.size >= min(len(sol), len(ref)) // 6, (rate, i.size)  # 30 Hz: every 100 ms
+        if engine == "kernel":  # the same arithmetic: the same bits
+            np.testing.assert_array_equal(sol.x[i], ref.x[j], err_msg=f"{rate} Hz")
+            np.testing.assert_array_equal(sol.sd[i], ref.sd[j], err_msg=f"{rate} Hz")
+        else:
+            assert np.abs(sol.euler[i] - ref.euler[j]).max() <= 1e-8
+            np.testing.assert_allclose(sol.sd[i], ref.sd[j], rtol=1e-6, atol=1e-9)
+        # a row's flags hold what happened since the previous row: a coarser row, over the
+        # longer span, has every flag of the finer one at the same step
+        coarse, fine = (sol.flags[i], ref.flags[j]) if rate < 50.0 else (ref.flags[j], sol.flags[i])
+        np.testing.assert_array_equal(coarse & fine, fine, err_msg=f"{rate} Hz")
+    # the smoother: a row without a measurement is an epoch that adds nothing
+    s10, s50 = replay(r.log, p, rate_hz=10.0, smooth=True), replay(r.log, p, rate_hz=50.0, smooth=True)
+    _, i, j = np.intersect1d(s10.t_us, s50.t_us, return_indices=True)
+    assert i.size == len(s10)
+    assert np.abs(s10.euler[i] - s50.euler[j]).max() <= 1e-9
+    np.testing.assert_allclose(s10.sd[i], s50.sd[j], rtol=1e-7, atol=1e-12)
+
+
 def test_both_paths_turn_a_lagged_compass_at_the_same_rate() -> None:
     """With a compass lag (``mag.delay_s``) each sample is turned at the rate of the IMU
     sample whose step fuses it: replay when it builds its events, the live link (the

@@ -338,8 +338,9 @@ class FilterParams:
     init: InitParams = field(default_factory=InitParams)
     gsf: GsfParams = field(default_factory=GsfParams)
     #: covariance propagation rate [Hz]; the state is propagated at every IMU sample,
-    #: the covariance over the accumulated interval at most this often (and always
-    #: before an update)
+    #: the covariance over the accumulated interval at the first sample of each 1/rate
+    #: bin of the boot clock and before every update, never for an output row: the
+    #: solution does not depend on the output rate (``--rate``)
     covariance_rate_hz: float = 50.0
     #: add earth rate and Coriolis terms (off: follow the seed, SPEC §1)
     earth_rate: bool = False

@@ -10,8 +10,8 @@ and ``log_likelihood``. It calls the same step functions as the compiled kernel
   :func:`strapnav.ekf.model.boxplus` rather than ``x + K y``, and gates with a
   chi-square test (``gate``); it keeps filterpy's Joseph form.
 * ``predict`` propagates the state at every IMU sample but the covariance over the
-  accumulated interval at most ``covariance_rate_hz`` times a second (``flush`` forces
-  it, and every update does).
+  accumulated interval only at the first sample of each 1/``covariance_rate_hz`` bin of
+  the boot clock (``flush`` forces it, and every update does).
 * :meth:`snapshot` / :meth:`restore` copy the whole filter memory, the EKF-GSF bank in
   ``work`` included (the live session re-runs a step when a measurement arrives late).
 """
@@ -205,7 +205,7 @@ class StrapdownEKF(ExtendedKalmanFilter):
         """An output epoch: (diverged, flags, 1-sigma of the error state)."""
         cov = self.work[W_COV_ACC]
         sd = np.zeros(N_ERROR)
-        div, f = output_row(self.x, self.P, self.aux, self.work, self.t_us, self.p, False, _NO_PHI, sd)
+        div, f = output_row(self.x, self.P, self.aux, self.work, self.t_us, self.p, sd)
         if cov > 0.0:
             self._filterpy_FQ(cov)
         return bool(div), int(f), sd

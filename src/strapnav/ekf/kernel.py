@@ -112,7 +112,7 @@ def run_kernel(
                 in_S[e, :, :] = S
             e += 1
         if out_mask[k]:
-            div, f = output_row(x, P, aux, w, t_us[k], p, smooth, phi_acc, sd)
+            div, f = output_row(x, P, aux, w, t_us[k], p, sd)
             if div:
                 return n_out, k, nr
             x_out[n_out, :] = x

@@ -143,7 +143,10 @@ W_MAG_BACK_SINCE = 25  #: since when it has looked healthy with the GSF agreeing
 W_MAG_BACK_TURN = 26  #: heading turned through since then [rad]
 W_MAG_BACK_YAW = 27  #: the filter's yaw at the last such sample [rad]
 W_MAG_RELEASE_T = 28  #: time of the last release of the magnetometer states (step.mag_release) [s]
-W_GSF = 29  #: the EKF-GSF packed state (:mod:`strapnav.ekf.gsf`, GSF_SIZE) from here
+#: the covariance epoch bin of the latest IMU step: floor(t_us / covariance period) of the
+#: boot clock (the covariance is propagated at the first step of each bin)
+W_COV_BIN = 29
+W_GSF = 30  #: the EKF-GSF packed state (:mod:`strapnav.ekf.gsf`, GSF_SIZE) from here
 GSF_MODELS = 5  #: yaw hypotheses of the filter's GSF bank
 GSF_SIZE = 28 + 32 * GSF_MODELS  #: gsf.H_SIZE + GSF_MODELS * gsf.M_SIZE (tests check)
 N_WORK = W_GSF + GSF_SIZE

@@ -8,14 +8,17 @@ history ``hist_t``/``hist_x``; positions in :mod:`strapnav.ekf.state`), so a sna
 a copy of them.
 
 * :func:`imu_step`: propagate the nominal state over one IMU interval (every sample);
-  the covariance over the accumulated interval at most ``covariance_rate_hz`` times a
-  second; record the state history.
+  the covariance over the accumulated interval at the first sample of each
+  1/``covariance_rate_hz`` bin of the boot clock; record the state history.
 * :func:`flush`: propagate the covariance over what has accumulated (before every
-  update and output row).
+  update).
 * :func:`fuse`: one measurement -- rate limit, prediction at its time of validity from
   the state history (delayed fusion), the source's model, the gated Joseph update,
   what follows it, and the correction applied to the recent history.
-* :func:`output_row`: flags, 1-sigma, and the divergence test.
+* :func:`output_row`: flags, 1-sigma, and the divergence test. It does not propagate
+  the filter's covariance: the covariance epochs are the boot-clock bins and the
+  measurements, both fixed by the log, so the estimate does not depend on how often
+  rows are asked for (``--rate``).
 """
 
 from __future__ import annotations
@@ -118,6 +121,7 @@ from .state import (
     N_WORK,
     W_ACCEL,
     W_COV_ACC,
+    W_COV_BIN,
     W_DT_IMU,
     W_FLAGS,
     W_GSF,
@@ -678,7 +682,7 @@ def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_
             w[W_FLAGS] = int(w[W_FLAGS]) | FLAG_VIOLENT
             aux[A_LAST_VIOLENT] = t_us * 1e-6
             aux[A_MOVED] = 0.0  # after a crash the vehicle may rest again
-        elif w[W_COV_ACC] >= p[P_COV_PERIOD] - 1e-9:
+        elif cov_bin(t_us, p) != w[W_COV_BIN]:
             flush(x, P, w, p, smooth, phi_acc)
         if p[P_GSF_USE] != 0.0:
             if p[P_GSF_MIN_DT] > 0.0:
@@ -687,7 +691,17 @@ def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_
             else:
                 gsf_step(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG], dt, gyro, accel,
                          p[P_GSF_MIN_DT])
+    w[W_COV_BIN] = cov_bin(t_us, p)
     push_history(x, w, hist_t, hist_x, t_us)
+
+
+@jit_inline
+def cov_bin(t_us: int, p: np.ndarray) -> float:
+    """The covariance epoch bin of a step: ``floor(t_us / period)`` on the boot clock,
+    the period being 1/``covariance_rate_hz`` (the rule of the output epochs,
+    :func:`strapnav.pipeline.epochs.output_mask`, so at output rates that divide it
+    every output row is a covariance epoch)."""
+    return math.floor(t_us / (p[P_COV_PERIOD] * 1e6))
 
 
 @jit
@@ -833,14 +847,22 @@ def state_flags(x: np.ndarray, aux: np.ndarray, t_s: float) -> int:
 
 @jit_inline
 def output_row(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, t_us: int,
-               p: np.ndarray, smooth: bool, phi_acc: np.ndarray, sd: np.ndarray) -> tuple[bool, int]:
+               p: np.ndarray, sd: np.ndarray) -> tuple[bool, int]:
     """An output epoch: (diverged, flags); writes the 1-sigma of every error state into
-    ``sd``. A diverged filter writes nothing (the pipeline re-initialises)."""
-    flush(x, P, w, p, smooth, phi_acc)
-    if diverged(x, P, aux):
+    ``sd``. A diverged filter writes nothing (the pipeline re-initialises).
+
+    ``P`` is left as it is: a row between two covariance epochs (an output rate that
+    does not divide ``covariance_rate_hz``) takes its 1-sigma from a copy propagated
+    over the interval pending since the last one."""
+    Pr = P
+    cov = w[W_COV_ACC]
+    if cov > 0.0:
+        Pr = P.copy()
+        propagate_covariance_inplace(Pr, x, w[W_GYRO:W_GYRO + 3], w[W_ACCEL:W_ACCEL + 3], cov, w[W_DT_IMU], p)
+    if diverged(x, Pr, aux):
         return True, 0
     for i in range(N_ERROR):
-        sd[i] = math.sqrt(max(P[i, i], 0.0))
+        sd[i] = math.sqrt(max(Pr[i, i], 0.0))
     f = state_flags(x, aux, t_us * 1e-6) | int(w[W_FLAGS])
     w[W_FLAGS] = 0.0
     return False, f
