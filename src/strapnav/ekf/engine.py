@@ -202,10 +202,8 @@ class StrapdownEKF(ExtendedKalmanFilter):
         return float(y), float(s)
 
     def output(self) -> tuple[bool, int, np.ndarray]:
-        """An output epoch: (diverged, flags, 1-sigma of the error state)."""
-        cov = self.work[W_COV_ACC]
+        """An output epoch: (diverged, flags, 1-sigma of the error state). It leaves ``P``
+        (and filterpy's ``F``/``Q``) as they are: rows do not step the filter."""
         sd = np.zeros(N_ERROR)
         div, f = output_row(self.x, self.P, self.aux, self.work, self.t_us, self.p, sd)
-        if cov > 0.0:
-            self._filterpy_FQ(cov)
         return bool(div), int(f), sd
