@@ -573,6 +573,25 @@ def test_after_a_crash_sigma_and_flags_tell_the_truth() -> None:
     assert any("violent motion beyond the IMU model" in ln for ln in summary_lines(sol, log))
 
 
+def test_through_the_crash_the_rows_do_not_depend_on_the_output_rate() -> None:
+    """DKLA's crash makes the filter diverge and re-initialise (twice). The divergence
+    test runs at the covariance epochs, so at 10 Hz the filter re-initialises at the
+    same steps as at the default 50 Hz, and every 10-Hz row is the 50-Hz run's row at
+    that step, bit for bit, before the crash and after it. (With the test at output
+    rows only, the 10-Hz run re-initialised later and its roll after the crash was up
+    to 50 deg from the 50-Hz run's.)"""
+    from strapnav.pipeline import replay
+
+    log, sol = replayed("DKLA_log171.bin", whole=True)
+    s10 = replay(log, rate_hz=10.0)
+    assert len(sol.meta["reinit_s"]) == 2
+    assert s10.meta["reinit_s"] == sol.meta["reinit_s"]
+    _, i, j = np.intersect1d(s10.t_us, sol.t_us, return_indices=True)
+    assert i.size == len(s10) > 2000
+    np.testing.assert_array_equal(s10.x[i], sol.x[j])
+    np.testing.assert_array_equal(s10.sd[i], sol.sd[j])
+
+
 def test_gps_vertical_velocity_bias_check(capsys: pytest.CaptureFixture) -> None:
     """strapnav.ekf.aiding.gps.vertical_velocity_bias: the receiver's vertical velocity
     against its own altitude. On a simulated flight (white velocity noise 0.1 m/s,

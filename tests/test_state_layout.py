@@ -99,7 +99,7 @@ def test_layout_is_consistent() -> None:
     scalars = [st.W_VEL_NIS, st.W_VEL_T, st.W_VEL_BAD_SINCE, st.W_YAW_RESETS, st.W_LAST_YAW_RESET,
                st.W_MAG_OFF, st.W_YAW_DIS_SINCE, st.W_GSF_YAW_T, st.W_MAG_NIS, st.W_MAG_T, st.W_MAG_DIS_SINCE,
                st.W_MAG_NIS_BASE, st.W_MAG_BACK_NIS, st.W_MAG_BACK_T, st.W_MAG_BACK_SINCE, st.W_MAG_BACK_TURN,
-               st.W_MAG_BACK_YAW, st.W_MAG_RELEASE_T, st.W_COV_BIN]
+               st.W_MAG_BACK_YAW, st.W_MAG_RELEASE_T, st.W_COV_BIN, st.W_COV_EPOCH]
     assert sorted(scalars) == list(range(st.W_ACCEL + 3, st.W_GSF))  # no gaps, no overlaps
     from strapnav.ekf import gsf
 

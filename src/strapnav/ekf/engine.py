@@ -37,8 +37,8 @@ from .state import (
     W_DT_IMU,
     W_GYRO,
 )
+from .step import epoch_diverged, fuse, gsf_row, imu_step, new_memory, output_row
 from .step import flush as step_flush
-from .step import fuse, gsf_row, imu_step, new_memory, output_row
 from .update import kalman_update
 
 _NO_PHI = np.zeros((0, 0))
@@ -200,6 +200,11 @@ class StrapdownEKF(ExtendedKalmanFilter):
         is part of ``work``, so snapshots carry it."""
         y, s = gsf_row(self.work, self.p)
         return float(y), float(s)
+
+    def epoch_diverged(self) -> bool:
+        """After a step's measurements: has the filter diverged (tested at covariance
+        epochs, as the kernel does, whatever the output rate)?"""
+        return bool(epoch_diverged(self.x, self.P, self.aux, self.work))
 
     def output(self) -> tuple[bool, int, np.ndarray]:
         """An output epoch: (diverged, flags, 1-sigma of the error state). It leaves ``P``

@@ -24,8 +24,8 @@ import numpy as np
 from . import aiding
 from ._jit import jit
 from .state import N_ERROR
+from .step import epoch_diverged, fuse, gap_too_long, gsf_row, imu_step, new_memory, output_row
 from .step import flush as flush_cov
-from .step import fuse, gap_too_long, gsf_row, imu_step, new_memory, output_row
 
 
 @jit
@@ -111,6 +111,8 @@ def run_kernel(
                 in_R[e, :, :] = R
                 in_S[e, :, :] = S
             e += 1
+        if epoch_diverged(x, P, aux, w):
+            return n_out, k, nr
         if out_mask[k]:
             div, f = output_row(x, P, aux, w, t_us[k], p, sd)
             if div:

@@ -146,7 +146,10 @@ W_MAG_RELEASE_T = 28  #: time of the last release of the magnetometer states (st
 #: the covariance epoch bin of the latest IMU step: floor(t_us / covariance period) of the
 #: boot clock (the covariance is propagated at the first step of each bin)
 W_COV_BIN = 29
-W_GSF = 30  #: the EKF-GSF packed state (:mod:`strapnav.ekf.gsf`, GSF_SIZE) from here
+#: 1 when the latest IMU step was the first of its bin (a covariance epoch, where the
+#: divergence test runs), else 0
+W_COV_EPOCH = 30
+W_GSF = 31  #: the EKF-GSF packed state (:mod:`strapnav.ekf.gsf`, GSF_SIZE) from here
 GSF_MODELS = 5  #: yaw hypotheses of the filter's GSF bank
 GSF_SIZE = 28 + 32 * GSF_MODELS  #: gsf.H_SIZE + GSF_MODELS * gsf.M_SIZE (tests check)
 N_WORK = W_GSF + GSF_SIZE

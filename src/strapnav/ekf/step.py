@@ -122,6 +122,7 @@ from .state import (
     W_ACCEL,
     W_COV_ACC,
     W_COV_BIN,
+    W_COV_EPOCH,
     W_DT_IMU,
     W_FLAGS,
     W_GSF,
@@ -691,7 +692,9 @@ def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_
             else:
                 gsf_step(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG], dt, gyro, accel,
                          p[P_GSF_MIN_DT])
-    w[W_COV_BIN] = cov_bin(t_us, p)
+    b = cov_bin(t_us, p)
+    w[W_COV_EPOCH] = 1.0 if dt > 0.0 and b != w[W_COV_BIN] else 0.0
+    w[W_COV_BIN] = b
     push_history(x, w, hist_t, hist_x, t_us)
 
 
@@ -846,6 +849,14 @@ def state_flags(x: np.ndarray, aux: np.ndarray, t_s: float) -> int:
 
 
 @jit_inline
+def epoch_diverged(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray) -> bool:
+    """At a covariance epoch (the first step of a bin, after its measurements):
+    :func:`diverged`. The test runs there, and not only at output rows, so that a
+    re-initialisation comes at the same step whatever the output rate."""
+    return w[W_COV_EPOCH] != 0.0 and diverged(x, P, aux)
+
+
+@jit_inline
 def output_row(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, t_us: int,
                p: np.ndarray, sd: np.ndarray) -> tuple[bool, int]:
     """An output epoch: (diverged, flags); writes the 1-sigma of every error state into
@@ -870,4 +881,4 @@ def output_row(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, t_u
 
 # sizes the callers allocate with
 __all__ = ["HIST_LEN", "N_AUX", "N_ERROR", "N_NOMINAL", "new_memory", "imu_step", "flush", "fuse",
-           "output_row", "diverged", "kalman_update", "history_state", "shift_history", "lookback_us"]
+           "output_row", "diverged", "epoch_diverged", "kalman_update", "history_state", "shift_history", "lookback_us"]

@@ -271,9 +271,11 @@ class Navigator:
                     if self.record_innovations:
                         self.innovations.append((kind, t_valid, rec))
         due_out, b = output_due(t_us, self._last_bin, self.rate_hz)
-        if not due_out:
+        div = ekf.epoch_diverged()
+        if not due_out and not div:
             return None
-        div, flags, sd = ekf.output()
+        if not div:
+            div, flags, sd = ekf.output()
         if div:
             # as replay: this row is not written, its step's innovations are dropped,
             # and a fresh alignment starts at this sample in the same NED frame
