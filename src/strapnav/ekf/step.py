@@ -661,6 +661,7 @@ def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_
              p: np.ndarray, smooth: bool, phi_acc: np.ndarray) -> None:
     """One IMU interval of length ``dt`` ending at ``t_us`` with mean rate ``gyro`` and
     mean specific force ``accel``."""
+    b = cov_bin(t_us, p)
     if dt > 0.0:
         propagate(x, gyro, accel, dt, p)
         w[W_COV_ACC] += dt
@@ -683,7 +684,7 @@ def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_
             w[W_FLAGS] = int(w[W_FLAGS]) | FLAG_VIOLENT
             aux[A_LAST_VIOLENT] = t_us * 1e-6
             aux[A_MOVED] = 0.0  # after a crash the vehicle may rest again
-        elif cov_bin(t_us, p) != w[W_COV_BIN]:
+        elif b != w[W_COV_BIN]:  # the first sample of a covariance bin
             flush(x, P, w, p, smooth, phi_acc)
         if p[P_GSF_USE] != 0.0:
             if p[P_GSF_MIN_DT] > 0.0:
@@ -692,7 +693,6 @@ def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_
             else:
                 gsf_step(w[W_GSF:W_GSF + GSF_SIZE], p[P_GSF_CFG:P_GSF_CFG + GSF_N_CFG], dt, gyro, accel,
                          p[P_GSF_MIN_DT])
-    b = cov_bin(t_us, p)
     w[W_COV_EPOCH] = 1.0 if dt > 0.0 and b != w[W_COV_BIN] else 0.0
     w[W_COV_BIN] = b
     push_history(x, w, hist_t, hist_x, t_us)

@@ -8,8 +8,10 @@ as :func:`strapnav.pipeline.replay.replay` applies them to a whole log:
   processed, then go in :data:`strapnav.ekf.events.EVENT_ORDER` (ties: arrival);
 * events are built by each aiding source's own module (level prior included);
 * output epochs follow :func:`strapnav.pipeline.epochs.output_due`;
-* a diverged filter writes no row and re-initialises from a fresh alignment at that
-  sample, in the same NED frame (the first row after it carries ``FLAG_RESET``).
+* divergence is tested at every covariance epoch and output row
+  (:func:`strapnav.ekf.step.epoch_diverged`); a diverged filter writes no row and
+  re-initialises from a fresh alignment at that sample, in the same NED frame (the
+  first row after it carries ``FLAG_RESET``).
 
 So a log streamed through a Navigator gives the rows of :func:`replay` of the same log.
 :meth:`Navigator.snapshot` / :meth:`Navigator.restore` let the live session re-run a
