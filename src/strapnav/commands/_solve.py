@@ -20,7 +20,7 @@ def add_solve_arguments(p: argparse.ArgumentParser, rate: float) -> None:
     p.set_defaults(rate=rate)
     for a in p._actions:  # show this command's own default rate in --help
         if a.dest == "rate":
-            a.help = f"output rate (default {rate:g})"
+            a.help = f"rows per second written (default {rate:g}); the filter runs the same at any rate"
 
 
 def solve(args: argparse.Namespace) -> Any:

@@ -45,7 +45,7 @@ def add_filter_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", metavar="P.toml",
                    help="filter parameters (TOML file), or the name of a shipped preset: "
                         "multirotor, fixedwing, telemetry_lowrate (data/params/)")
-    p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="output rate (default 50)")
+    p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="rows per second written (default 50); the filter runs the same at any rate")
     p.add_argument("--no-mag", action="store_true", help="do not use the magnetometer")
     p.add_argument("--no-baro", action="store_true", help="do not use the barometer")
     p.add_argument("--gps-delay", type=_gps_delay, metavar="S",
