@@ -91,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
 
     if will_compile(fuse):  # the filterpy engine's steps compile at the first samples
         note(COMPILE_NOTICE, args.quiet)
-    if soft_iron_note(params):
-        note(soft_iron_note(params), args.quiet)
+    si = soft_iron_note(params)
+    if si:
+        note(si, args.quiet)
     return LiveSession(cfg).run()

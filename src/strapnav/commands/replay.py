@@ -45,7 +45,8 @@ def add_filter_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", metavar="P.toml",
                    help="filter parameters (TOML file), or the name of a shipped preset: "
                         "multirotor, fixedwing, telemetry_lowrate (data/params/)")
-    p.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="rows per second written (default 50); the filter runs the same at any rate")
+    p.add_argument("--rate", type=float, default=50.0, metavar="HZ",
+                   help="rows per second written (default 50); the filter runs the same at any rate")
     p.add_argument("--no-mag", action="store_true", help="do not use the magnetometer")
     p.add_argument("--no-baro", action="store_true", help="do not use the barometer")
     p.add_argument("--gps-delay", type=_gps_delay, metavar="S",
@@ -232,8 +233,8 @@ def run(args: argparse.Namespace) -> int:
         params = fit_gps_delay(log, params, args.quiet)
     if args.mag_cal:
         params = fit_mag_cal(log, params, args.quiet)
-    elif log.mag is not None and soft_iron_note(params):
-        note(soft_iron_note(params), args.quiet)
+    elif log.mag is not None and (si := soft_iron_note(params)):
+        note(si, args.quiet)
     with Progress("filtering", 1.0, quiet=args.quiet) as prog:
         sol = replay(log, params, rate_hz=args.rate, engine=args.engine, origin_llh=origin,
                      progress=prog.update, smooth=args.smooth)

@@ -864,13 +864,14 @@ def output_row(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, t_u
 
     ``P`` is left as it is: a row between two covariance epochs (an output rate that
     does not divide ``covariance_rate_hz``) takes its 1-sigma from a copy propagated
-    over the interval pending since the last one."""
+    over the interval pending since the last one. At a covariance epoch the caller has
+    already run :func:`epoch_diverged` on this very state, so the test is not repeated."""
     Pr = P
     cov = w[W_COV_ACC]
     if cov > 0.0:
         Pr = P.copy()
         propagate_covariance_inplace(Pr, x, w[W_GYRO:W_GYRO + 3], w[W_ACCEL:W_ACCEL + 3], cov, w[W_DT_IMU], p)
-    if diverged(x, Pr, aux):
+    if w[W_COV_EPOCH] == 0.0 and diverged(x, Pr, aux):
         return True, 0
     for i in range(N_ERROR):
         sd[i] = math.sqrt(max(Pr[i, i], 0.0))

@@ -274,9 +274,9 @@ class Navigator:
                         self.innovations.append((kind, t_valid, rec))
         due_out, b = output_due(t_us, self._last_bin, self.rate_hz)
         div = ekf.epoch_diverged()
-        if not due_out and not div:
-            return None
         if not div:
+            if not due_out:
+                return None
             div, flags, sd = ekf.output()
         if div:
             # as replay: this row is not written, its step's innovations are dropped,
