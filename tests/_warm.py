@@ -11,9 +11,9 @@ filterpy engine and the replay kernel call it, so it is compiled once:
 * ``engine`` compiles ``fuse`` first, touches ``MARK``, then runs the filterpy engine on
   a short flight (loading ``fuse`` and the IMU step from the cache);
 * ``kernel`` meanwhile compiles what does not need ``fuse`` (the IMU step, the
-  smoother's backward pass, the DataFlash scanners, the no-magnetometer aligner, the
-  standalone EKF-GSF over a log), waits
-  for ``MARK``, then runs the replay kernel, which links the cached ``fuse``.
+  smoother's backward pass, the DataFlash scanners, the no-magnetometer aligner's
+  EKF-GSF and rest test, the standalone EKF-GSF over a log), waits for ``MARK``, then
+  runs the replay kernel, which links the cached ``fuse``.
 
 ``tests/test_engine_kernel.py`` checks that the dummy arguments have the types the
 engine and the kernel pass (else ``fuse`` would be compiled twice, silently).
@@ -93,7 +93,7 @@ def kernel(mark: str | None = None) -> None:
 
     compile_without_fuse()
     nomag = simulate("multirotor", seed=0, duration_s=20.0, imu_rate_hz=50.0, with_mag=False).log
-    align_log(nomag, FilterParams())  # no magnetometer: the aligner's EKF-GSF, called from Python
+    align_log(nomag, FilterParams())  # no magnetometer: the aligner's EKF-GSF and rest test
     from strapnav.ekf.gsf import run_gsf_log
 
     run_gsf_log(nomag)  # the standalone EKF-GSF over a log (tests/test_gsf.py, scripts/gsf_study.py)

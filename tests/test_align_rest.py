@@ -165,3 +165,60 @@ def test_z_bias_on_a_tilted_rest_is_taken_along_the_measured_gravity() -> None:
     f_start = C_b_nv(init.x0[ATT]) @ np.array([0.0, 0.0, -g45]) + b0
     f_mean = acc[: int((init.t_us - 1_000_000) * rate * 1e-6)].mean(axis=0)
     assert np.linalg.norm(f_start - f_mean) < 0.02, (f_start, f_mean)
+
+
+def test_compiled_rest_test_agrees_with_numpy_and_with_its_definition() -> None:
+    """The aligner runs the IMU half of its rest test compiled (numba loops) at every
+    sample; the numpy version is the readable reference. Both give the same verdict on
+    windows built to lie on either side of each threshold (a block's mean rate, the
+    norm's scatter, a low-rate window's single sample, NaN, a length that is not a
+    multiple of the block count), and that verdict is the one the thresholds define."""
+    from strapnav.ekf.align import STILL_BLOCKS, STILL_RATE_SAMPLE
+    from strapnav.ekf.rest import (
+        STILL_ACCEL_STD,
+        STILL_RATE,
+        _imu_window_static_compiled,
+        imu_window_static_reference,
+    )
+
+    rng = np.random.default_rng(5)
+    g = np.array([0.0, 0.0, -9.81])
+    args = (STILL_BLOCKS, STILL_RATE, STILL_RATE_SAMPLE, STILL_ACCEL_STD)
+    cases: list[tuple[np.ndarray, np.ndarray, bool]] = []
+    for n in (203, 200, 7):  # 3 samples before the first block; exact; under STILL_BLOCKS
+        acc = g + 0.01 * rng.standard_normal((n, 3))
+        gyr = 0.002 * rng.standard_normal((n, 3))
+        cases.append((acc, gyr, True))
+        top = STILL_RATE if n >= STILL_BLOCKS else STILL_RATE_SAMPLE
+        k = n // STILL_BLOCKS if n >= STILL_BLOCKS else 1
+        for rate, static in ((0.9 * top, True), (1.1 * top, False)):
+            burst = gyr.copy()
+            burst[n - k:, 2] = rate  # the newest block (or sample) turns at `rate`
+            cases.append((acc, burst, static))
+        for sd, static in ((0.9 * STILL_ACCEL_STD, True), (1.1 * STILL_ACCEL_STD, False)):
+            shake = acc.copy()
+            wobble = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
+            shake[:, 2] = -9.81 + sd * (wobble - wobble.mean()) / np.std(wobble)  # norm's 1-sigma: sd
+            cases.append((shake, gyr, static))
+        nan = acc.copy()
+        nan[n // 2, 0] = np.nan
+        cases.append((nan, gyr, False))
+    # a block over the threshold hidden among the oldest samples left out: still static
+    acc, gyr = g + np.zeros((203, 3)), np.zeros((203, 3))
+    gyr[:3, 2] = 1.0
+    cases.append((acc, gyr, True))
+    cases.append((np.zeros((0, 3)), np.zeros((0, 3)), False))
+    for i, (acc, gyr, expected) in enumerate(cases):
+        ref = imu_window_static_reference(acc, gyr, *args)
+        got = _imu_window_static_compiled(np.ascontiguousarray(acc), np.ascontiguousarray(gyr), *args)
+        assert ref == expected, f"case {i}: numpy says {ref}, the definition {expected}"
+        assert got == ref, f"case {i}: compiled {got}, numpy {ref}"
+    # and on random windows near both thresholds at once
+    verdicts = []
+    for _ in range(300):
+        n = int(rng.integers(1, 260))
+        acc = g + rng.uniform(0.2, 0.8) * rng.standard_normal((n, 3))
+        gyr = rng.uniform(0.0, 0.03) * rng.standard_normal((n, 3)) + rng.uniform(-0.04, 0.04, 3)
+        verdicts.append(imu_window_static_reference(acc, gyr, *args))
+        assert _imu_window_static_compiled(acc, gyr, *args) == verdicts[-1]
+    assert 0.2 < np.mean(verdicts) < 0.8  # both verdicts were exercised

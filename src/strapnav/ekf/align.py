@@ -50,7 +50,7 @@ from .gates import chi2_ppf
 from .gsf import gsf_fuse_velocity, gsf_new, gsf_output, gsf_step
 from .model import C_nv_b, euler_rate, wrap
 from .packing import gsf_cfg
-from .rest import STILL_ACCEL_STD, STILL_RATE, STILL_SPEED
+from .rest import STILL_ACCEL_STD, STILL_RATE, STILL_SPEED, imu_window_static
 from .state import (
     A_LAST_BARO,
     A_LAST_MAG,
@@ -246,6 +246,8 @@ class Aligner:
         self._fast_since: int | None = None
         #: (stamp, velocity) of the recent fixes with a horizontal velocity, for _window_static
         self._recent_vel: deque[tuple[int, np.ndarray]] = deque()
+        #: ((fixes in the window, stamp of the newest), verdict) of the rest test's GPS half
+        self._gps_static: tuple[tuple[int, int | None], bool] | None = None
         self._declination_set = False
         #: WMM (intensity [gauss], inclination [rad]) at the origin, when known
         self._wmm: tuple[float, float] | None = None
@@ -343,16 +345,23 @@ class Aligner:
 
     # -------------------------------------------------------------- helpers
     def _window_static(self) -> bool:
-        acc, gyr = self._win.accel, self._win.gyro
-        norms = np.linalg.norm(acc, axis=1)
-        n = gyr.shape[0] // STILL_BLOCKS * STILL_BLOCKS
-        if n:
-            blocks, rate_max = gyr[gyr.shape[0] - n:].reshape(STILL_BLOCKS, -1, 3).mean(axis=1), STILL_RATE
-        else:  # under STILL_BLOCKS samples a window (a low-rate log): every sample
-            blocks, rate_max = gyr, STILL_RATE_SAMPLE
-        if not (np.std(norms) < STILL_ACCEL_STD and np.max(np.linalg.norm(blocks, axis=1)) < rate_max):
+        if not imu_window_static(self._win.accel, self._win.gyro, STILL_BLOCKS, STILL_RATE, STILL_RATE_SAMPLE,
+                                 STILL_ACCEL_STD):
             return False
         t0 = self._win.first_us - int(STILL_MARGIN_S * 1e6)
+        # the GPS half changes only with the fixes in it: the newest, and the oldest not
+        # before t0 (the window slides past a fix a few times a second, at every sample)
+        first = 0
+        while first < len(self._recent_vel) and self._recent_vel[first][0] < t0:
+            first += 1
+        key = (len(self._recent_vel) - first, self._recent_vel[-1][0] if self._recent_vel else None)
+        if self._gps_static is None or self._gps_static[0] != key:
+            self._gps_static = (key, self._gps_window_static(t0))
+        return self._gps_static[1]
+
+    def _gps_window_static(self, t0: int) -> bool:
+        """The GPS half of the rest test: every recent fix since ``t0`` slower than
+        ``STILL_SPEED`` and their least-squares acceleration under ``STILL_ACCEL``."""
         recent = [(t, v) for t, v in self._recent_vel if t >= t0]
         if not recent:
             return True  # no GPS velocity to say otherwise
