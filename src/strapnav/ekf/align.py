@@ -42,13 +42,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..earth import geodetic_to_ned, ned_to_geodetic
-from ..frames import level_from_specific_force
 from ..params import FilterParams
 from .aiding.mag import MIN_PRIOR_FIELD, magnetic_heading, usable_field
 from .events import Origin
 from .gates import chi2_ppf
 from .gsf import gsf_fuse_velocity, gsf_new, gsf_output, gsf_step
-from .model import C_nv_b, euler_rate, wrap
+from .model import C_nv_b, euler_rate, open_loop_step, wrap
 from .packing import gsf_cfg
 from .rest import STILL_ACCEL_STD, STILL_RATE, STILL_SPEED, imu_window_static
 from .state import (
@@ -333,13 +332,8 @@ class Aligner:
             self._rolled = True
             self._roll_back(win, dt, gyro_mean)
         if dt > 0:
-            w = np.asarray(gyro_mean) - self._bg
-            r0 = euler_rate(self._att[0], self._att[1], w)
-            mid = self._att + 0.5 * dt * r0
-            rm = euler_rate(mid[0], mid[1], w)
-            self._u += dt * (C_nv_b(mid[0], mid[1], mid[2]) @ np.asarray(accel_mean))
-            self._att = self._att + dt * rm
-            self._att[2] = wrap(self._att[2])
+            open_loop_step(self._att, self._u, np.asarray(gyro_mean, dtype=np.float64), self._bg,
+                           np.asarray(accel_mean, dtype=np.float64), float(dt))
         self._last_t = t_us
         return self._try_heading(t_us)
 
@@ -403,8 +397,9 @@ class Aligner:
     def _level(self, t_us: int, static: bool) -> None:
         acc, gyr = self._win.accel, self._win.gyro
         f = acc.mean(axis=0)
-        rp = level_from_specific_force(f)
-        self._att = np.array([rp[0], rp[1], 0.0])
+        # level_from_specific_force on one vector, without its array stacking (this runs
+        # at every IMU sample of a rest); the same ufuncs, so the same bits
+        self._att = np.array([np.arctan2(-f[1], -f[2]), np.arctan2(f[0], np.hypot(f[1], f[2])), 0.0])
         self._static = static
         ip = self.params.init
         if not static:

@@ -184,6 +184,30 @@ def wrap(a: float) -> float:
 
 
 @jit
+def open_loop_step(att: np.ndarray, u: np.ndarray, gyro: np.ndarray, bias: np.ndarray, f: np.ndarray,
+                   dt: float) -> None:
+    """The aligner's open-loop attitude step, in place: roll, pitch and a relative yaw
+    ``att`` carried over ``dt`` on the bias-corrected rate ``gyro - bias`` through S^-1
+    (eq. 2.38) by the midpoint rule, and the specific force ``f`` rotated at the midpoint
+    attitude (eq. 2.35) added into ``u`` (its integral). One compiled call where the
+    aligner made a dozen numpy ones at every IMU sample."""
+    w = np.empty(3)
+    for i in range(3):
+        w[i] = gyro[i] - bias[i]
+    r0 = euler_rate(att[0], att[1], w)
+    m0 = att[0] + 0.5 * dt * r0[0]
+    m1 = att[1] + 0.5 * dt * r0[1]
+    m2 = att[2] + 0.5 * dt * r0[2]
+    rm = euler_rate(m0, m1, w)
+    c = C_nv_b(m0, m1, m2)
+    for i in range(3):
+        u[i] += dt * (c[i, 0] * f[0] + c[i, 1] * f[1] + c[i, 2] * f[2])
+    for i in range(3):
+        att[i] = att[i] + dt * rm[i]
+    att[2] = wrap(att[2])
+
+
+@jit
 def angle_first_residual(z: np.ndarray, zp: np.ndarray, m: int) -> np.ndarray:
     """z - z_pred of the first ``m`` components, the first one an angle wrapped to
     (-pi, pi] (a heading, or roll of the level prior)."""
