@@ -245,8 +245,10 @@ class Aligner:
         self._fast_since: int | None = None
         #: (stamp, velocity) of the recent fixes with a horizontal velocity, for _window_static
         self._recent_vel: deque[tuple[int, np.ndarray]] = deque()
-        #: ((fixes in the window, stamp of the newest), verdict) of the rest test's GPS half
-        self._gps_static: tuple[tuple[int, int | None], bool] | None = None
+        #: fixes appended to _recent_vel so far, and ((fixes in the window, that count),
+        #: verdict) of the rest test's GPS half
+        self._n_vel = 0
+        self._gps_static: tuple[tuple[int, int], bool] | None = None
         self._declination_set = False
         #: WMM (intensity [gauss], inclination [rad]) at the origin, when known
         self._wmm: tuple[float, float] | None = None
@@ -278,6 +280,7 @@ class Aligner:
                          int(vel_dim), float(sigma_h), float(sigma_v))
         if vel_dim >= 2:
             self._recent_vel.append((int(t_us), self._fix.vel.copy()))
+            self._n_vel += 1
             keep = int((self.params.init.level_window_s + STILL_MARGIN_S) * 1e6)
             while self._recent_vel and self._recent_vel[0][0] < int(t_us) - keep:
                 self._recent_vel.popleft()
@@ -343,12 +346,12 @@ class Aligner:
                                  STILL_ACCEL_STD):
             return False
         t0 = self._win.first_us - int(STILL_MARGIN_S * 1e6)
-        # the GPS half changes only with the fixes in it: the newest, and the oldest not
-        # before t0 (the window slides past a fix a few times a second, at every sample)
+        # the GPS half changes only with the fixes in it, the newest ones of a time-ordered
+        # deque: a new fix, or the oldest passing t0 (a few times a second, not at every sample)
         first = 0
         while first < len(self._recent_vel) and self._recent_vel[first][0] < t0:
             first += 1
-        key = (len(self._recent_vel) - first, self._recent_vel[-1][0] if self._recent_vel else None)
+        key = (len(self._recent_vel) - first, self._n_vel)
         if self._gps_static is None or self._gps_static[0] != key:
             self._gps_static = (key, self._gps_window_static(t0))
         return self._gps_static[1]
