@@ -38,10 +38,12 @@ import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from itertools import islice
 
 import numpy as np
 
 from ..earth import geodetic_to_ned, ned_to_geodetic
+from ..frames import level_from_specific_force
 from ..params import FilterParams
 from .aiding.mag import MIN_PRIOR_FIELD, magnetic_heading, usable_field
 from .events import Origin
@@ -302,19 +304,20 @@ class Aligner:
         if self.result is not None:
             return self.result
         t_us = int(t_us)
+        gyro_mean = np.asarray(gyro_mean, dtype=np.float64)
+        accel_mean = np.asarray(accel_mean, dtype=np.float64)
         # the bank steps on IMU samples after its first fix only: a live re-initialisation
         # hands the aligner the fixes it already holds before the IMU sample that ends a
         # gap, and that sample's interval (the whole gap) must not be predicted over
         if self._gsf_on and self._first_fix_us is not None and t_us > self._first_fix_us:
-            gsf_step(self._gsf, self._gsf_cfg, float(dt), np.asarray(gyro_mean, dtype=np.float64),
-                     np.asarray(accel_mean, dtype=np.float64), self._gsf_min_dt)
+            gsf_step(self._gsf, self._gsf_cfg, float(dt), gyro_mean, accel_mean, self._gsf_min_dt)
         self._win.append(t_us, accel, gyro)
         win = int(self.params.init.level_window_s * 1e6)
         if self._anchors and self._last_static_us is not None and t_us - self._last_static_us > win:
             self._anchors.clear()  # the spell is over: a later rest starts new anchors
         elif dt > 0:
             for anchor in self._anchors:  # the gyro since each anchor
-                anchor[2] += dt * np.asarray(gyro_mean)
+                anchor[2] += dt * gyro_mean
         while len(self._win) and self._win.first_us < t_us - win:
             t_old, g_old, a_old = self._win.pop_front()
             if self._still is not None:
@@ -335,8 +338,7 @@ class Aligner:
             self._rolled = True
             self._roll_back(win, dt, gyro_mean)
         if dt > 0:
-            open_loop_step(self._att, self._u, np.asarray(gyro_mean, dtype=np.float64), self._bg,
-                           np.asarray(accel_mean, dtype=np.float64), float(dt))
+            open_loop_step(self._att, self._u, gyro_mean, self._bg, accel_mean, float(dt))
         self._last_t = t_us
         return self._try_heading(t_us)
 
@@ -353,13 +355,14 @@ class Aligner:
             first += 1
         key = (len(self._recent_vel) - first, self._n_vel)
         if self._gps_static is None or self._gps_static[0] != key:
-            self._gps_static = (key, self._gps_window_static(t0))
+            self._gps_static = (key, self._gps_window_static(first))
         return self._gps_static[1]
 
-    def _gps_window_static(self, t0: int) -> bool:
-        """The GPS half of the rest test: every recent fix since ``t0`` slower than
-        ``STILL_SPEED`` and their least-squares acceleration under ``STILL_ACCEL``."""
-        recent = [(t, v) for t, v in self._recent_vel if t >= t0]
+    def _gps_window_static(self, first: int) -> bool:
+        """The GPS half of the rest test: every recent fix from index ``first`` on (those
+        of the window) slower than ``STILL_SPEED`` and their least-squares acceleration
+        under ``STILL_ACCEL``."""
+        recent = list(islice(self._recent_vel, first, None))
         if not recent:
             return True  # no GPS velocity to say otherwise
         vel = np.array([v[:2] for _, v in recent])
@@ -393,16 +396,15 @@ class Aligner:
         span = (self._last_static_us - pick[0]) * 1e-6
         if span <= 0.0:
             return
-        rate = (pick[2] - max(dt, 0.0) * np.asarray(gyro_mean)) / span - self._bg  # less this sample's
+        rate = (pick[2] - max(dt, 0.0) * gyro_mean) / span - self._bg  # less this sample's
         self._att = pick[1] + span * euler_rate(pick[1][0], pick[1][1], rate)
         self._att[2] = wrap(self._att[2])
 
     def _level(self, t_us: int, static: bool) -> None:
         acc, gyr = self._win.accel, self._win.gyro
         f = acc.mean(axis=0)
-        # level_from_specific_force on one vector, without its array stacking (this runs
-        # at every IMU sample of a rest); the same ufuncs, so the same bits
-        self._att = np.array([np.arctan2(-f[1], -f[2]), np.arctan2(f[0], np.hypot(f[1], f[2])), 0.0])
+        rp = level_from_specific_force(f)
+        self._att = np.array([rp[0], rp[1], 0.0])
         self._static = static
         ip = self.params.init
         if not static:

@@ -31,14 +31,14 @@ def imu_window_static_reference(accel: np.ndarray, gyro: np.ndarray, blocks: int
     stretches ending at the newest sample (the oldest ``n mod blocks`` samples left out)
     under ``rate_max``; with fewer samples than blocks, every sample's rate under
     ``rate_sample_max``. NaN anywhere is not at rest."""
+    if accel.shape[0] == 0 or gyro.shape[0] == 0:
+        return False
     norms = np.linalg.norm(accel, axis=1)
     n = gyro.shape[0] // blocks * blocks
     if n:
         means, top = gyro[gyro.shape[0] - n:].reshape(blocks, -1, 3).mean(axis=1), rate_max
     else:
         means, top = gyro, rate_sample_max
-    if norms.size == 0 or gyro.shape[0] == 0:
-        return False
     return bool(np.std(norms) < accel_std_max and np.max(np.linalg.norm(means, axis=1)) < top)
 
 
