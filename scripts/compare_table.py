@@ -14,6 +14,7 @@ is printed and written as Markdown.
 from __future__ import annotations
 
 import argparse
+import copy
 import datetime as _dt
 import sys
 import time
@@ -106,6 +107,7 @@ def analyse(path: Path, skip_s: float) -> Row:
     from strapnav.params import FilterParams
     from strapnav.pipeline import replay
     from strapnav.pipeline.profile import log_specific
+    from strapnav.tuning.magcal import fit_soft_iron, wants_mag_cal
 
     row = Row(path.name)
     t_start = time.perf_counter()
@@ -120,7 +122,13 @@ def analyse(path: Path, skip_s: float) -> Row:
     row.vehicle = _vehicle(log)
     row.imu_hz = log.imu.rate_hz
     try:
-        sol = replay(log)
+        # replay's default: the soft iron fitted to the log first (off with --no-mag-cal)
+        base = FilterParams()
+        if wants_mag_cal(None, log, base):
+            fit = fit_soft_iron(log, base)
+            base = fit.apply(base)
+            row.notes.append(f"magnetometer {fit.message} (replay's default soft-iron fit)")
+        sol = replay(log, base)
     except InputError as exc:  # NoUsableData included
         row.error = " ".join(str(exc).split())
         row.notes.append(f"replay: {row.error} (exit code 2)")
@@ -262,9 +270,9 @@ def analyse(path: Path, skip_s: float) -> Row:
     if log.imu.rate_hz >= 20.0:
         from strapnav.tuning.fit import choose_gps_delay
 
-        row.delay = ch = choose_gps_delay(log, FilterParams(), jobs=2)
+        row.delay = ch = choose_gps_delay(log, base, jobs=2)
         if ch.fitted:
-            q = FilterParams()
+            q = copy.deepcopy(base)
             q.gps.delay_auto, q.gps.delay_s = False, ch.delay_s
             st2 = compare(replay(log, q), log, skip_s=skip, until_s=until).stats()
             row.delay_stats = {k: st2[k][0] for k in ("horiz_m", "yaw_deg") if k in st2}
@@ -336,7 +344,8 @@ def markdown(rows: list[Row], skip_s: float, logs_dir: Path) -> str:
         f"(strapnav {__version__}, commit {commit}) from the logs in `{logs_dir.name}/` "
         "(`../shared/data/logs/`, described in its MANIFEST.md). Do not edit by hand: rerun the script.",
         "",
-        "Each log is replayed with the default parameters (`strapnav replay LOG --compare`). "
+        "Each log is replayed with the default parameters (`strapnav replay LOG --compare`: the compass's "
+        "soft iron fitted to the log first where it has a magnetometer, see each log's notes). "
         "Differences are strapnav - onboard at the onboard estimate's epochs, after the first "
         f"{skip_s:g} s of the solution (shorter where the log is short) and before any violent event "
         f"found in the IMU data (|gyro| > {EVENT_GYRO:g} rad/s or |accel| > 5 g). Each cell is "

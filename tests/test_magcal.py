@@ -170,25 +170,27 @@ def test_live_refuses_mag_cal() -> None:
     assert len(res.stderr.strip().splitlines()) == 1
 
 
-def test_ald_yaw_within_2_deg_of_ekf2_with_mag_cal() -> None:
+def test_ald_yaw_within_2_deg_of_ekf2_with_the_default_soft_iron_fit() -> None:
     """Issue 9's ALD_0036 gate (yaw vs NKF1 <= 2 deg RMS over docs/compare.md's window)
-    with the soft iron fitted from the log (``replay --mag-cal``: :func:`fit_mag_cal`)
-    and otherwise default parameters: the log determines a soft iron of about
-    -6.2 % / -4.4 % (1-sigma 1.5 %) over 100 deg of heading, and the yaw difference goes
-    from 2.78 to 1.26 deg."""
-    from strapnav.commands.replay import fit_mag_cal
+    with replay's defaults, which fit the soft iron to the log first (the step
+    ``replay`` runs without ``--no-mag-cal``: :func:`soft_iron_step`): the log
+    determines a soft iron of about -6.2 % / -4.4 % (1-sigma 1.5 %) over 100 deg of
+    heading, and the yaw difference goes from 2.78 (``--no-mag-cal``) to 1.26 deg."""
+    import argparse
+
+    from strapnav.commands.replay import soft_iron_step
     from strapnav.compare import compare, comparison_window
     from strapnav.io import open_log
 
     log = open_log(shared_log("ALD_log_0036_mechanical_failure.bin"), quiet=True)
-    p = fit_mag_cal(log, FilterParams(), quiet=True)
+    p = soft_iron_step(argparse.Namespace(mag_cal=None, quiet=True), log, FilterParams())
     assert p.mag.soft_iron_half_diff == pytest.approx(-0.062, abs=0.005)
     assert p.mag.soft_iron_xy == pytest.approx(-0.044, abs=0.005)
     sol = replay(log, p)
     w = comparison_window(sol, log)
     st = compare(sol, log, skip_s=w.skip_s, until_s=w.until_s).stats()
     assert st["yaw_deg"][3] > 1000
-    assert st["yaw_deg"][0] <= 2.0, f"ALD yaw vs NKF1 {st['yaw_deg'][0]:.2f} deg RMS with --mag-cal"
+    assert st["yaw_deg"][0] <= 2.0, f"ALD yaw vs NKF1 {st['yaw_deg'][0]:.2f} deg RMS with the soft iron fit"
 
 
 def test_vertical_flight_is_not_fitted() -> None:
@@ -232,35 +234,62 @@ def test_the_fits_sigma_covers_a_correlated_compass_error(soft: tuple | None) ->
 
 
 def test_replay_says_it_takes_a_params_files_soft_iron_out(tmp_path) -> None:  # noqa: ANN001
+    """The offline commands fit the soft iron by default; a params file's soft iron is
+    used as it is unless ``--mag-cal`` asks for this log's; ``--no-mag-cal`` fits none."""
     from conftest import ROOT
 
+    demo = str(ROOT / "data" / "demo.tlog")
     prm = tmp_path / "p.toml"
     prm.write_text("[mag]\nsoft_iron_half_diff = 0.03\nsoft_iron_xy = -0.01\n")
-    res = run_cli_in_process("replay", str(ROOT / "data" / "demo.tlog"), "--params", str(prm), "--rate", "2",
-                             "-o", str(tmp_path / "o.csv"))
+    res = run_cli_in_process("replay", demo, "--params", str(prm), "--rate", "2", "-o", str(tmp_path / "o.csv"))
     assert res.returncode == 0, res.stderr
     assert "soft iron is taken out (half_diff +0.0300, xy -0.0100)" in res.stderr
-    res = run_cli_in_process("replay", str(ROOT / "data" / "demo.tlog"), "--mag-cal", "--rate", "2",
+    assert "fitting the magnetometer" not in res.stderr
+    fitted = lambda err: any(ln.startswith("soft iron: half_diff") for ln in err.splitlines())  # noqa: E731
+    res = run_cli_in_process("replay", demo, "--params", str(prm), "--mag-cal", "--rate", "2",
                              "-o", str(tmp_path / "o2.csv"))
     assert res.returncode == 0, res.stderr
-    assert "(--mag-cal) ..." in res.stderr and any(ln.startswith("soft iron: half_diff") for ln in res.stderr.splitlines())
+    assert "(--mag-cal) ..." in res.stderr and fitted(res.stderr)
+    res = run_cli_in_process("replay", demo, "--rate", "2", "-o", str(tmp_path / "o3.csv"))
+    assert res.returncode == 0, res.stderr
+    assert "(--no-mag-cal to skip) ..." in res.stderr and fitted(res.stderr)
+    res = run_cli_in_process("replay", demo, "--no-mag-cal", "--rate", "2", "-o", str(tmp_path / "o4.csv"))
+    assert res.returncode == 0, res.stderr
+    assert "soft iron" not in res.stderr and "fitting the magnetometer" not in res.stderr
+
+
+def test_the_default_fit_is_skipped_where_it_cannot_apply() -> None:
+    """wants_mag_cal: no fit without a magnetometer in use, none over a params file's
+    soft iron unless asked, none when told not to."""
+    from types import SimpleNamespace
+
+    from strapnav.tuning.magcal import wants_mag_cal
+
+    log, nolog = SimpleNamespace(mag=object()), SimpleNamespace(mag=None)
+    plain, held, off = FilterParams(), FilterParams(), FilterParams()
+    held.mag.soft_iron_xy = 0.02
+    off.mag.use = False
+    assert wants_mag_cal(None, log, plain) and wants_mag_cal(True, log, plain) and wants_mag_cal(True, log, held)
+    assert not wants_mag_cal(None, log, held) and not wants_mag_cal(False, log, plain)
+    assert not any(wants_mag_cal(c, nolog, plain) or wants_mag_cal(c, log, off) for c in (None, True, False))
 
 
 def test_batch_fits_each_log_and_says_what_it_used(tmp_path) -> None:  # noqa: ANN001
-    """``batch --mag-cal``: each log's summary row has the soft iron its run used (the
-    fit where the log determines it, 0 where it does not); without the option, 0."""
+    """batch fits each log's soft iron by default, as replay does: each summary row has
+    the soft iron its run used (the fit where the log determines it, 0 where it does
+    not); with ``--no-mag-cal`` (``mag_cal=False``), 0."""
     from strapnav.batch import BatchOptions, process_log
 
     ald = shared_log("ALD_log_0036_mechanical_failure.bin")
     asc = shared_log("ASCEND_test.ulg")
-    row = process_log(ald, tmp_path / "ald.csv", BatchOptions(rate_hz=5.0, mag_cal=True))
+    row = process_log(ald, tmp_path / "ald.csv", BatchOptions(rate_hz=5.0))
     assert row["status"] == "ok", row["error"]
     assert row["soft_iron_half_diff"] == pytest.approx(-0.062, abs=0.005)
     assert row["soft_iron_xy"] == pytest.approx(-0.044, abs=0.005)
     fitted_yaw = row["rms_yaw_deg"]
     row = process_log(asc, tmp_path / "asc.csv", BatchOptions(rate_hz=5.0, mag_cal=True))
     assert row["status"] == "ok" and row["soft_iron_half_diff"] == 0.0 and row["soft_iron_xy"] == 0.0
-    row = process_log(ald, tmp_path / "ald0.csv", BatchOptions(rate_hz=5.0))
+    row = process_log(ald, tmp_path / "ald0.csv", BatchOptions(rate_hz=5.0, mag_cal=False))
     assert row["soft_iron_half_diff"] == 0.0
     # closer to the autopilot's EKF2 with the fit: over the whole log, which ends in the
     # mechanical failure (both runs about 8 deg RMS; measured 7.99 against 8.27). Before

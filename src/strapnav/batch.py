@@ -56,8 +56,10 @@ class BatchOptions:
     imu: int | None = None
     gps: int | None = None
     mag: int | None = None
-    #: fit each log's compass soft iron before its run (``replay --mag-cal``)
-    mag_cal: bool = False
+    #: fit each log's compass soft iron before its run, as replay does: None (the
+    #: default) unless ``params`` hold one, True always (``--mag-cal``), False never
+    #: (``--no-mag-cal``)
+    mag_cal: bool | None = None
 
 
 def find_logs(inputs: Sequence[str | Path]) -> list[Path]:
@@ -131,12 +133,14 @@ def _process(path: Path, out: Path, opts: BatchOptions, row: dict[str, Any]) -> 
     meta = log.meta
     row["format"] = str(meta.get("format", ""))
     row["vehicle"] = str(meta.get("vehicle_type") or meta.get("firmware") or "")
+    from .params import FilterParams
+    from .tuning.magcal import wants_mag_cal
+
     params = opts.params
-    if opts.mag_cal:
-        from .params import FilterParams
+    params = FilterParams.load(params) if isinstance(params, (str, Path)) else (params or FilterParams())
+    if wants_mag_cal(opts.mag_cal, log, params):
         from .tuning.magcal import fit_soft_iron
 
-        params = FilterParams.load(params) if isinstance(params, (str, Path)) else (params or FilterParams())
         params = fit_soft_iron(log, params).apply(params)
     sol = api.replay(log, params, smooth=opts.smooth, rate_hz=opts.rate_hz)
     used = sol.meta.get("params")

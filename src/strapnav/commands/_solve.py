@@ -27,7 +27,7 @@ def solve(args: argparse.Namespace) -> Any:
     """(log, solution) for the command's LOG and filter options."""
     from .. import api
     from ..progress import Progress, note
-    from .replay import fit_gps_delay, fit_mag_cal, load_params, open_chosen_log, parse_origin
+    from .replay import fit_gps_delay, load_params, open_chosen_log, parse_origin, soft_iron_step
 
     params = load_params(args, delay_from_log=True)
     origin = parse_origin(args.origin)
@@ -36,8 +36,7 @@ def solve(args: argparse.Namespace) -> Any:
         note(f"warning: {w}", args.quiet)
     if args.gps_delay == "auto":
         params = fit_gps_delay(log, params, args.quiet)
-    if args.mag_cal:
-        params = fit_mag_cal(log, params, args.quiet)
+    params = soft_iron_step(args, log, params)
     with Progress("filtering", 1.0, quiet=args.quiet) as prog:
         sol = api.replay(log, params, smooth=args.smooth, rate_hz=args.rate, origin_llh=origin,
                          progress=prog.update)

@@ -53,10 +53,14 @@ def add_filter_arguments(p: argparse.ArgumentParser) -> None:
                    help="GPS measurement delay [s] (default: the one the autopilot was configured with, "
                         "else 0); replay, report and export also take 'auto': the delay the log's own "
                         "GPS innovations say, fitted before the run (about 25 filter runs)")
-    p.add_argument("--mag-cal", action="store_true",
-                   help="replay, report, export and batch: fit the magnetometer's horizontal soft iron to "
-                        "the log before the run (two smoothed filter runs) and use it when the log determines "
-                        "it; tune fits it too and writes it to its params file")
+    cal = p.add_mutually_exclusive_group()
+    cal.add_argument("--mag-cal", dest="mag_cal", action="store_const", const=True, default=None,
+                     help="replay, report, export and batch (their default): fit the magnetometer's horizontal "
+                          "soft iron to the log before the run (two smoothed filter runs) and use it when the "
+                          "log determines it; given, it also replaces a soft iron the --params file holds; "
+                          "tune fits it too and writes it to its params file")
+    cal.add_argument("--no-mag-cal", dest="mag_cal", action="store_const", const=False,
+                     help="do not fit the soft iron: use the --params file's (default none)")
     p.add_argument("--earth-rate", action="store_true",
                    help="add earth rate and Coriolis terms (the seed omits them)")
     p.add_argument("--origin", metavar="LAT,LON,ALT",
@@ -107,7 +111,7 @@ def load_params(args: argparse.Namespace, delay_from_log: bool = False,
             raise InputError(f"--gps-delay must be within 0..2 s, got {args.gps_delay}")
         params.gps.delay_s = float(args.gps_delay)
         params.gps.delay_auto = False
-    if getattr(args, "mag_cal", False) and not (delay_from_log if mag_cal is None else mag_cal):
+    if getattr(args, "mag_cal", None) is True and not (delay_from_log if mag_cal is None else mag_cal):
         raise InputError("--mag-cal: only replay, report, export and batch fit the soft iron from the log "
                          "before they run (live cannot look ahead; `strapnav tune` fits it anyway and writes "
                          "it to its params file, which live takes)")
@@ -133,17 +137,31 @@ def fit_gps_delay(log, params, quiet: bool = False):  # noqa: ANN001, ANN201 - S
     return params
 
 
-def fit_mag_cal(log, params, quiet: bool = False):  # noqa: ANN001, ANN201 - SensorLog, FilterParams
-    """``--mag-cal``: ``params`` with the horizontal soft iron
-    :func:`strapnav.tuning.magcal.fit_soft_iron` fits to this log when the log
-    determines it (else as they are); one line on stderr says which."""
+def fit_mag_cal(log, params, quiet: bool = False, option: str = "--mag-cal"):  # noqa: ANN001, ANN201
+    """``--mag-cal``: ``params`` (FilterParams) with the horizontal soft iron
+    :func:`strapnav.tuning.magcal.fit_soft_iron` fits to this log (SensorLog) when the
+    log determines it (else as they are); one line on stderr says which."""
     from ..progress import note
     from ..tuning.magcal import fit_soft_iron
 
-    note("fitting the magnetometer's soft iron to this log (--mag-cal) ...", quiet)
+    note(f"fitting the magnetometer's soft iron to this log ({option}) ...", quiet)
     fit = fit_soft_iron(log, params)
     note(fit.message, quiet)
     return fit.apply(params)
+
+
+def soft_iron_step(args: argparse.Namespace, log, params):  # noqa: ANN001, ANN201 - SensorLog, FilterParams
+    """The soft-iron step of replay, report and export: the fit (:func:`wants_mag_cal`),
+    or the line saying which soft iron the params hold."""
+    from ..progress import note
+    from ..tuning.magcal import wants_mag_cal
+
+    choice = getattr(args, "mag_cal", None)
+    if wants_mag_cal(choice, log, params):
+        return fit_mag_cal(log, params, args.quiet, "--mag-cal" if choice else "--no-mag-cal to skip")
+    if log.mag is not None and (si := soft_iron_note(params)):
+        note(si, args.quiet)
+    return params
 
 
 def soft_iron_note(params) -> str:  # noqa: ANN001 - FilterParams
@@ -231,10 +249,7 @@ def run(args: argparse.Namespace) -> int:
         note(COMPILE_NOTICE, args.quiet)
     if args.gps_delay == "auto":
         params = fit_gps_delay(log, params, args.quiet)
-    if args.mag_cal:
-        params = fit_mag_cal(log, params, args.quiet)
-    elif log.mag is not None and (si := soft_iron_note(params)):
-        note(si, args.quiet)
+    params = soft_iron_step(args, log, params)
     with Progress("filtering", 1.0, quiet=args.quiet) as prog:
         sol = replay(log, params, rate_hz=args.rate, engine=args.engine, origin_llh=origin,
                      progress=prog.update, smooth=args.smooth)

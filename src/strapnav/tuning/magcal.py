@@ -112,6 +112,20 @@ class SoftIronFit:
         return f"soft iron: {fig}; not determined ({self.reason}), left at 0"
 
 
+def has_soft_iron(params: FilterParams) -> bool:
+    """The parameters already hold a soft iron (a params file ``tune`` wrote)."""
+    return bool(params.mag.soft_iron_half_diff or params.mag.soft_iron_xy)
+
+
+def wants_mag_cal(choice: bool | None, log: SensorLog, params: FilterParams) -> bool:
+    """Whether an offline run fits the soft iron to its log first: ``choice`` is
+    ``--mag-cal`` (True), ``--no-mag-cal`` (False) or neither (None, the default: fit,
+    unless the parameters hold a soft iron already). Never without a magnetometer in use."""
+    if choice is False or log.mag is None or not params.mag.use:
+        return False
+    return choice is True or not has_soft_iron(params)
+
+
 def _none(reason: str, n: int = 0) -> SoftIronFit:
     nan = float("nan")
     return SoftIronFit(nan, nan, nan, nan, n, 0.0, False, reason)
