@@ -497,6 +497,8 @@ A_ACTIVE = np.unique(A_ROWS)
 A_SLOT = np.searchsorted(A_ACTIVE, A_ROWS).astype(np.int64)
 A_SLOT_OF_ROW = np.full(N_ERROR, -1, dtype=np.int64)
 A_SLOT_OF_ROW[A_ACTIVE] = np.arange(A_ACTIVE.shape[0])
+#: where each active row's non-zeros start in the (row-major) pattern, and one past the end
+A_ROW_START = np.searchsorted(A_SLOT, np.arange(A_ACTIVE.shape[0] + 1)).astype(np.int64)
 
 
 @jit
@@ -552,44 +554,51 @@ def propagate_covariance_inplace(
 
     A is sparse (49 of 625 entries, in 12 of its 25 rows: the bias, baro and magnetometer
     states are random walks), so Phi P Phi^T = P + AP dt + (AP dt)^T + A P A^T dt^2 is formed over
-    its non-zeros and its non-zero rows only (AP is formed first, so P can then be
-    updated in place).
+    its non-zeros and its non-zero rows only. AP is formed first, row by row, so P can then
+    be updated in place; A P A^T is symmetric, so its upper triangle is formed and mirrored,
+    and every updated entry is written to both halves of P (which stays exactly symmetric).
     """
     a = error_jacobian_full(x, gyro, accel, p)
-    rows, cols, slot = A_ROWS, A_COLS, A_SLOT
+    rows, cols, start = A_ROWS, A_COLS, A_ROW_START
     nnz = rows.shape[0]
     nr = A_ACTIVE.shape[0]
     vals = np.empty(nnz)
     for e in range(nnz):
         vals[e] = a[rows[e], cols[e]] * dt_cov
-    # AP dt, compact: row r of ap is row A_ACTIVE[r] of A P dt (the other rows are zero)
-    ap = np.zeros((nr, N_ERROR))
-    for e in range(nnz):
-        r, k, v = slot[e], cols[e], vals[e]
-        for j in range(N_ERROR):
-            ap[r, j] += v * P[k, j]
-    # P += AP + (AP)^T (each entry's two terms summed first, as the dense form does)
-    for i in range(N_ERROR):
-        ri = A_SLOT_OF_ROW[i]
-        if ri >= 0:
-            for j in range(N_ERROR):
-                rj = A_SLOT_OF_ROW[j]
-                P[i, j] += ap[ri, j] + ap[rj, i] if rj >= 0 else ap[ri, j]
-        else:
-            for rj in range(nr):
-                P[i, A_ACTIVE[rj]] += ap[rj, i]
-    # A P A^T = (AP) A^T: non-zero only in the active rows and columns
-    for e in range(nnz):
-        jj, k, v = rows[e], cols[e], vals[e]
-        for r in range(nr):
-            P[A_ACTIVE[r], jj] += ap[r, k] * v
-    # symmetrise (rows and columns outside the active set were not touched)
+    # AP dt, compact: row r of ap is row A_ACTIVE[r] of A P dt, summed over that row's
+    # non-zeros (held in row-major order, A_ROW_START[r] to A_ROW_START[r + 1])
+    ap = np.empty((nr, N_ERROR))
     for r in range(nr):
-        i = A_ACTIVE[r]
+        e0 = start[r]
+        k, v = cols[e0], vals[e0]
         for j in range(N_ERROR):
-            w = 0.5 * (P[i, j] + P[j, i])
-            P[i, j] = w
-            P[j, i] = w
+            ap[r, j] = v * P[k, j]
+        for e in range(e0 + 1, start[r + 1]):
+            k, v = cols[e], vals[e]
+            for j in range(N_ERROR):
+                ap[r, j] += v * P[k, j]
+    # A P A^T dt^2 = (AP dt) (A dt)^T: non-zero only in the active rows and columns
+    apat = np.empty((nr, nr))
+    for r in range(nr):
+        for q in range(r, nr):
+            v = 0.0
+            for e in range(start[q], start[q + 1]):
+                v += ap[r, cols[e]] * vals[e]
+            apat[r, q] = v
+            apat[q, r] = v
+    # P += AP + (AP)^T + A P A^T: rows and columns outside the active set are not touched
+    for ri in range(nr):
+        i = A_ACTIVE[ri]
+        for j in range(N_ERROR):
+            rj = A_SLOT_OF_ROW[j]
+            if rj < 0:
+                v = P[i, j] + ap[ri, j]
+            elif rj >= ri:
+                v = P[i, j] + (ap[ri, j] + ap[rj, i]) + apat[ri, rj]
+            else:
+                continue
+            P[i, j] = v
+            P[j, i] = v
     add_process_noise(P, x, dt_cov, dt_imu, p)
 
 
