@@ -82,7 +82,7 @@ def test_fit_recovers_the_simulated_soft_iron(soft_flights: dict, scenario: str)
 
 def test_a_log_too_long_to_smooth_is_fitted_against_the_forward_solution(soft_flights: dict,
                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
-    """Past REFERENCE_MAX_BYTES of smoother memory (1 GiB: about 30 min of a real log)
+    """Past REFERENCE_MAX_BYTES of smoother memory (256 MiB: about 7 min of a real log)
     the reference is the forward solution, and the message says so; the terms stay
     within 0.006 of the simulator's."""
     import strapnav.tuning.magcal as magcal

@@ -66,9 +66,10 @@ FIELD_RATIO = (0.5, 2.0)
 #: fits, each against a reference replayed with the previous one's terms
 ITERATIONS = 2
 #: the most memory the smoothed reference may record; a longer log is fitted against
-#: the forward (filtered) solution instead (about 30 min of a log with a 10 Hz compass
-#: and 5 Hz GPS: 15.4 kB per smoother epoch, see strapnav.ekf.smoother)
-REFERENCE_MAX_BYTES = 2**30
+#: the forward (filtered) solution instead (about 7 min of a log with a 10 Hz compass
+#: and 5 Hz GPS: 15.4 kB per smoother epoch, see strapnav.ekf.smoother). The fit runs
+#: before every offline replay by default, so its memory stays well under the run's own.
+REFERENCE_MAX_BYTES = 2**28
 
 
 @dataclass(frozen=True)
@@ -106,7 +107,7 @@ class SoftIronFit:
                f"{self.heading_span_deg:.0f} deg of heading"
                + ("" if self.reference == "smoothed" else
                   f", against the forward solution (the log is too long to smooth within "
-                  f"{REFERENCE_MAX_BYTES / 2**30:g} GiB)"))
+                  f"{REFERENCE_MAX_BYTES / 2**20:g} MiB)"))
         if self.determined:
             return f"soft iron: {fig}; applied"
         return f"soft iron: {fig}; not determined ({self.reason}), left at 0"
