@@ -227,8 +227,8 @@ class MagParams:
     #: ``S = [[1 + half_diff, xy], [xy, 1 - half_diff]]`` (body z, and the common scale,
     #: left alone: in near-level flight they do not turn the heading, and the earth-field
     #: and bias states take them up). Each sample is multiplied by ``S^-1`` before the
-    #: filter sees it, in replay and live alike. ``strapnav tune`` and ``replay
-    #: --mag-cal`` fit them from a log (:mod:`strapnav.tuning.magcal`); 0: none
+    #: filter sees it, in replay and live alike. ``strapnav tune`` and ``replay``
+    #: (by default; ``--no-mag-cal``: not) fit them from a log (:mod:`strapnav.tuning.magcal`); 0: none
     soft_iron_half_diff: float = 0.0
     soft_iron_xy: float = 0.0
 

@@ -147,7 +147,7 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
                 else f"none known for this log (replay uses mag.delay_s, {FilterParams().mag.delay_s:g})")
         lines.append(f"  magnetometer lag: {said}; strapnav tune measures it")
         lines.append(f"  magnetometer soft iron: {onboard_soft_iron(meta.get('params') or {}, log.mag.instance)}; "
-                     "replay --mag-cal and strapnav tune fit its horizontal part")
+                     "replay fits its horizontal part to the log (--no-mag-cal: not), as strapnav tune does")
         alt_ref = meta.get("gps_alt_ref", g.alt_ref)
         lines.append(f"  altitude reference (alt_m in the output): {alt_ref}")
     if log.reference:

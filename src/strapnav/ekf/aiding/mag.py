@@ -41,7 +41,7 @@ deg of the expected field).
   a parameter pair (``mag.soft_iron_half_diff``, ``mag.soft_iron_xy``;
   :func:`soft_iron_matrix`) that every sample is corrected by before either source
   takes it (:func:`remove_soft_iron`), in replay and live alike. It is fitted offline
-  from a log (:mod:`strapnav.tuning.magcal`: ``strapnav tune``, ``replay --mag-cal``).
+  from a log (:mod:`strapnav.tuning.magcal`: ``strapnav tune``, and ``replay`` by default).
   The common scale and the body-z terms are not: in near-level flight they do not
   turn the heading, and the earth-field and bias states take them up. What the
   parameters leave (and the rest of the soft iron) is in ``mag.field_sigma``.
