@@ -43,36 +43,6 @@ def quad_form(y: np.ndarray, A: np.ndarray) -> float:
 
 
 @jit
-def _times_ht(A: np.ndarray, H: np.ndarray) -> np.ndarray:
-    """A @ H^T for an N_ERROR x N_ERROR ``A`` and a sparse (m, N_ERROR) ``H``, over H's
-    non-zeros only."""
-    m = H.shape[0]
-    n = A.shape[0]
-    out = np.zeros((n, m))
-    for a in range(m):
-        for k in range(n):
-            hk = H[a, k]
-            if hk != 0.0:
-                for i in range(n):
-                    out[i, a] += A[i, k] * hk
-    return out
-
-
-@jit
-def _times_small(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """(n, m) @ (m, m) written out: m <= 3, where loops beat a BLAS call."""
-    m = B.shape[0]
-    out = np.zeros((A.shape[0], m))
-    for i in range(A.shape[0]):
-        for a in range(m):
-            v = 0.0
-            for b in range(m):
-                v += A[i, b] * B[b, a]
-            out[i, a] = v
-    return out
-
-
-@jit
 def kalman_update(
     x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float,
     hold_tilt: bool = False,
@@ -90,57 +60,65 @@ def kalman_update(
     """
     n = P.shape[0]
     m = y.shape[0]
-    PHt = _times_ht(P, H)
+    # H P (m x n), over H's non-zeros, a row of P at a time (P symmetric: (P H^T)^T)
+    HP = np.zeros((m, n))
+    for a in range(m):
+        for k in range(n):
+            hk = H[a, k]
+            if hk != 0.0:
+                for j in range(n):
+                    HP[a, j] += hk * P[k, j]
+    # S = H P H^T + R, symmetrised
     S = np.empty((m, m))
     for a in range(m):
-        for b in range(m):
-            v = R[a, b]
+        for b in range(a, m):
+            v1, v2 = 0.0, 0.0
             for k in range(n):
-                v += H[a, k] * PHt[k, b]
+                v1 += HP[a, k] * H[b, k]
+                v2 += HP[b, k] * H[a, k]
+            v = 0.5 * (v1 + v2) + 0.5 * (R[a, b] + R[b, a])
             S[a, b] = v
-    S = 0.5 * (S + S.T)
+            S[b, a] = v
     Si = inv_small(S)
     nis = quad_form(y, Si)
-    K = _times_small(PHt, Si)
+    # the gain, transposed: K^T = S^-1 H P (m x n)
+    Kt = np.zeros((m, n))
+    for a in range(m):
+        for b in range(m):
+            sab = Si[a, b]
+            for j in range(n):
+                Kt[a, j] += sab * HP[b, j]
     if not (nis <= gate):  # also rejects NaN
-        return nis, False, S, K
+        return nis, False, S, np.ascontiguousarray(Kt.T)
     if hold_tilt:
         for a in range(m):
-            K[E_ROLL, a] = 0.0
-            K[E_PITCH, a] = 0.0
+            Kt[a, E_ROLL] = 0.0
+            Kt[a, E_PITCH] = 0.0
     dx = np.zeros(n)
-    for i in range(n):
-        v = 0.0
-        for a in range(m):
-            v += K[i, a] * y[a]
-        dx[i] = v
+    for a in range(m):
+        ya = y[a]
+        for i in range(n):
+            dx[i] += Kt[a, i] * ya
     boxplus(x, dx)
     # Joseph form (I - K H) P (I - K H)^T + K R K^T, in one O(n^2 m) pass. With
-    # M = P - K H P (H P = (P H^T)^T, P symmetric) it is M - (M H^T) K^T + K R K^T, and
-    # M H^T = P H^T - K (S - R), so entry (i, j) is P_ij - sum_a K_ia (P H^T)_ja + G_ia K_ja
-    # with G = P H^T - K S: zero for the exact gain P H^T S^-1, so G carries what
-    # rounding in K leaves (what the Joseph form guards against).
-    # (the sums run over a in the same order as written above; the loops are arranged
-    # so that the innermost one runs along a row of P, with K and P H^T transposed)
-    G = np.empty((n, m))
-    Kt = np.empty((m, n))
-    PHtt = np.empty((m, n))
-    for i in range(n):
-        for a in range(m):
-            v = PHt[i, a]
+    # M = P - K H P it is M - (M H^T) K^T + K R K^T, and M H^T = P H^T - K (S - R), so
+    # entry (i, j) is P_ij - sum_a K_ia (H P)_aj + G_ia K_ja with G = P H^T - K S: zero
+    # for the exact gain P H^T S^-1, so G carries what rounding in K leaves (what the
+    # Joseph form guards against). Everything is held transposed (m x n), so that the
+    # innermost loop runs along a row of P.
+    Gt = np.empty((m, n))
+    for a in range(m):
+        for i in range(n):
+            v = HP[a, i]
             for b in range(m):
-                v -= K[i, b] * S[b, a]
-            G[i, a] = v
-            Kt[a, i] = K[i, a]
-            PHtt[a, i] = PHt[i, a]
+                v -= S[a, b] * Kt[b, i]
+            Gt[a, i] = v
     for i in range(n):
         for a in range(m):
-            kia, gia = K[i, a], G[i, a]
+            kia, gia = Kt[a, i], Gt[a, i]
             for j in range(i, n):
-                P[i, j] -= kia * PHtt[a, j] + gia * Kt[a, j]
+                P[i, j] -= kia * HP[a, j] + gia * Kt[a, j]
     for i in range(n):
         for j in range(i):
             P[i, j] = P[j, i]
-    return nis, True, S, K
-
-
+    return nis, True, S, np.ascontiguousarray(Kt.T)

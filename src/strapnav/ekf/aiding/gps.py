@@ -197,14 +197,22 @@ def position_model(x: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray) -> tuple
     hence H_pos = R_n/e(ref) R_n/e(x)^T; H for the GPS error state is the identity.
     """
     pe = geodetic_to_ecef(x[I_LAT], x[I_LON], x[I_H])
-    z = c_ref @ (pe - ref_e)
+    cne = C_n_e(x[I_LAT], x[I_LON])
+    z = np.empty(3)
     h = np.zeros((M_MAX, N_ERROR))
-    hp = c_ref @ C_n_e(x[I_LAT], x[I_LON]).T
+    # the 3x3 products written out: compiled, a matrix product here is a BLAS call that
+    # cost more than the rest of the update
     for i in range(3):
-        z[i] += x[I_GB0 + i]
+        v = x[I_GB0 + i]
+        for k in range(3):
+            v += c_ref[i, k] * (pe[k] - ref_e[k])
+        z[i] = v
         h[i, E_GB0 + i] = 1.0
         for j in range(3):
-            h[i, E_POS0 + j] = hp[i, j]
+            v = 0.0
+            for k in range(3):
+                v += c_ref[i, k] * cne[j, k]
+            h[i, E_POS0 + j] = v
     return z, h
 
 
