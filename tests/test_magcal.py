@@ -234,8 +234,9 @@ def test_the_fits_sigma_covers_a_correlated_compass_error(soft: tuple | None) ->
 
 
 def test_replay_says_it_takes_a_params_files_soft_iron_out(tmp_path) -> None:  # noqa: ANN001
-    """The offline commands fit the soft iron by default; a params file's soft iron is
-    used as it is unless ``--mag-cal`` asks for this log's; ``--no-mag-cal`` fits none."""
+    """The offline commands fit the soft iron by default; a params file that sets the
+    soft iron is used as it is unless ``--mag-cal`` asks for this log's; ``--no-mag-cal``
+    fits none."""
     from conftest import ROOT
 
     demo = str(ROOT / "data" / "demo.tlog")
@@ -256,6 +257,14 @@ def test_replay_says_it_takes_a_params_files_soft_iron_out(tmp_path) -> None:  #
     res = run_cli_in_process("replay", demo, "--no-mag-cal", "--rate", "2", "-o", str(tmp_path / "o4.csv"))
     assert res.returncode == 0, res.stderr
     assert "soft iron" not in res.stderr and "fitting the magnetometer" not in res.stderr
+    # a params file that sets it to zero (as tune writes one where the logs do not
+    # determine it) is the user's choice too
+    zero = tmp_path / "zero.toml"
+    zero.write_text("[mag]\nsoft_iron_half_diff = 0.0\nsoft_iron_xy = 0.0\n")
+    res = run_cli_in_process("replay", demo, "--params", str(zero), "--rate", "2", "-o", str(tmp_path / "o5.csv"))
+    assert res.returncode == 0, res.stderr
+    assert "fitting the magnetometer" not in res.stderr
+    assert "no soft iron (the params file sets none; --mag-cal fits this log's)" in res.stderr
 
 
 def test_the_default_fit_is_skipped_where_it_cannot_apply() -> None:

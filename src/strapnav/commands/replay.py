@@ -98,6 +98,11 @@ def load_params(args: argparse.Namespace, delay_from_log: bool = False,
     from ..params import FilterParams
 
     params = FilterParams.load(params_path(args.params)) if args.params else FilterParams()
+    if args.params and getattr(args, "mag_cal", None) is None and _sets_soft_iron(params_path(args.params)):
+        # a params file that sets the soft iron (as every file tune writes does, zero
+        # where the logs did not determine it) is used as it is: --mag-cal refits
+        args.mag_cal = False
+        args.soft_iron_from_params = True
     if args.no_mag:
         params.mag.use = False
     if args.no_baro:
@@ -120,6 +125,18 @@ def load_params(args: argparse.Namespace, delay_from_log: bool = False,
     if not (0.0 < args.rate <= 1000.0):
         raise InputError(f"--rate must be within (0, 1000] Hz, got {args.rate}")
     return params.validate()
+
+
+def _sets_soft_iron(path: Path) -> bool:
+    """The TOML params file (already read once) sets ``mag.soft_iron_half_diff`` or
+    ``mag.soft_iron_xy``."""
+    import tomllib
+
+    try:
+        mag = tomllib.loads(Path(path).read_text()).get("mag", {})
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return False
+    return isinstance(mag, dict) and bool({"soft_iron_half_diff", "soft_iron_xy"} & mag.keys())
 
 
 def fit_gps_delay(log, params, quiet: bool = False):  # noqa: ANN001, ANN201 - SensorLog, FilterParams
@@ -161,6 +178,8 @@ def soft_iron_step(args: argparse.Namespace, log, params):  # noqa: ANN001, ANN2
         return fit_mag_cal(log, params, args.quiet, "--mag-cal" if choice else "--no-mag-cal to skip")
     if log.mag is not None and (si := soft_iron_note(params)):
         note(si, args.quiet)
+    elif log.mag is not None and params.mag.use and getattr(args, "soft_iron_from_params", False):
+        note("magnetometer: no soft iron (the params file sets none; --mag-cal fits this log's)", args.quiet)
     return params
 
 
