@@ -156,6 +156,28 @@ def test_pooled_over_logs() -> None:
     assert not pooled([_f(0.0, 0.0, 0.1, det=False)]).determined
 
 
+def test_a_fit_that_cannot_tell_a_soft_iron_from_none_applies_none() -> None:
+    """Determined terms are applied only when their chi-square against zero is over the
+    95 % point of chi-square(2) (5.99): 2.5 sigma on one axis (6.25) passes, 2.4 (5.76)
+    does not, 2 sigma on both (8) passes, 1.5 and 1 sigma (3.25) does not. A determined
+    fit that does not replaces a soft iron the params held with none; an undetermined
+    one keeps it."""
+    held = FilterParams()
+    held.mag.soft_iron_half_diff, held.mag.soft_iron_xy = 0.05, -0.02
+    weak = _f(0.015, 0.01, 0.01)
+    assert weak.determined and not weak.significant and weak.chi2 == pytest.approx(3.25)
+    assert "none applied (chi-square 3.2 against none, under 5.99)" in weak.message
+    out = weak.apply(held)
+    assert out.mag.soft_iron_half_diff == 0.0 and out.mag.soft_iron_xy == 0.0
+    for d, e, sd in ((0.025, 0.0, 0.01), (0.02, 0.02, 0.01)):
+        fit = _f(d, e, sd)
+        assert fit.significant and fit.message.endswith("applied")
+        assert fit.apply(held).mag.soft_iron_half_diff == d and fit.apply(held).mag.soft_iron_xy == e
+    assert not _f(0.024, 0.0, 0.01).significant
+    und = _f(0.05, 0.05, 0.05, det=False)
+    assert not und.significant and und.apply(held).mag.soft_iron_half_diff == 0.05
+
+
 def test_no_magnetometer_is_not_fitted() -> None:
     res = simulate("multirotor", seed=0, duration_s=30.0, with_mag=False)
     fit = fit_soft_iron(res.log)

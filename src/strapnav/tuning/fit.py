@@ -581,7 +581,7 @@ class TuneResult:
                        f"{1e3 * self.mag_lag[1]:.1f} ms: the 3-axis innovations against the body rate)")
         si = self.soft_iron
         if si is not None:
-            if si.determined:
+            if si.significant:
                 # the name is one character longer than the column: the start value one shorter
                 out.append(f"  {'mag.soft_iron_half_diff':23s} {self.start.mag.soft_iron_half_diff:10.4g} -> "
                            f"{fitted.mag.soft_iron_half_diff:11.4g} {'':16s} (1-sigma {si.sd_half_diff:.4f}: "
@@ -589,7 +589,8 @@ class TuneResult:
                 out.append(f"  {'mag.soft_iron_xy':22s} {self.start.mag.soft_iron_xy:11.4g} -> "
                            f"{fitted.mag.soft_iron_xy:11.4g} {'':16s} (1-sigma {si.sd_xy:.4f})")
             else:
-                out.append(f"  mag.soft_iron_*: kept ({si.message.removeprefix('soft iron: ')})")
+                done = "set to 0" if si.determined else "kept"
+                out.append(f"  mag.soft_iron_*: {done} ({si.message.removeprefix('soft iron: ')})")
         if self.motion == "zero":
             out.append("  imu.accel_motion, imu.gyro_motion set to 0: the noise densities above are the "
                        "effective ones at these logs' IMU rates")
@@ -1157,7 +1158,7 @@ def tune(
                 say(f"{Path(str(name_i.get('path', 'log'))).name}: {f.message}")
             out = soft_iron.apply(out)
             say(("mag.soft_iron_*: " + soft_iron.message.removeprefix("soft iron: ")) if len(per_log) > 1
-                else f"mag.soft_iron_*: {'set' if soft_iron.determined else 'kept'}")
+                else f"mag.soft_iron_*: {'set' if soft_iron.significant else 'set to 0' if soft_iron.determined else 'kept'}")
         out = out.validate()
         nll_end = fit.nll(fit_view(out, "hold"))
         at_bound = tuple(n for n in names if n not in held and (

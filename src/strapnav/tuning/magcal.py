@@ -29,8 +29,10 @@ them from the field's strength and inclination or from ``b_z``).
    lag-one autocorrelation rho at the thinned rate by ``(1 + rho) / (1 - rho)``
    (errors that persist from one sample to the next carry less information).
 5. The terms are **determined** when both 1-sigma are at most ``max_sigma`` (default
-   :data:`MAX_SIGMA`: a heading effect of 1.1 deg at 1-sigma); only then does
-   :meth:`SoftIronFit.apply` set them.
+   :data:`MAX_SIGMA`: a heading effect of 1.1 deg at 1-sigma), and **significant**
+   when they also tell a soft iron from none (:data:`SIGNIFICANCE`).
+   :meth:`SoftIronFit.apply` sets them only when significant, and sets 0 when they are
+   determined but not significant.
 
 Two passes recover the simulator's soft iron within 0.003 (``tests/test_magcal.py``).
 """
@@ -43,6 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..ekf.gates import chi2_ppf
 from ..errors import NoUsableData
 from ..params import MAX_SOFT_IRON, FilterParams
 from ..sensors import SensorLog
@@ -65,6 +68,12 @@ MIN_SAMPLES = 30
 FIELD_RATIO = (0.5, 2.0)
 #: fits, each against a reference replayed with the previous one's terms
 ITERATIONS = 2
+#: a determined fit is applied only when it tells a soft iron from none: the two terms'
+#: chi-square against zero, (half_diff / sd)^2 + (xy / sd)^2, above the 95 % point of
+#: chi-square with 2 dof (5.99). Below it the log says "none" as well as it says
+#: anything, and the terms are set to 0 (DKLA's -0.003 / -0.003 at 1-sigma 0.007,
+#: PX4T's -0.020 / +0.016 at 0.019)
+SIGNIFICANCE = 0.95
 #: the most memory the smoothed reference may record; a longer log is fitted against
 #: the forward (filtered) solution instead (about 7 min of a log with a 10 Hz compass
 #: and 5 Hz GPS: 15.4 kB per smoother epoch, see strapnav.ekf.smoother). The fit runs
@@ -89,12 +98,25 @@ class SoftIronFit:
     #: within :data:`REFERENCE_MAX_BYTES`
     reference: str = "smoothed"
 
+    @property
+    def chi2(self) -> float:
+        """The two terms' chi-square against no soft iron (their 1-sigma taken as
+        independent); NaN when nothing was fitted."""
+        return (self.half_diff / self.sd_half_diff) ** 2 + (self.xy / self.sd_xy) ** 2
+
+    @property
+    def significant(self) -> bool:
+        """Determined, and distinguishable from no soft iron (:data:`SIGNIFICANCE`)."""
+        return self.determined and bool(self.chi2 > chi2_ppf(SIGNIFICANCE, 2))
+
     def apply(self, params: FilterParams) -> FilterParams:
-        """A copy of ``params`` with the fitted terms when determined, else as it is."""
+        """A copy of ``params`` with the fitted terms when they are significant, with no
+        soft iron when the fit is determined but tells none, else as it is."""
         out = copy.deepcopy(params)
         if self.determined:
-            out.mag.soft_iron_half_diff = round(self.half_diff, 5)
-            out.mag.soft_iron_xy = round(self.xy, 5)
+            sig = self.significant
+            out.mag.soft_iron_half_diff = round(self.half_diff, 5) if sig else 0.0
+            out.mag.soft_iron_xy = round(self.xy, 5) if sig else 0.0
         return out
 
     @property
@@ -108,8 +130,11 @@ class SoftIronFit:
                + ("" if self.reference == "smoothed" else
                   f", against the forward solution (the log is too long to smooth within "
                   f"{REFERENCE_MAX_BYTES / 2**20:g} MiB)"))
-        if self.determined:
+        if self.significant:
             return f"soft iron: {fig}; applied"
+        if self.determined:
+            return (f"soft iron: {fig}; none applied (chi-square {self.chi2:.1f} against none, under "
+                    f"{chi2_ppf(SIGNIFICANCE, 2):.2f})")
         return f"soft iron: {fig}; not determined ({self.reason}), left at 0"
 
 
