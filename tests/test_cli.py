@@ -148,7 +148,8 @@ def test_output_plot_and_rate(tmp_path: Path, demo_log, monkeypatch: pytest.Monk
     out = tmp_path / "sub" / "out.csv"
     png = tmp_path / "p.png"
     monkeypatch.chdir(tmp_path)
-    res = run_cli_in_process("replay", str(DEMO), "-o", str(out), "--plot", str(png), "--rate", "10", "-q")
+    res = run_cli_in_process("replay", str(DEMO), "-o", str(out), "--plot", str(png), "--rate", "10", "-q",
+                             "--no-mag-cal")  # the soft-iron fit has its own tests (test_magcal.py)
     assert res.returncode == 0, res.stderr
     assert res.stderr.strip() == ""  # --quiet
     assert out.is_file() and str(out) in res.stdout

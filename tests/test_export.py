@@ -28,7 +28,9 @@ def exported(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
 
     log = shared_log(LOG)
     d = tmp_path_factory.mktemp("export")
-    rc = main(["export", str(log), "--kml", str(d / "t.kml"), "--gpx", str(d / "t.gpx"), "--rate", "2", "-q"])
+    # --no-mag-cal: the soft-iron fit before the run has its own tests (test_magcal.py)
+    rc = main(["export", str(log), "--kml", str(d / "t.kml"), "--gpx", str(d / "t.gpx"), "--rate", "2", "-q",
+               "--no-mag-cal"])
     assert rc == 0
     import strapnav
 

@@ -93,6 +93,6 @@ def test_erle_copter_receiver(tmp_path) -> None:  # noqa: ANN001
     dkla = open_log(shared_log("DKLA_log171.bin"), quiet=True)
     assert log_down_bias(dkla, FilterParams()) is None  # -1.7 cm/s: under the 3 cm/s
     res = run_cli_in_process("replay", str(shared_log("ERLE_pxf_copter_5-12-2014_218.BIN")), "-o",
-                             str(tmp_path / "erle.csv"), "--rate", "1")
+                             str(tmp_path / "erle.csv"), "--rate", "1", "--no-mag-cal")
     assert res.returncode == 0, res.stderr
     assert "GPS down velocity: a bias of +7.3 cm/s removed" in res.stderr

@@ -62,7 +62,8 @@ def test_an_absent_compass_is_one_line_and_nothing_is_written(command: str, tmp_
 
 def test_replay_says_which_compass(tmp_path) -> None:  # noqa: ANN001
     path = shared_log("ALD_log_0036_mechanical_failure.bin")
-    r = run_cli_in_process("replay", str(path), "--mag", "1", "--rate", "1", "-o", str(tmp_path / "a.csv"))
+    r = run_cli_in_process("replay", str(path), "--mag", "1", "--rate", "1", "-o", str(tmp_path / "a.csv"),
+                           "--no-mag-cal")
     assert r.returncode == 0, r.stderr
     assert "magnetometer 1: DataFlash MAG2" in r.stderr
 

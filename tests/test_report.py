@@ -48,7 +48,8 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from strapnav.cli import main
 
     out = tmp_path_factory.mktemp("report") / "dkla.html"
-    assert main(["report", str(shared_log(LOG)), "-o", str(out), "--rate", "2", "-q"]) == 0
+    # --no-mag-cal: the soft-iron fit before the run has its own tests (test_magcal.py)
+    assert main(["report", str(shared_log(LOG)), "-o", str(out), "--rate", "2", "-q", "--no-mag-cal"]) == 0
     return out
 
 
