@@ -56,8 +56,8 @@ def add_filter_arguments(p: argparse.ArgumentParser) -> None:
     cal = p.add_mutually_exclusive_group()
     cal.add_argument("--mag-cal", dest="mag_cal", action="store_const", const=True, default=None,
                      help="replay, report, export and batch (their default): fit the magnetometer's horizontal "
-                          "soft iron to the log before the run (two smoothed filter runs) and use it when the "
-                          "log determines it; given, it also replaces a soft iron the --params file holds; "
+                          "soft iron to the log before the run (two smoothed filter runs) and use it where the "
+                          "log tells one from none; given, it also replaces a soft iron the --params file holds; "
                           "tune fits it too and writes it to its params file")
     cal.add_argument("--no-mag-cal", dest="mag_cal", action="store_const", const=False,
                      help="do not fit the soft iron: use the --params file's (default none)")
