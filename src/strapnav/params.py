@@ -364,18 +364,23 @@ class FilterParams:
     def from_dict(cls, data: dict[str, Any], where: str = "params") -> FilterParams:
         return _merge(cls(), data, where)
 
-    @classmethod
-    def load(cls, path: str | Path) -> FilterParams:
+    @staticmethod
+    def read(path: str | Path) -> dict[str, Any]:
+        """A params file's TOML as it is written (what it sets, before the defaults fill
+        in the rest); a one-line :class:`InputError` when it cannot be read."""
         p = Path(path)
         try:
-            data = tomllib.loads(p.read_text())
+            return tomllib.loads(p.read_text())
         except FileNotFoundError:
             raise InputError(f"{p}: params file not found") from None
         except (OSError, UnicodeDecodeError) as exc:
             raise InputError(f"{p}: cannot read params file ({exc})") from None
         except tomllib.TOMLDecodeError as exc:
             raise InputError(f"{p}: not valid TOML ({exc})") from None
-        return cls.from_dict(data, where=str(p))
+
+    @classmethod
+    def load(cls, path: str | Path) -> FilterParams:
+        return cls.from_dict(cls.read(path), where=str(Path(path)))
 
     def validate(self, where: str = "params") -> FilterParams:
         _validate(self, where)

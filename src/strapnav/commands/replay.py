@@ -97,12 +97,18 @@ def load_params(args: argparse.Namespace, delay_from_log: bool = False,
     per log)."""
     from ..params import FilterParams
 
-    params = FilterParams.load(params_path(args.params)) if args.params else FilterParams()
-    if args.params and getattr(args, "mag_cal", None) is None and _sets_soft_iron(params_path(args.params)):
-        # a params file that sets the soft iron (as every file tune writes does, zero
-        # where the logs did not determine it) is used as it is: --mag-cal refits
-        args.mag_cal = False
-        args.soft_iron_from_params = True
+    params = FilterParams()
+    if args.params:
+        path = params_path(args.params)
+        written = FilterParams.read(path)
+        params = FilterParams.from_dict(written, where=str(path))
+        mag = written.get("mag")
+        if (getattr(args, "mag_cal", None) is None and isinstance(mag, dict)
+                and {"soft_iron_half_diff", "soft_iron_xy"} & mag.keys()):
+            # a params file that sets the soft iron (as every file tune writes does, zero
+            # where the logs did not determine it) is used as it is: --mag-cal refits
+            args.mag_cal = False
+            args.soft_iron_from_params = True
     if args.no_mag:
         params.mag.use = False
     if args.no_baro:
@@ -127,18 +133,6 @@ def load_params(args: argparse.Namespace, delay_from_log: bool = False,
     return params.validate()
 
 
-def _sets_soft_iron(path: Path) -> bool:
-    """The TOML params file (already read once) sets ``mag.soft_iron_half_diff`` or
-    ``mag.soft_iron_xy``."""
-    import tomllib
-
-    try:
-        mag = tomllib.loads(Path(path).read_text()).get("mag", {})
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
-        return False
-    return isinstance(mag, dict) and bool({"soft_iron_half_diff", "soft_iron_xy"} & mag.keys())
-
-
 def fit_gps_delay(log, params, quiet: bool = False):  # noqa: ANN001, ANN201 - SensorLog, FilterParams
     """``--gps-delay auto``: ``params`` with the delay :func:`strapnav.tuning.fit.choose_gps_delay`
     picks for this log (its innovations' fit, or the configured one when the log does not
@@ -156,8 +150,9 @@ def fit_gps_delay(log, params, quiet: bool = False):  # noqa: ANN001, ANN201 - S
 
 def fit_mag_cal(log, params, quiet: bool = False, option: str = "--mag-cal"):  # noqa: ANN001, ANN201
     """``--mag-cal``: ``params`` (FilterParams) with the horizontal soft iron
-    :func:`strapnav.tuning.magcal.fit_soft_iron` fits to this log (SensorLog) when the
-    log determines it (else as they are); one line on stderr says which."""
+    :func:`strapnav.tuning.magcal.fit_soft_iron` fits to this log (SensorLog), as
+    :meth:`~strapnav.tuning.magcal.SoftIronFit.apply` takes it; one line on stderr says
+    what the fit found."""
     from ..progress import note
     from ..tuning.magcal import fit_soft_iron
 

@@ -492,13 +492,12 @@ def _a_pattern() -> tuple[np.ndarray, np.ndarray]:
 
 
 A_ROWS, A_COLS = _a_pattern()
-#: the rows of A with non-zeros, and each non-zero's slot among them
+#: the rows of A with non-zeros, and the slot of each among them (-1: a row without)
 A_ACTIVE = np.unique(A_ROWS)
-A_SLOT = np.searchsorted(A_ACTIVE, A_ROWS).astype(np.int64)
 A_SLOT_OF_ROW = np.full(N_ERROR, -1, dtype=np.int64)
 A_SLOT_OF_ROW[A_ACTIVE] = np.arange(A_ACTIVE.shape[0])
 #: where each active row's non-zeros start in the (row-major) pattern, and one past the end
-A_ROW_START = np.searchsorted(A_SLOT, np.arange(A_ACTIVE.shape[0] + 1)).astype(np.int64)
+A_ROW_START = np.searchsorted(A_ROWS, np.append(A_ACTIVE, N_ERROR)).astype(np.int64)
 
 
 @jit

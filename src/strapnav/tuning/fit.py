@@ -589,8 +589,7 @@ class TuneResult:
                 out.append(f"  {'mag.soft_iron_xy':22s} {self.start.mag.soft_iron_xy:11.4g} -> "
                            f"{fitted.mag.soft_iron_xy:11.4g} {'':16s} (1-sigma {si.sd_xy:.4f})")
             else:
-                done = "set to 0" if si.determined else "kept"
-                out.append(f"  mag.soft_iron_*: {done} ({si.message.removeprefix('soft iron: ')})")
+                out.append(f"  mag.soft_iron_*: {si.action} ({si.message.removeprefix('soft iron: ')})")
         if self.motion == "zero":
             out.append("  imu.accel_motion, imu.gyro_motion set to 0: the noise densities above are the "
                        "effective ones at these logs' IMU rates")
@@ -1158,7 +1157,7 @@ def tune(
                 say(f"{Path(str(name_i.get('path', 'log'))).name}: {f.message}")
             out = soft_iron.apply(out)
             say(("mag.soft_iron_*: " + soft_iron.message.removeprefix("soft iron: ")) if len(per_log) > 1
-                else f"mag.soft_iron_*: {'set' if soft_iron.significant else 'set to 0' if soft_iron.determined else 'kept'}")
+                else f"mag.soft_iron_*: {soft_iron.action}")
         out = out.validate()
         nll_end = fit.nll(fit_view(out, "hold"))
         at_bound = tuple(n for n in names if n not in held and (

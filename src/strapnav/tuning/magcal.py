@@ -109,6 +109,12 @@ class SoftIronFit:
         """Determined, and distinguishable from no soft iron (:data:`SIGNIFICANCE`)."""
         return self.determined and bool(self.chi2 > chi2_ppf(SIGNIFICANCE, 2))
 
+    @property
+    def action(self) -> str:
+        """What :meth:`apply` does with it: "set", "set to 0" (determined, not
+        significant) or "kept" (not determined: the params stay as they are)."""
+        return "set" if self.significant else "set to 0" if self.determined else "kept"
+
     def apply(self, params: FilterParams) -> FilterParams:
         """A copy of ``params`` with the fitted terms when they are significant, with no
         soft iron when the fit is determined but tells none, else as it is."""
