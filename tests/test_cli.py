@@ -366,3 +366,24 @@ def test_installed_entry_point() -> None:
     res = subprocess.run([exe, "--help"], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0
     assert "replay" in res.stdout
+
+
+@pytest.mark.parametrize("command", ["replay", "info", "report", "export", "tune", "allan"])
+def test_every_log_command_names_every_format_it_reads(command: str) -> None:
+    """The LOG help of each command that reads a log names the four formats
+    ``strapnav.io.open_log`` recognises (the legacy .px4log was missing from some), and a
+    file of none of them is refused naming them too (below)."""
+    res = run_cli_in_process(command, "--help")
+    assert res.returncode == 0
+    text = " ".join(res.stdout.split())  # argparse wraps the help
+    for ext in (".bin", ".tlog", ".ulg", ".px4log"):
+        assert ext in text, f"{command} --help does not name {ext}"
+
+
+def test_an_unknown_format_is_refused_naming_the_four(tmp_path: Path) -> None:
+    p = tmp_path / "flight.dat"
+    p.write_bytes(b"\x00" * 4096)
+    res = run_cli_in_process("info", str(p))
+    assert_one_line_error(res, p.name)
+    for ext in (".bin", ".tlog", ".ulg", ".px4log"):
+        assert ext in res.stderr

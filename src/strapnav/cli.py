@@ -22,7 +22,7 @@ COMMANDS = ("replay", "info", "report", "export", "batch", "sim", "live", "strea
 
 
 DESCRIPTION = (
-    "Reprocess ArduPilot DataFlash (.bin), MAVLink telemetry (.tlog) and PX4 (.ulg) logs, or a "
+    "Reprocess ArduPilot DataFlash (.bin), MAVLink telemetry (.tlog), PX4 (.ulg) and legacy PX4 (.px4log) logs, or a "
     "live MAVLink link, with a GPS/IMU strapdown navigation filter: a trajectory with 1-sigma "
     "uncertainties, side by side with the autopilot's own estimate."
 )

@@ -13,7 +13,7 @@ from ..errors import InputError
 def add_solve_arguments(p: argparse.ArgumentParser, rate: float) -> None:
     from .replay import add_filter_arguments, add_instance_arguments
 
-    p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog or PX4 .ulg")
+    p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog, PX4 .ulg or legacy PX4 .px4log")
     add_instance_arguments(p)
     p.add_argument("--smooth", action="store_true", help="use the Rauch-Tung-Striebel smoothed solution")
     add_filter_arguments(p)

@@ -46,7 +46,7 @@ def detect_format(path: str | Path) -> str:
         return "tlog"
     ext = p.suffix.lower()
     hint = {".bin": "DataFlash", ".tlog": "tlog", ".ulg": "ULog", ".px4log": "PX4 sdlog2"}.get(ext)
-    what = f"does not look like a {hint} file" if hint else "is not a DataFlash .bin, MAVLink .tlog or PX4 .ulg file"
+    what = f"does not look like a {hint} file" if hint else "is not a DataFlash .bin, MAVLink .tlog, PX4 .ulg or .px4log file"
     raise InputError(f"{p}: {what} (unrecognised content at byte 0)")
 
 
