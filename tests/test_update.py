@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from strapnav.ekf.state import E_PITCH, E_ROLL, E_VEL, I_LAT, I_VN, N_ERROR, N_NOMINAL
+from strapnav.ekf.state import E_PITCH, E_ROLL, E_VEL, E_YAW, I_LAT, I_VN, I_YAW, N_ERROR, N_NOMINAL
 from strapnav.ekf.update import kalman_update
 
 
@@ -68,3 +68,22 @@ def test_a_gated_update_changes_nothing_and_held_tilt_is_not_moved() -> None:
     K_want[[E_ROLL, E_PITCH]] = 0.0
     assert np.all(K[[E_ROLL, E_PITCH]] == 0.0)
     np.testing.assert_allclose(P2, _joseph(P0, H, R, K_want), rtol=1e-10, atol=1e-12)
+
+
+def test_held_yaw_is_not_moved_and_its_covariance_is_the_joseph_form_of_that_gain() -> None:
+    """``hold_yaw`` (a start without a heading, strapnav.ekf.aiding.holds_yaw): the yaw gain
+    row is zero, the yaw stays where it was, and P is the exact covariance of the gain
+    used, so the yaw variance can only stay or grow, never fall."""
+    rng = np.random.default_rng(4)
+    for sparse in (True, False):
+        x, P0, y, H, R = _problem(rng, 3, sparse)
+        H[:, E_YAW] = rng.normal(0, 1, 3)  # the update would read the yaw
+        x1, P1 = x.copy(), P0.copy()
+        _, acc, _, K = kalman_update(x1, P1, y, H, R, 1e9, False, True)
+        assert acc
+        K_want = P0 @ H.T @ np.linalg.inv(H @ P0 @ H.T + R)
+        assert abs(K_want[E_YAW]).max() > 1e-3  # unheld, the yaw would move
+        K_want[E_YAW] = 0.0
+        assert np.all(K[E_YAW] == 0.0) and x1[I_YAW] == x[I_YAW]
+        np.testing.assert_allclose(P1, _joseph(P0, H, R, K_want), rtol=1e-10, atol=1e-12)
+        assert P1[E_YAW, E_YAW] >= P0[E_YAW, E_YAW] - 1e-12

@@ -770,7 +770,7 @@ def fuse(
     y = aiding.residual(kind, z, zp, m)
     x_before = x[:N_POSVEL].copy()
     nis, acc, S, _ = kalman_update(x, P, y, np.ascontiguousarray(H[:m]), np.ascontiguousarray(R[:m, :m]), gate,
-                                   aiding.holds_tilt(kind, aux))
+                                   aiding.holds_tilt(kind, aux), aiding.holds_yaw(kind, P))
     reset = aiding.after(kind, acc, x, P, z, z_in, r_in, dim, t_s, aux, p, ref_e, c_ref)
     f = int(w[W_FLAGS])
     moved = False

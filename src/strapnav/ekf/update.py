@@ -6,7 +6,7 @@ import numpy as np
 
 from ._jit import jit, jit_inline
 from .model import boxplus
-from .state import E_PITCH, E_ROLL
+from .state import E_PITCH, E_ROLL, E_YAW
 
 
 @jit
@@ -45,7 +45,7 @@ def quad_form(y: np.ndarray, A: np.ndarray) -> float:
 @jit
 def kalman_update(
     x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float,
-    hold_tilt: bool = False,
+    hold_tilt: bool = False, hold_yaw: bool = False,
 ) -> tuple[float, bool, np.ndarray, np.ndarray]:
     """Chi-square-gated EKF update in error-state form.
 
@@ -56,7 +56,7 @@ def kalman_update(
     ``hold_tilt``: roll and pitch are "consider" states of this update (Schmidt): their
     gain rows are zero, so the measurement does not move them, while H still carries
     their uncertainty into S. The Joseph form is the exact covariance for any gain, so
-    P stays consistent.
+    P stays consistent. ``hold_yaw``: the yaw likewise.
     """
     n = P.shape[0]
     m = y.shape[0]
@@ -94,6 +94,9 @@ def kalman_update(
         for a in range(m):
             Kt[a, E_ROLL] = 0.0
             Kt[a, E_PITCH] = 0.0
+    if hold_yaw:
+        for a in range(m):
+            Kt[a, E_YAW] = 0.0
     dx = np.zeros(n)
     for a in range(m):
         ya = y[a]

@@ -27,6 +27,7 @@ from ...sensors import SensorLog
 from .._jit import jit
 from ..events import Events, Origin
 from ..state import (
+    E_YAW,
     K_BARO,
     K_GPS_POS,
     K_GPS_VEL,
@@ -39,6 +40,9 @@ from ..state import (
 )
 from . import baro, gps, level, mag, side, zaru
 from .record import blank
+
+#: :func:`holds_yaw`: a yaw 1-sigma above this is unknown to the update [rad]
+YAW_UNKNOWN_SIGMA = 0.8
 
 
 @dataclass(frozen=True)
@@ -152,6 +156,22 @@ def holds_tilt(kind: int, aux: np.ndarray) -> bool:
     if kind == K_MAG3:
         return mag.holds_tilt(aux)
     return False
+
+
+@jit
+def holds_yaw(kind: int, P: np.ndarray) -> bool:
+    """Does this update leave the yaw alone (a consider state of the update, as the tilt
+    above)? Yes for every source but the magnetometer while the yaw 1-sigma is above
+    ``YAW_UNKNOWN_SIGMA``, i.e. after a start without any heading (``yaw_source``
+    "none": 1-sigma 90 deg). The error-state model is linear in the yaw error, so with an
+    error that may be anything it has no business reading the yaw from a GPS or baro
+    update: what it read was the accelerometer noise in the covariance step's
+    specific force (ASCEND_test.ulg without its compass, a vertical climb: the yaw
+    1-sigma fell from 90 to 3 deg with the yaw 141 deg off). A heading comes from the
+    magnetometer or the EKF-GSF once it is ready (:func:`strapnav.ekf.step.gsf_heading`)."""
+    if kind == K_MAG or kind == K_MAG3:
+        return False
+    return P[E_YAW, E_YAW] > YAW_UNKNOWN_SIGMA * YAW_UNKNOWN_SIGMA
 
 
 @jit
