@@ -8,12 +8,13 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
+from ..io import LOG_FORMATS
 
 
 def add_solve_arguments(p: argparse.ArgumentParser, rate: float) -> None:
     from .replay import add_filter_arguments, add_instance_arguments
 
-    p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog, PX4 .ulg or legacy PX4 .px4log")
+    p.add_argument("log", metavar="LOG", help=LOG_FORMATS)
     add_instance_arguments(p)
     p.add_argument("--smooth", action="store_true", help="use the Rauch-Tung-Striebel smoothed solution")
     add_filter_arguments(p)

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..io import LOG_FORMATS
 from ..params import FilterParams
 from ..sensors import ImuSamples
 from ..tuning.allan import NoiseFit, fit_noise, plot_allan, pooled_allan, sampling_kind
@@ -43,7 +44,7 @@ _MIN_SAMPLES = 16  # fewer samples give fewer than ~3 cluster sizes with 4+ clus
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog, PX4 .ulg or legacy PX4 .px4log")
+    p.add_argument("log", metavar="LOG", help=LOG_FORMATS)
     p.add_argument("--from", dest="t_from", type=float, metavar="S",
                    help="start of the rest period [s on the log clock] (instead of detection)")
     p.add_argument("--to", dest="t_to", type=float, metavar="S",

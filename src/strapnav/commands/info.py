@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..io import LOG_FORMATS
+
 HELP = "describe a log: format, vehicle, sensors and their rates, GPS fix quality, onboard estimates"
 
 
@@ -33,7 +35,7 @@ def _compass_strengths(log, lat: float, lon: float, alt_m: float) -> str | None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", metavar="LOG", help="DataFlash .bin, MAVLink .tlog, PX4 .ulg or legacy PX4 .px4log")
+    p.add_argument("log", metavar="LOG", help=LOG_FORMATS)
 
 
 def _span(t_us: np.ndarray) -> str:

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..io import LOG_FORMATS
 
 HELP = "run the filter over a flight log (default: the demo flight) and write the solution CSV"
 
@@ -201,7 +202,7 @@ def parse_origin(text: str | None) -> np.ndarray | None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", nargs="?", metavar="LOG",
-                   help="DataFlash .bin, MAVLink .tlog, PX4 .ulg or legacy PX4 .px4log (default: data/demo.tlog)")
+                   help=f"{LOG_FORMATS} (default: data/demo.tlog)")
     p.add_argument("-o", "--output", metavar="OUT.csv",
                    help="solution CSV, or Parquet when the name ends in .parquet "
                         "(default: strapnav_out/<log name>.csv); never one of the inputs")

@@ -18,6 +18,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import InputError
+from ..io import LOG_FORMATS
 from .replay import add_filter_arguments, add_instance_arguments, load_params
 
 HELP = "fit the filter's noise parameters and GPS delay to flight logs (writes a params file)"
@@ -37,7 +38,7 @@ DEFAULT_SOURCES = ("gps_pos", "gps_vel", "mag", "baro")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.epilog = EPILOG
-    p.add_argument("logs", nargs="+", metavar="LOG", help="DataFlash .bin, MAVLink .tlog, PX4 .ulg or legacy PX4 .px4log")
+    p.add_argument("logs", nargs="+", metavar="LOG", help=LOG_FORMATS)
     p.add_argument("-o", "--output", metavar="OUT.toml",
                    help="params file to write (default: strapnav_out/<first log>_tuned.toml)")
     p.add_argument("--jobs", "-j", type=int, metavar="N",

@@ -11,6 +11,9 @@ from pathlib import Path
 from ..errors import InputError
 from ..sensors import SensorLog
 
+#: the formats :func:`detect_format` recognises, as the commands' help and errors name them
+LOG_FORMATS = "DataFlash .bin, MAVLink .tlog, PX4 .ulg or legacy PX4 .px4log"
+
 _ULOG_MAGIC = b"ULog\x01\x12\x35"
 
 
@@ -46,7 +49,7 @@ def detect_format(path: str | Path) -> str:
         return "tlog"
     ext = p.suffix.lower()
     hint = {".bin": "DataFlash", ".tlog": "tlog", ".ulg": "ULog", ".px4log": "PX4 sdlog2"}.get(ext)
-    what = f"does not look like a {hint} file" if hint else "is not a DataFlash .bin, MAVLink .tlog, PX4 .ulg or .px4log file"
+    what = f"does not look like a {hint} file" if hint else f"is not a {LOG_FORMATS} file"
     raise InputError(f"{p}: {what} (unrecognised content at byte 0)")
 
 
