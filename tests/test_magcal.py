@@ -392,3 +392,19 @@ def test_a_compass_that_does_not_turn_is_not_fitted() -> None:
     assert not fit.determined and "does not follow the vehicle's turns" in fit.message
     zero = dataclasses.replace(res.log, mag=dataclasses.replace(m, field_b=np.zeros_like(m.field_b)))
     assert "0 magnetometer samples" in fit_soft_iron(zero).message
+
+
+def test_batch_takes_a_params_files_soft_iron_as_replay_does(tmp_path) -> None:  # noqa: ANN001
+    """A params file path given to batch that sets the soft iron, to zero as tune writes
+    it where its logs did not determine it, is used as it is (replay's rule), not refitted
+    per log; ``mag_cal=True`` still refits (ALD_0036's fit: -0.062 / -0.044)."""
+    from strapnav.batch import BatchOptions, process_log
+
+    ald = shared_log("ALD_log_0036_mechanical_failure.bin")
+    zero = tmp_path / "zero.toml"
+    zero.write_text("[mag]\nsoft_iron_half_diff = 0.0\nsoft_iron_xy = 0.0\n")
+    row = process_log(ald, tmp_path / "ald.csv", BatchOptions(rate_hz=5.0, params=zero))
+    assert row["status"] == "ok", row["error"]
+    assert row["soft_iron_half_diff"] == 0.0 and row["soft_iron_xy"] == 0.0
+    row = process_log(ald, tmp_path / "ald2.csv", BatchOptions(rate_hz=5.0, params=zero, mag_cal=True))
+    assert row["soft_iron_half_diff"] == pytest.approx(-0.062, abs=0.005)

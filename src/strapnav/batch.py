@@ -57,7 +57,8 @@ class BatchOptions:
     gps: int | None = None
     mag: int | None = None
     #: fit each log's compass soft iron before its run, as replay does: None (the
-    #: default) unless ``params`` hold one, True always (``--mag-cal``), False never
+    #: default) unless ``params`` hold one (a params file that sets it, as tune's do, or
+    #: FilterParams with a non-zero one), True always (``--mag-cal``), False never
     #: (``--no-mag-cal``)
     mag_cal: bool | None = None
 
@@ -133,12 +134,17 @@ def _process(path: Path, out: Path, opts: BatchOptions, row: dict[str, Any]) -> 
     meta = log.meta
     row["format"] = str(meta.get("format", ""))
     row["vehicle"] = str(meta.get("vehicle_type") or meta.get("firmware") or "")
-    from .params import FilterParams
+    from .params import FilterParams, sets_soft_iron
     from .tuning.magcal import wants_mag_cal
 
-    params = opts.params
-    params = FilterParams.load(params) if isinstance(params, (str, Path)) else (params or FilterParams())
-    if wants_mag_cal(opts.mag_cal, log, params):
+    params, choice = opts.params, opts.mag_cal
+    if isinstance(params, (str, Path)):
+        written = FilterParams.read(params)
+        params = FilterParams.from_dict(written, where=str(params))
+        if choice is None and sets_soft_iron(written):
+            choice = False  # as replay: a params file that sets the soft iron is used as it is
+    params = params or FilterParams()
+    if wants_mag_cal(choice, log, params):
         from .tuning.magcal import fit_soft_iron
 
         params = fit_soft_iron(log, params).apply(params)

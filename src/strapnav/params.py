@@ -397,6 +397,14 @@ MAX_MAG_DELAY_S = 0.5
 #: that still works could read (a 30 % gain difference between axes)
 MAX_SOFT_IRON = 0.3
 
+
+def sets_soft_iron(written: dict[str, Any]) -> bool:
+    """Does a params file's TOML (:meth:`FilterParams.read`) set the compass soft iron?
+    Every file ``strapnav tune`` writes does (0 where its logs did not determine it), and
+    the offline commands then use it as it is rather than fit the log's."""
+    mag = written.get("mag")
+    return isinstance(mag, dict) and bool({"soft_iron_half_diff", "soft_iron_xy"} & mag.keys())
+
 _BOOLS_AND_INTS = {"use", "use_vel", "earth_rate", "min_fix", "declination_auto", "delay_auto", "sparse",
                    "fusion_3d", "reset", "max_resets", "zaru", "vel_down_bias_auto", "side_force",
                    "fixed_wing"}

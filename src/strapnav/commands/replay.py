@@ -96,18 +96,15 @@ def load_params(args: argparse.Namespace, delay_from_log: bool = False,
     handle when ``delay_from_log`` (replay: :func:`fit_gps_delay`), refused otherwise;
     so is ``--mag-cal`` when ``mag_cal`` (default: as ``delay_from_log``; batch fits it
     per log)."""
-    from ..params import FilterParams
+    from ..params import FilterParams, sets_soft_iron
 
     params = FilterParams()
     if args.params:
         path = params_path(args.params)
         written = FilterParams.read(path)
         params = FilterParams.from_dict(written, where=str(path))
-        mag = written.get("mag")
-        if (getattr(args, "mag_cal", None) is None and isinstance(mag, dict)
-                and {"soft_iron_half_diff", "soft_iron_xy"} & mag.keys()):
-            # a params file that sets the soft iron (as every file tune writes does, zero
-            # where the logs did not determine it) is used as it is: --mag-cal refits
+        if getattr(args, "mag_cal", None) is None and sets_soft_iron(written):
+            # a params file that sets the soft iron is used as it is: --mag-cal refits
             args.mag_cal = False
             args.soft_iron_from_params = True
     if args.no_mag:
