@@ -46,6 +46,8 @@ from strapnav.ekf.gsf import (
     gsf_fuse_velocity,
     gsf_new,
     gsf_predict,
+    gsf_reset,
+    gsf_reset_settle,
     gsf_step,
     gsf_yaw,
     run_gsf,
@@ -241,6 +243,51 @@ def test_ahrs_recovers_tilt_and_learns_gyro_bias_at_rest():
     # at rest the yaw is unobservable: the weights stay equal, σ huge, not ready
     np.testing.assert_allclose(est.weights, 0.2, atol=1e-6)
     assert np.degrees(est.yaw_sd) > 90.0 and not est.ready
+
+
+def _tumble_then_rest(settle: bool) -> tuple[YawGsf, float, float, float]:
+    """A bank reset at a violent sample, then 0.6 s more of a roll at 300 deg/s whose
+    gyro reads 40 % short (a tumble sampled too slowly), then 30 s at rest lying at
+    the roll it ended in, GPS velocity zero at 5 Hz. Returns the bank, its tilt error
+    [deg] 1 s into the rest and at the end, and the time it aligned its tilt [s]."""
+    est = YawGsf(cfg=gsf_config())
+    (gsf_reset_settle if settle else gsf_reset)(est.state)
+    dt, rate, roll, t_tilt, err1 = 0.01, np.radians(300.0), 0.0, np.nan, np.nan
+
+    def tilt_error() -> float:
+        down_b = est.attitude(0)[2]
+        return float(np.degrees(np.arccos(np.clip(down_b @ (-f_b / G), -1.0, 1.0)))) if est.tilt_aligned else np.nan
+
+    for i in range(int(30.6 / dt)):
+        t = i * dt
+        w = rate if t < 0.6 else 0.0
+        roll += w * dt
+        f_b = rx(roll).T @ np.array([0.0, 0.0, -G])
+        est.predict(dt, np.array([0.6 * w, 0.0, 0.0]), f_b)
+        if i % 20 == 0:
+            est.fuse_velocity(int(t * 1e6), 0.0, 0.0, 0.01)
+        if est.tilt_aligned and np.isnan(t_tilt):
+            t_tilt = t
+        if i == 160:
+            err1 = tilt_error()
+    return est, err1, tilt_error(), t_tilt
+
+
+def test_after_a_violent_sample_the_tilt_waits_for_the_vehicle_to_settle():
+    """After a tumble the first sample near 1 g may come mid-roll, with rates the IMU
+    did not sample well; a tilt aligned there is far off, and every model reads
+    g sin(error) as horizontal acceleration until the tilt gain (0.2 1/s) has taken it
+    back: on DKLA's crash, where the vehicle still slid at 1 m/s, the bank grew ready
+    with 2 deg at rest while 50-180 deg off. gsf_reset_settle waits for 2 s of steady
+    rest, so the tilt is right from the start, and at rest the yaw stays unknown."""
+    est, err1, err, t_tilt = _tumble_then_rest(settle=True)
+    # the spin ends at 0.6 s; then the low-passed force returns to 1 g, and 2 s of rest
+    assert 2.6 <= t_tilt <= 4.0
+    assert np.isnan(err1) and err < 0.01
+    assert np.degrees(est.yaw_sd) > 90.0 and not est.ready
+    # a plain reset aligns mid-roll: far off as the rest begins
+    _, err1, _, t_tilt = _tumble_then_rest(settle=False)
+    assert t_tilt < 0.1 and err1 > 20.0
 
 
 def first_manoeuvre(truth) -> float:  # noqa: ANN001

@@ -573,6 +573,34 @@ def test_after_a_crash_sigma_and_flags_tell_the_truth() -> None:
     assert any("violent motion beyond the IMU model" in ln for ln in summary_lines(sol, log))
 
 
+def test_after_a_crash_without_compass_the_yaw_is_unknown() -> None:
+    """Without its compass, nothing tells DKLA's heading after the crash: it lies still
+    on the ground. The yaw sigma must say so (>= 46 deg, the filter's "unknown" level,
+    on every row from a second after the tumble), and the GSF must not claim a heading
+    either. Before, the GSF bank went on through the tumble (or, in the re-initialised
+    filter, aligned its tilt mid-roll), grew ready at rest and reset the yaw:
+    50-180 deg from EKF1 with sigma 2 deg."""
+    import dataclasses
+
+    from strapnav.compare import compare
+    from strapnav.ekf.aiding import YAW_UNKNOWN_SIGMA
+    from strapnav.params import FilterParams
+    from strapnav.pipeline import replay
+
+    log, _ = replayed("DKLA_log171.bin")
+    p = FilterParams()
+    p.mag.use = False
+    sol = replay(dataclasses.replace(log, mag=None), p, rate_hz=10.0)
+    t = sol.t_us * 1e-6
+    after = t > 241.0
+    assert after.sum() > 100
+    assert np.all(sol.sd_euler[after, 2] >= YAW_UNKNOWN_SIGMA)
+    assert np.all(~(sol.gsf[after, 1] < np.radians(15.0)))  # not ready (NaN before it starts)
+    # before the crash the run is the usual one: within 3 deg of EKF1 (measured 1.9)
+    yaw = compare(sol, log, skip_s=30.0, until_s=238.0).stats()["yaw_deg"][0]
+    assert yaw < 3.0
+
+
 def test_through_the_crash_the_rows_do_not_depend_on_the_output_rate() -> None:
     """DKLA's crash makes the filter diverge and re-initialise (twice). The divergence
     test runs at the covariance epochs, so at 10 Hz the filter re-initialises at the

@@ -48,7 +48,7 @@ from ..params import FilterParams
 from .aiding.mag import MIN_PRIOR_FIELD, magnetic_heading, usable_field
 from .events import Origin
 from .gates import chi2_ppf
-from .gsf import gsf_fuse_velocity, gsf_new, gsf_output, gsf_step
+from .gsf import gsf_fuse_velocity, gsf_new, gsf_output, gsf_reset_settle, gsf_step
 from .model import C_nv_b, euler_rate, open_loop_step, wrap
 from .packing import gsf_cfg
 from .rest import STILL_ACCEL_STD, STILL_RATE, STILL_SPEED, imu_window_static
@@ -309,7 +309,14 @@ class Aligner:
         # the bank steps on IMU samples after its first fix only: a live re-initialisation
         # hands the aligner the fixes it already holds before the IMU sample that ends a
         # gap, and that sample's interval (the whole gap) must not be predicted over
-        if self._gsf_on and self._first_fix_us is not None and t_us > self._first_fix_us:
+        ip = self.params.imu
+        if self._gsf_on and (float(gyro_mean @ gyro_mean) > ip.violent_gyro**2
+                             or float(accel_mean @ accel_mean) > ip.violent_accel**2):
+            # beyond the IMU model (a tumble, an impact; a re-initialisation after one
+            # starts in its tail), as in the filter's step: the bank's attitudes are
+            # lost, and its tilt waits for the vehicle to settle
+            gsf_reset_settle(self._gsf)
+        elif self._gsf_on and self._first_fix_us is not None and t_us > self._first_fix_us:
             gsf_step(self._gsf, self._gsf_cfg, float(dt), gyro_mean, accel_mean, self._gsf_min_dt)
         self._win.append(t_us, accel, gyro)
         win = int(self.params.init.level_window_s * 1e6)

@@ -70,7 +70,8 @@ none), ``H_STILL`` (0/1) and ``H_NSTILL`` (still samples averaged), ``H_TSINCE``
 seconds predicted since the last GPS velocity, ``H_MOVED`` (0/1, the rest
 calibration is over), ``H_PEND`` (7) increments pending in
 :func:`gsf_step`, ``H_GSUM`` (3) and ``H_GCNT`` the gyro sum and the prediction count
-since the last GPS velocity. Then per model ``k``, at ``off = H_SIZE + k * M_SIZE``: ``M_R`` (9,
+since the last GPS velocity, ``H_SETTLE`` the seconds of rest the tilt alignment
+still waits for (:func:`gsf_reset_settle`). Then per model ``k``, at ``off = H_SIZE + k * M_SIZE``: ``M_R`` (9,
 row-major R body->NED), ``M_BG`` (3) gyro bias, ``M_X`` (3) = ``M_VN``, ``M_VE``,
 ``M_YAW`` (the yaw entry is refreshed from R at each fusion; the current yaw is
 always ``atan2(R10, R00)``), ``M_P`` (9, row-major 3x3 covariance), ``M_W`` weight,
@@ -107,6 +108,7 @@ H_MOVED = 15  # 1 once a GPS speed above C_MOVED_SPEED was seen (ends the rest c
 H_PEND = 16  # 7: IMU increments accumulated by gsf_step: sum dt, sum gyro dt (3), sum accel dt (3)
 H_GSUM = 23  # 3: sum of gyro dt since the last GPS velocity (the rest test's interval mean)
 H_GCNT = 26  # predictions since the last GPS velocity
+H_SETTLE = 27  # seconds of rest still needed before the tilt alignment (gsf_reset_settle)
 H_SIZE = 28
 M_R = 0  # 9
 M_BG = 9  # 3
@@ -121,6 +123,10 @@ M_NIS = 27
 M_FN = 28  # 3: low-passed specific force in NED through this model's attitude
 M_SIZE = 32
 NO_TIME = -1e18
+#: after gsf_reset_settle, the tilt alignment waits until the body rate has stayed
+#: below SETTLE_RATE [rad/s] (and the specific force within 10 % of g) for SETTLE_S [s]
+SETTLE_RATE = 0.35
+SETTLE_S = 2.0
 
 # ---- tuning array -----------------------------------------------------------------
 C_TILT_GAIN = 0  # AHRS tilt-correction gain [1/s]
@@ -226,6 +232,19 @@ def gsf_reset(s: np.ndarray) -> None:
         s[o + M_R + 4] = 1.0
         s[o + M_R + 8] = 1.0
         s[o + M_W] = 1.0 / n
+
+
+@jit
+def gsf_reset_settle(s: np.ndarray) -> None:
+    """:func:`gsf_reset`, after which the tilt alignment waits until the vehicle has
+    been steady for :data:`SETTLE_S` seconds: body rate below :data:`SETTLE_RATE` and the
+    specific force, raw and low-passed, within 10 % of g. After a tumble or an impact
+    the first sample near 1 g may come from a vehicle still rolling or bouncing, and
+    a tilt tens of degrees off puts g sin(error) into every model's horizontal
+    velocity: the bank then grows confident in an arbitrary yaw (DKLA's crash at
+    239 s, a bank ready with 2 deg at rest while 50-180 deg off)."""
+    gsf_reset(s)
+    s[H_SETTLE] = SETTLE_S
 
 
 @jit
@@ -377,7 +396,16 @@ def gsf_predict(s: np.ndarray, cfg: np.ndarray, dt: float, gyro: np.ndarray, acc
     if s[H_TILT_OK] == 0.0:
         ln2 = la[0] * la[0] + la[1] * la[1] + la[2] * la[2]
         lo, hi = (0.9 * G0) ** 2, (1.1 * G0) ** 2
-        if lo < fn2 < hi and lo < ln2 < hi:
+        near_g = lo < fn2 < hi and lo < ln2 < hi
+        if s[H_SETTLE] > 0.0:
+            w2 = gyro[0] * gyro[0] + gyro[1] * gyro[1] + gyro[2] * gyro[2]
+            if near_g and w2 < SETTLE_RATE * SETTLE_RATE:
+                s[H_SETTLE] = max(s[H_SETTLE] - dt, 0.0)
+                near_g = s[H_SETTLE] == 0.0
+            else:
+                s[H_SETTLE] = SETTLE_S  # not steady: the wait starts again
+                near_g = False
+        if near_g:
             _align_tilt(s, la)
         return
     n = int(s[H_N])

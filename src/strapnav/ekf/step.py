@@ -36,7 +36,15 @@ from .gsf import M_BG as GSF_M_BG
 from .gsf import M_SIZE as GSF_M_SIZE
 from .gsf import M_W as GSF_M_W
 from .gsf import N_CFG as GSF_N_CFG
-from .gsf import gsf_accumulate, gsf_flush, gsf_fuse_velocity, gsf_new, gsf_output, gsf_step
+from .gsf import (
+    gsf_accumulate,
+    gsf_flush,
+    gsf_fuse_velocity,
+    gsf_new,
+    gsf_output,
+    gsf_reset_settle,
+    gsf_step,
+)
 from .model import accumulate_transition, propagate, propagate_covariance_inplace, wrap
 from .packing import (
     P_COV_PERIOD,
@@ -684,6 +692,11 @@ def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_
             w[W_FLAGS] = int(w[W_FLAGS]) | FLAG_VIOLENT
             aux[A_LAST_VIOLENT] = t_us * 1e-6
             aux[A_MOVED] = 0.0  # after a crash the vehicle may rest again
+            if p[P_GSF_USE] != 0.0:
+                # the bank's attitudes went through the same samples, and it has no
+                # tilt covariance to widen: it aligns again from scratch (DKLA's crash
+                # at 239 s left every model 20-70 deg off while the bank claimed 2 deg)
+                gsf_reset_settle(w[W_GSF:W_GSF + GSF_SIZE])
         elif b != w[W_COV_BIN]:  # the first sample of a covariance bin
             flush(x, P, w, p, smooth, phi_acc)
         if p[P_GSF_USE] != 0.0:
