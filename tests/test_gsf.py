@@ -278,7 +278,7 @@ def test_after_a_violent_sample_the_tilt_waits_for_the_vehicle_to_settle():
     did not sample well; a tilt aligned there is far off, and every model reads
     g sin(error) as horizontal acceleration until the tilt gain (0.2 1/s) has taken it
     back: on DKLA's crash, where the vehicle still slid at 1 m/s, the bank grew ready
-    with 2 deg at rest while 50-180 deg off. gsf_reset_settle waits for 2 s of steady
+    with 2 deg at rest while up to 160 deg off. gsf_reset_settle waits for 2 s of steady
     rest, so the tilt is right from the start, and at rest the yaw stays unknown."""
     est, err1, err, t_tilt = _tumble_then_rest(settle=True)
     # the spin ends at 0.6 s; then the low-passed force returns to 1 g, and 2 s of rest

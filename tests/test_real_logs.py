@@ -579,7 +579,7 @@ def test_after_a_crash_without_compass_the_yaw_is_unknown() -> None:
     on every row from a second after the tumble), and the GSF must not claim a heading
     either. Before, the GSF bank went on through the tumble (or, in the re-initialised
     filter, aligned its tilt mid-roll), grew ready at rest and reset the yaw:
-    50-180 deg from EKF1 with sigma 2 deg."""
+    80-160 deg from EKF1 with sigma 1.7-3.1 deg."""
     import dataclasses
 
     from strapnav.compare import compare

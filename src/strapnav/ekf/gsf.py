@@ -242,7 +242,7 @@ def gsf_reset_settle(s: np.ndarray) -> None:
     the first sample near 1 g may come from a vehicle still rolling or bouncing, and
     a tilt tens of degrees off puts g sin(error) into every model's horizontal
     velocity: the bank then grows confident in an arbitrary yaw (DKLA's crash at
-    239 s, a bank ready with 2 deg at rest while 50-180 deg off)."""
+    239 s: a bank ready at rest with 2 deg while up to 160 deg off)."""
     gsf_reset(s)
     s[H_SETTLE] = SETTLE_S
 

@@ -694,8 +694,8 @@ def imu_step(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, hist_
             aux[A_MOVED] = 0.0  # after a crash the vehicle may rest again
             if p[P_GSF_USE] != 0.0:
                 # the bank's attitudes went through the same samples, and it has no
-                # tilt covariance to widen: it aligns again from scratch (DKLA's crash
-                # at 239 s left every model 20-70 deg off while the bank claimed 2 deg)
+                # tilt covariance to widen: it aligns again from scratch (after DKLA's
+                # crash at 239 s the bank claimed 2 deg at rest while up to 160 deg off)
                 gsf_reset_settle(w[W_GSF:W_GSF + GSF_SIZE])
         elif b != w[W_COV_BIN]:  # the first sample of a covariance bin
             flush(x, P, w, p, smooth, phi_acc)
