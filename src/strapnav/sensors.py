@@ -11,6 +11,7 @@ else; the filter consumes only these. Conventions (SPEC §2):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -124,6 +125,12 @@ class GpsSamples(_Columns):
     vacc: F64 = field(default_factory=lambda: np.empty(0))  # 1-sigma vertical m
     sacc: F64 = field(default_factory=lambda: np.empty(0))  # 1-sigma speed m/s
     nsats: NDArray[np.int16] = field(default_factory=lambda: np.empty(0, dtype=np.int16))
+    #: the horizontal velocity is ground speed times a course that repeats the previous
+    #: fix's exactly (:func:`held_course`): a receiver holds its course at low speed
+    #: (u-blox, below about 1 m/s), so the direction was not measured. Readers that
+    #: compose ``vel_ned`` from speed and course set it; False where the receiver gives
+    #: its NED velocity
+    course_held: NDArray[np.bool_] = field(default_factory=lambda: np.empty(0, dtype=np.bool_))
     instance: int = 0
     source: str = ""
     alt_ref: str = "AMSL"  # "AMSL" or "ellipsoid"
@@ -147,6 +154,10 @@ class GpsSamples(_Columns):
         if s.shape != (n,):
             s = np.full(n, -1, dtype=np.int16)
         object.__setattr__(self, "nsats", np.ascontiguousarray(s))
+        h = np.asarray(self.course_held, dtype=np.bool_)
+        if h.shape != (n,):
+            h = np.zeros(n, dtype=np.bool_)
+        object.__setattr__(self, "course_held", np.ascontiguousarray(h))
         for name in ("lat", "lon", "alt_m", "fix_type"):
             if getattr(self, name).shape[0] != n:
                 raise ValueError(f"GPS column {name} differs in length")
@@ -165,6 +176,21 @@ class GpsSamples(_Columns):
             & np.isfinite(self.alt_m)
             & ~((self.lat == 0.0) & (self.lon == 0.0))
         )
+
+
+def held_course(course: F64, previous: float = math.nan) -> NDArray[np.bool_]:
+    """Fixes (in time order) whose course repeats the one before exactly (``previous``:
+    the course of the fix before the first, for a stream read one fix at a time). A
+    measured course differs from fix to fix in its last digit; an exact repeat is a
+    receiver holding its last course, as u-blox receivers do at low speed: on
+    ERLE copter 218 the course stays 314.7 deg over 0.02-0.91 m/s through its takeoff;
+    the next course it reports, at 1.1 m/s, is 24.2 deg."""
+    c = np.asarray(course, dtype=np.float64)
+    prev = np.empty_like(c)
+    if c.size:
+        prev[0] = previous
+        prev[1:] = c[:-1]
+    return np.isfinite(c) & (c == prev)
 
 
 @dataclass(frozen=True)

@@ -821,10 +821,12 @@ def run_gsf_log(log, params=None, *, n_models: int = 5, cfg: np.ndarray | None =
     """:func:`run_gsf` on a :class:`~strapnav.sensors.SensorLog` (primary IMU and GPS).
 
     GPS velocity from :func:`~strapnav.ekf.aiding.gps.velocity` of the good fixes,
-    its σ from :func:`~strapnav.ekf.aiding.gps.sigmas` (``params``: a
+    its σ from :func:`~strapnav.ekf.aiding.gps.sigmas` and
+    :func:`~strapnav.ekf.aiding.gps.horizontal_velocity_sigma` (``params``: a
     :class:`~strapnav.params.FilterParams`, default parameters when None); the fix time
     of validity is its stamp minus ``params.gps.delay_s``."""
     from ..params import FilterParams
+    from .aiding.gps import horizontal_velocity_sigma
     from .aiding.gps import sigmas as gps_sigmas
     from .aiding.gps import velocity as gps_velocity
     from .events import imu_increments
@@ -833,7 +835,7 @@ def run_gsf_log(log, params=None, *, n_models: int = 5, cfg: np.ndarray | None =
     dt, gyro, accel = imu_increments(log.imu)
     g = log.gps.select(log.gps.good(params.gps.min_fix))
     z, dim = gps_velocity(g)
-    _, _, ss = gps_sigmas(g, params)
+    ss = horizontal_velocity_sigma(g, gps_sigmas(g, params)[2])
     ok = dim >= 2
     t_valid = g.t_us[ok] - np.int64(round(params.gps.delay_s * 1e6))
     return run_gsf(log.imu.t_us, dt, gyro, accel, t_valid, z[ok, :2], ss[ok] ** 2, n_models=n_models, cfg=cfg,

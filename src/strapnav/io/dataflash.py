@@ -25,7 +25,9 @@ Units delivered in :class:`~strapnav.sensors.SensorLog` (SI, SPEC §2):
 * ``IMU*`` GyrX..Z rad/s and AccX..Z m/s^2 are logged in SI already; decimated
   instantaneous samples, so ``ImuSamples.dt_s`` is NaN.
 * ``GPS*`` Lat/Lng deg -> rad; Alt m AMSL; Spd m/s; GCrs deg -> rad; VZ m/s (ArduPilot
-  logs the NED z velocity, down positive); ``vel_ned = [Spd cos GCrs, Spd sin GCrs, VZ]``;
+  logs the NED z velocity, down positive); ``vel_ned = [Spd cos GCrs, Spd sin GCrs, VZ]``,
+  with ``course_held`` where GCrs repeats the previous record's (the receiver's course
+  is held at low speed, so the direction is not measured);
   Status = fix type; NSats. ``GPA*`` HAcc/VAcc m and SAcc m/s are matched to the GPS
   record of the same instance with the same (or nearest, within 100 ms) time stamp:
   ArduPilot writes GPS and GPA back to back with one time stamp.
@@ -55,7 +57,7 @@ import mmap
 import os
 import struct
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -73,6 +75,7 @@ from strapnav.sensors import (
     MagSamples,
     ReferenceSolution,
     SensorLog,
+    held_course,
 )
 
 try:  # numba is a declared dependency; the pure-Python scan is only a fallback.
@@ -642,7 +645,8 @@ def _gpss(log: _Log) -> list[GpsSamples]:
             source=f"DataFlash {m.name} (time {m.time_field()})",
             alt_ref="AMSL",
         )
-        out.append(_sorted(g))
+        g = _sorted(g)
+        out.append(replace(g, course_held=held_course(g.course)))
     return out
 
 

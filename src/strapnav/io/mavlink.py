@@ -25,7 +25,7 @@ Units (MAVLink ``common.xml`` field units, and ArduPilot's senders in
   (``alt_ref = "AMSL"``; ``alt_ellipsoid`` only gives the geoid separation reported in
   ``meta``); ``vel`` cm/s ground speed and ``cog`` cdeg course, 65535 = unknown ->
   NaN; ``vel_ned = [vel cos cog, vel sin cog, NaN]`` (no vertical velocity in these
-  messages); ``h_acc``/``v_acc`` mm and ``vel_acc`` mm/s (MAVLink 2 extensions; 0 or
+  messages), ``course_held`` where ``cog`` repeats the previous fix's; ``h_acc``/``v_acc`` mm and ``vel_acc`` mm/s (MAVLink 2 extensions; 0 or
   absent = unknown -> NaN). ``eph``/``epv`` are *dilutions of precision* x 100 in
   ArduPilot (``gps.get_hdop()``), not accuracies: they are never used as ``hacc``; the
   median HDOP goes to ``meta``. ``satellites_visible`` 255 = unknown -> -1.
@@ -67,7 +67,7 @@ import math
 import re
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from types import ModuleType
 from typing import Any
@@ -89,6 +89,7 @@ from strapnav.sensors import (
     MagSamples,
     ReferenceSolution,
     SensorLog,
+    held_course,
 )
 
 __all__ = [
@@ -346,16 +347,20 @@ def baro_from_rows(t: np.ndarray, v: np.ndarray, instance: int, source: str) -> 
     return BaroSamples(t, v[:, 0], temperature_c=v[:, 1], instance=instance, source=source).sorted()
 
 
-def gps_from_rows(t: np.ndarray, v: np.ndarray, instance: int, source: str) -> GpsSamples:
+def gps_from_rows(t: np.ndarray, v: np.ndarray, instance: int, source: str,
+                  previous_course: float = math.nan) -> GpsSamples:
     """GPS rows (lat, lon rad, alt m, fix, speed m/s, course rad, hacc, vacc m, sacc m/s,
-    nsats, hdop, alt_ellipsoid m) -> :class:`GpsSamples` (sorted)."""
+    nsats, hdop, alt_ellipsoid m) -> :class:`GpsSamples` (sorted), with ``course_held``
+    where the course repeats the fix before (``previous_course``: the course of the fix
+    before these rows, for a live stream's one-row batches)."""
     vel, cog = v[:, 4], v[:, 5]
     vned = np.stack([vel * np.cos(cog), vel * np.sin(cog), np.full(len(t), np.nan)], axis=1)
-    return GpsSamples(
+    g = GpsSamples(
         t, v[:, 0], v[:, 1], v[:, 2], v[:, 3].astype(np.int8), vel_ned=vned,
         speed=vel, course=cog, hacc=v[:, 6], vacc=v[:, 7], sacc=v[:, 8],
         nsats=v[:, 9].astype(np.int16), instance=instance, source=source, alt_ref="AMSL",
     ).sorted()
+    return replace(g, course_held=held_course(g.course, previous_course))
 
 
 # ---------------------------------------------------------------------------------------

@@ -177,6 +177,8 @@ class LiveFusion:
         self._seen: dict[str, tuple[int, int]] = {}  # stream key -> (instance, preference)
         self._chosen: dict[str, str | None] = {"IMU": None, "MAG": None, "BARO": None, "GPS": None}
         self._last_t: dict[str, int] = {}
+        #: the course of each GPS stream's last fix (a repeat is a held course)
+        self._last_course: dict[str, float] = {}
         self._seqs: dict[tuple[int, int], int] = {}
         self._early: deque[tuple[Any, int, int | None]] = deque(maxlen=4000)
         self._n = 0
@@ -316,7 +318,9 @@ class LiveFusion:
         self.stats.samples[kind] += 1
         if kind == "GPS":
             g = gps_from_rows(np.array([t], np.int64), np.array([row], np.float64),
-                              int(key.rsplit(":", 1)[1]), stream_source(key))
+                              int(key.rsplit(":", 1)[1]), stream_source(key),
+                              self._last_course.get(key, math.nan))
+            self._last_course[key] = float(g.course[0])
             self.stats.gps_fix = int(g.fix_type[0])
             self.stats.gps_sats = int(g.nsats[0]) if g.nsats is not None else -1
             payload: Any = g
@@ -538,6 +542,7 @@ class LiveFusion:
         self.stats.reinits += 1
         self._commit(all_rows=True)
         self._last_t.clear()
+        self._last_course.clear()
         self._new_nav()
         self.nav.mark_restart()
 

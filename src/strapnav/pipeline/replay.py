@@ -57,6 +57,7 @@ def align_log(log: SensorLog, params: FilterParams, origin_llh: np.ndarray | Non
     if not good.any():
         raise NoUsableData(f"{log.meta.get('path', 'log')}: no usable GPS fix (fix type >= {params.gps.min_fix}) in the log")
     sh, sv, ss = gps_source.sigmas(gps, params)
+    ss = gps_source.horizontal_velocity_sigma(gps, ss)  # the aligner's GSF fuses north/east
     vel, vdim = gps_source.velocity(gps, params.gps.vel_down_bias)
     llh = gps.llh
     dt, gm, am = increments if increments is not None else imu_increments(log.imu)

@@ -335,6 +335,7 @@ class Navigator:
             assert isinstance(gps, GpsSamples)
             good = gps.good(self.params.gps.min_fix)
             sh, sv, ss = gps_source.sigmas(gps, self.params)
+            ss = gps_source.horizontal_velocity_sigma(gps, ss)  # the aligner's GSF fuses north/east
             vel, vdim = gps_source.velocity(gps, self.params.gps.vel_down_bias)
             llh = gps.llh
             for i in np.nonzero(good)[0]:

@@ -7,7 +7,8 @@
 * **Noise.** Position: the receiver's reported accuracy (or the default), floored and
   scaled by ``pos_scale`` -- the white part of the error; the slowly varying part is the
   Gauss-Markov error state. Velocity: reported speed accuracy (vertical
-  ``vel_vertical_ratio`` times it).
+  ``vel_vertical_ratio`` times it); horizontally widened by the speed where the
+  direction is a held course (:func:`horizontal_velocity_sigma`).
 * **Model.** Position z = R_n/e(ref) (P_e(x) - P_e,ref) (eq. 2.23) + GPS error state;
   velocity: the vehicle-carried NED velocity (eq. 2.39: both NED frames share axes).
 * **Gate.** Chi-square at ``gate_pos`` / ``gate_vel``.
@@ -74,6 +75,27 @@ def sigmas(gps: GpsSamples, params: FilterParams) -> tuple[np.ndarray, np.ndarra
     sv = np.maximum(sv, gp.min_pos_sigma) * gp.pos_scale
     ss = np.maximum(ss, gp.min_vel_sigma) * gp.vel_scale
     return sh, sv, ss
+
+
+def horizontal_velocity_sigma(gps: GpsSamples, ss: np.ndarray) -> np.ndarray:
+    """1-sigma per horizontal axis of each fix's velocity [m/s]: ``ss`` (from
+    :func:`sigmas`), widened where the direction was not measured
+    (``gps.course_held``: ground speed along a held course) to ``hypot(ss, speed)``.
+    The error of such a fix, ``speed * (u(held) - u(true))``, is at most twice the
+    speed; over a uniform true direction its variance is ``speed^2`` per axis on
+    average (1.5 and 0.5 times that along and across the held course). At rest that
+    is nothing; at 1 m/s the fix says little, as it should: on ERLE copter 218 the
+    EKF-GSF otherwise aligned 95 deg off at takeoff, with sigma 15 deg, from the course
+    held through it. The held course still tells something: replacing such a fix by
+    its mean over a uniform direction (zero, ``speed^2 / 2`` per axis) did worse on
+    the shared logs (ERLE copter without compass 11.7 against 9.7 deg RMS from ATT,
+    PFC 3.7 against 0.9 deg)."""
+    ss = np.asarray(ss, dtype=np.float64)
+    held = gps.course_held
+    if not held.any():
+        return ss
+    spd = np.where(np.isfinite(gps.speed), gps.speed, 0.0)
+    return np.where(held, np.hypot(ss, spd), ss)
 
 
 def velocity(gps: GpsSamples, down_bias: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -179,7 +201,8 @@ def events(gps: GpsSamples | None, origin: Origin, params: FilterParams) -> Even
     sh, sv, ss = sigmas(g, params)
     r_pos = np.stack([sh**2, sh**2, sv**2], axis=1)
     z_vel, dim = velocity(g, params.gps.vel_down_bias)
-    r_vel = np.stack([ss**2, ss**2, (params.gps.vel_vertical_ratio * ss) ** 2], axis=1)
+    sh_vel = horizontal_velocity_sigma(g, ss)
+    r_vel = np.stack([sh_vel**2, sh_vel**2, (params.gps.vel_vertical_ratio * ss) ** 2], axis=1)
     pos = Events(np.full(n, K_GPS_POS, np.int64), t_valid, z_pos, r_pos, np.full(n, 3, np.int64), g.t_us.copy())
     hv = dim > 0
     vel = Events(np.full(int(hv.sum()), K_GPS_VEL, np.int64), t_valid[hv], z_vel[hv], r_vel[hv], dim[hv],
