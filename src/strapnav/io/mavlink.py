@@ -25,8 +25,9 @@ Units (MAVLink ``common.xml`` field units, and ArduPilot's senders in
   (``alt_ref = "AMSL"``; ``alt_ellipsoid`` only gives the geoid separation reported in
   ``meta``); ``vel`` cm/s ground speed and ``cog`` cdeg course, 65535 = unknown ->
   NaN; ``vel_ned = [vel cos cog, vel sin cog, NaN]`` (no vertical velocity in these
-  messages), ``course_held`` where ``cog`` repeats the previous fix's; ``h_acc``/``v_acc`` mm and ``vel_acc`` mm/s (MAVLink 2 extensions; 0 or
-  absent = unknown -> NaN). ``eph``/``epv`` are *dilutions of precision* x 100 in
+  messages), ``course_held`` where ``cog`` repeats the previous fix's;
+  ``h_acc``/``v_acc`` mm and ``vel_acc`` mm/s (MAVLink 2 extensions; 0 or absent =
+  unknown -> NaN). ``eph``/``epv`` are *dilutions of precision* x 100 in
   ArduPilot (``gps.get_hdop()``), not accuracies: they are never used as ``hacc``; the
   median HDOP goes to ``meta``. ``satellites_visible`` 255 = unknown -> -1.
 * ``SCALED_PRESSURE``/``2``/``3``: ``press_abs`` hPa -> Pa, temperature cdegC -> degC.
