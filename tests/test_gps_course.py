@@ -145,3 +145,14 @@ def test_without_compass_a_held_takeoff_course_no_longer_misaligns_the_yaw(name:
     t0 = sol.t_us[0]
     ref0 = np.interp(t0, att.t_us, np.unwrap(att.euler[:, 2]))
     assert abs(math.remainder(sol.euler[0, 2] - ref0, 2 * math.pi)) < math.radians(30.0)
+
+
+def test_info_says_how_many_fixes_hold_their_course() -> None:
+    from conftest import run_cli_in_process
+
+    erle = run_cli_in_process("info", str(shared_log(ERLE)))
+    assert erle.returncode == 0, erle.stderr
+    line = next(ln for ln in erle.stdout.splitlines() if "GPS course held" in ln)
+    assert "on 1083 of 1816 usable fixes (60 %), at up to 0.91 m/s" in line  # the reader's flags
+    ulog = run_cli_in_process("info", str(shared_log("PXUT_14_19_29.ulg")))
+    assert ulog.returncode == 0 and "GPS course held" not in ulog.stdout

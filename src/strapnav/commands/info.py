@@ -118,6 +118,12 @@ def describe(log) -> list[str]:  # noqa: ANN001 - SensorLog
                 lines.append(strengths)
             vel = "NED velocity" if np.isfinite(gg.vel_ned).all(axis=1).any() else "ground speed and course only"
             lines.append(f"  GPS velocity: {vel}")
+            held = gg.course_held
+            if held.any():
+                lines.append(f"  GPS course held (the previous fix's, repeated) on {int(held.sum())} of {len(gg)} "
+                             f"usable fixes ({100 * held.mean():.0f} %), at up to {np.nanmax(gg.speed[held]):.2f} m/s: "
+                             "the direction was not measured, so their north/east velocity gets the speed "
+                             "squared as extra variance")
             vd = vertical_velocity_bias(g)
             if vd is not None:
                 bias, used = vd
