@@ -307,6 +307,10 @@ class LiveFusion:
         if kind not in _ORDER:
             return None
         self._note_stream(key, kind)
+        prev_course = math.nan
+        if kind == "GPS":  # every GPS stream's last course, chosen or not, as replay sees them
+            prev_course = self._last_course.get(key, math.nan)
+            self._last_course[key] = float(row[5])
         if self._chosen[kind] != key:
             return None
         # duplicates / stale samples of this stream
@@ -318,9 +322,7 @@ class LiveFusion:
         self.stats.samples[kind] += 1
         if kind == "GPS":
             g = gps_from_rows(np.array([t], np.int64), np.array([row], np.float64),
-                              int(key.rsplit(":", 1)[1]), stream_source(key),
-                              self._last_course.get(key, math.nan))
-            self._last_course[key] = float(g.course[0])
+                              int(key.rsplit(":", 1)[1]), stream_source(key), prev_course)
             self.stats.gps_fix = int(g.fix_type[0])
             self.stats.gps_sats = int(g.nsats[0]) if g.nsats is not None else -1
             payload: Any = g
