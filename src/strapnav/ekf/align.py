@@ -49,7 +49,7 @@ from .aiding.mag import MIN_PRIOR_FIELD, magnetic_heading, usable_field
 from .events import Origin
 from .gates import chi2_ppf
 from .gsf import gsf_fuse_velocity, gsf_new, gsf_output, gsf_reset_settle, gsf_step
-from .model import C_nv_b, euler_rate, open_loop_step, wrap
+from .model import C_nv_b, beyond_imu_model, euler_rate, open_loop_step, wrap
 from .packing import gsf_cfg
 from .rest import STILL_ACCEL_STD, STILL_RATE, STILL_SPEED, imu_window_static
 from .state import (
@@ -310,8 +310,7 @@ class Aligner:
         # hands the aligner the fixes it already holds before the IMU sample that ends a
         # gap, and that sample's interval (the whole gap) must not be predicted over
         ip = self.params.imu
-        if self._gsf_on and (float(gyro_mean @ gyro_mean) > ip.violent_gyro**2
-                             or float(accel_mean @ accel_mean) > ip.violent_accel**2):
+        if self._gsf_on and beyond_imu_model(gyro_mean, accel_mean, ip.violent_gyro, ip.violent_accel):
             # beyond the IMU model (a tumble, an impact; a re-initialisation after one
             # starts in its tail), as in the filter's step: the bank's attitudes are
             # lost, and its tilt waits for the vehicle to settle

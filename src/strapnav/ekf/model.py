@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from ..earth import E2, FLATTENING, GAMMA_E, M_RATIO, OMEGA_E, R_EA, SOMIGLIANA_K
-from ._jit import jit
+from ._jit import jit, jit_inline
 from .packing import (
     P_ACC_MOTION,
     P_ACC_NOISE,
@@ -128,6 +128,18 @@ def C_n_e(lat: float, lon: float) -> np.ndarray:
     c[1, 0], c[1, 1], c[1, 2] = -sl, cl, 0.0
     c[2, 0], c[2, 1], c[2, 2] = -cp * cl, -cp * sl, -sp
     return c
+
+
+@jit_inline
+def beyond_imu_model(gyro: np.ndarray, accel: np.ndarray, max_rate: float, max_force: float) -> bool:
+    """An IMU sample of violent motion (an impact, a tumble, a clipping sensor): |body
+    rate| above ``max_rate`` [rad/s] or |specific force| above ``max_force`` [m/s^2]
+    (``imu.violent_gyro`` / ``imu.violent_accel``). The filter's step widens its
+    covariance by such a sample's size and restarts its EKF-GSF bank; the aligner
+    restarts its bank."""
+    g2 = gyro[0] ** 2 + gyro[1] ** 2 + gyro[2] ** 2
+    a2 = accel[0] ** 2 + accel[1] ** 2 + accel[2] ** 2
+    return g2 > max_rate * max_rate or a2 > max_force * max_force
 
 
 # ------------------------------------------------------------------------- attitude

@@ -45,7 +45,13 @@ from .gsf import (
     gsf_reset_settle,
     gsf_step,
 )
-from .model import accumulate_transition, propagate, propagate_covariance_inplace, wrap
+from .model import (
+    accumulate_transition,
+    beyond_imu_model,
+    propagate,
+    propagate_covariance_inplace,
+    wrap,
+)
 from .packing import (
     P_COV_PERIOD,
     P_GATE_GSF_YAW,
@@ -744,10 +750,9 @@ def takeoff(P: np.ndarray, aux: np.ndarray, p: np.ndarray) -> None:
 
 @jit_inline
 def violent(gyro: np.ndarray, accel: np.ndarray, p: np.ndarray) -> bool:
-    """|body rate| or |specific force| beyond ``imu.violent_gyro`` / ``imu.violent_accel``."""
-    g2 = gyro[0] ** 2 + gyro[1] ** 2 + gyro[2] ** 2
-    a2 = accel[0] ** 2 + accel[1] ** 2 + accel[2] ** 2
-    return g2 > p[P_VIOLENT_GYRO] ** 2 or a2 > p[P_VIOLENT_ACCEL] ** 2
+    """|body rate| or |specific force| beyond ``imu.violent_gyro`` / ``imu.violent_accel``
+    (:func:`~strapnav.ekf.model.beyond_imu_model` with the packed thresholds)."""
+    return beyond_imu_model(gyro, accel, p[P_VIOLENT_GYRO], p[P_VIOLENT_ACCEL])
 
 
 @jit
