@@ -148,11 +148,22 @@ def test_without_compass_a_held_takeoff_course_no_longer_misaligns_the_yaw(name:
 
 
 def test_info_says_how_many_fixes_hold_their_course() -> None:
+    """The count, share and top speed info prints are those of the usable fixes whose
+    course repeats the previous record's (counted here from the log's courses)."""
     from conftest import run_cli_in_process
+    from strapnav.io import open_log
 
+    g = open_log(shared_log(ERLE), quiet=True).gps
+    rep = np.zeros(len(g), dtype=bool)
+    rep[1:] = g.course[1:] == g.course[:-1]
+    good = g.good()
+    n_rep, n_good = int((rep & good).sum()), int(good.sum())
+    top = float(g.speed[rep & good].max())
+    assert 0 < n_rep < n_good
     erle = run_cli_in_process("info", str(shared_log(ERLE)))
     assert erle.returncode == 0, erle.stderr
     line = next(ln for ln in erle.stdout.splitlines() if "GPS course held" in ln)
-    assert "on 1083 of 1816 usable fixes (60 %), at up to 0.91 m/s" in line  # the reader's flags
+    assert (f"on {n_rep} of {n_good} usable fixes ({100 * n_rep / n_good:.0f} %), at up to {top:.2f} m/s"
+            in line)
     ulog = run_cli_in_process("info", str(shared_log("PXUT_14_19_29.ulg")))
     assert ulog.returncode == 0 and "GPS course held" not in ulog.stdout
