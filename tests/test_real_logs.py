@@ -596,7 +596,7 @@ def test_after_a_crash_without_compass_the_yaw_is_unknown() -> None:
     assert after.sum() > 100
     assert np.all(sol.sd_euler[after, 2] >= YAW_UNKNOWN_SIGMA)
     assert np.all(~(sol.gsf[after, 1] < np.radians(15.0)))  # not ready (NaN before it starts)
-    # before the crash the run is the usual one: within 3 deg of EKF1 (measured 1.9)
+    # before the crash the run is the usual one: within 3 deg of EKF1 (measured 2.09)
     yaw = compare(sol, log, skip_s=30.0, until_s=238.0).stats()["yaw_deg"][0]
     assert yaw < 3.0
 
