@@ -23,6 +23,18 @@ def test_held_course_marks_exact_repeats_only() -> None:
     assert held_course(np.empty(0)).shape == (0,)
 
 
+def test_a_repeat_at_speed_is_a_coincidence_not_a_held_course() -> None:
+    """A course quantised to 0.01 deg repeats by chance now and then in flight (a 20-min
+    simulated tlog: 8 of 6001 fixes, at 5-8 m/s); receivers hold theirs only at low
+    speed, so a repeat at or above HELD_COURSE_MAX_SPEED (3 m/s) is not held."""
+    from strapnav.sensors import HELD_COURSE_MAX_SPEED
+
+    c = np.radians([90.0, 90.0, 90.0, 90.0])
+    speed = np.array([6.0, 6.0, 0.5, HELD_COURSE_MAX_SPEED])
+    np.testing.assert_array_equal(held_course(c, speed=speed), [False, False, True, False])
+    assert held_course(c[:1], previous=c[0], speed=np.array([np.nan]))[0]  # speed unknown: held
+
+
 def test_gps_samples_default_to_no_held_course() -> None:
     g = GpsSamples(np.arange(3, dtype=np.int64), np.zeros(3), np.zeros(3), np.zeros(3), np.full(3, 3))
     assert g.course_held.dtype == np.bool_ and not g.course_held.any()

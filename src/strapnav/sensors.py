@@ -126,7 +126,7 @@ class GpsSamples(_Columns):
     sacc: F64 = field(default_factory=lambda: np.empty(0))  # 1-sigma speed m/s
     nsats: NDArray[np.int16] = field(default_factory=lambda: np.empty(0, dtype=np.int16))
     #: the horizontal velocity is ground speed times a course that repeats the previous
-    #: fix's exactly (:func:`held_course`): a receiver holds its course at low speed
+    #: fix's exactly, at low speed (:func:`held_course`): a receiver holds its course at low speed
     #: (u-blox, below about 1 m/s), so the direction was not measured. Readers that
     #: compose ``vel_ned`` from speed and course set it; False where the receiver gives
     #: its NED velocity
@@ -178,19 +178,31 @@ class GpsSamples(_Columns):
         )
 
 
-def held_course(course: F64, previous: float = math.nan) -> NDArray[np.bool_]:
+#: :func:`held_course`: above this ground speed [m/s] an exact repeat of the course is
+#: a coincidence of its last digit, not a held course. The shared logs hold theirs at
+#: up to 1.45 m/s (PHX; ERLE copter 0.91); a 20-min simulated tlog, whose course is
+#: quantised to 0.01 deg (GPS_RAW_INT cdeg), repeats it by chance on 8 of 6001 fixes,
+#: all at 5-8 m/s
+HELD_COURSE_MAX_SPEED = 3.0
+
+
+def held_course(course: F64, previous: float = math.nan, speed: F64 | None = None) -> NDArray[np.bool_]:
     """Fixes (in time order) whose course repeats the one before exactly (``previous``:
-    the course of the fix before the first, for a stream read one fix at a time). A
-    measured course differs from fix to fix in its last digit; an exact repeat is a
-    receiver holding its last course, as u-blox receivers do at low speed: on
-    ERLE copter 218 the course stays 314.7 deg over 0.02-0.91 m/s through its takeoff;
-    the next course it reports, at 1.1 m/s, is 24.2 deg."""
+    the course of the fix before the first, for a stream read one fix at a time), at a
+    ground ``speed`` (when given) below :data:`HELD_COURSE_MAX_SPEED`. A measured course
+    differs from fix to fix in its last digit; an exact repeat at low speed is a
+    receiver holding its last course, as u-blox receivers do: on ERLE copter 218 the
+    course stays 314.7 deg over 0.02-0.91 m/s through its takeoff; the next course it
+    reports, at 1.1 m/s, is 24.2 deg."""
     c = np.asarray(course, dtype=np.float64)
     prev = np.empty_like(c)
     if c.size:
         prev[0] = previous
         prev[1:] = c[:-1]
-    return np.isfinite(c) & (c == prev)
+    held = np.isfinite(c) & (c == prev)
+    if speed is not None:
+        held &= ~(np.asarray(speed, dtype=np.float64) >= HELD_COURSE_MAX_SPEED)
+    return held
 
 
 @dataclass(frozen=True)

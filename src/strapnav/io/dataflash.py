@@ -26,8 +26,9 @@ Units delivered in :class:`~strapnav.sensors.SensorLog` (SI, SPEC §2):
   instantaneous samples, so ``ImuSamples.dt_s`` is NaN.
 * ``GPS*`` Lat/Lng deg -> rad; Alt m AMSL; Spd m/s; GCrs deg -> rad; VZ m/s (ArduPilot
   logs the NED z velocity, down positive); ``vel_ned = [Spd cos GCrs, Spd sin GCrs, VZ]``,
-  with ``course_held`` where GCrs repeats the previous record's (the receiver's course
-  is held at low speed, so the direction is not measured);
+  with ``course_held`` where GCrs repeats the previous record's at low speed
+  (:func:`~strapnav.sensors.held_course`: the receiver's course is held, so the
+  direction is not measured);
   Status = fix type; NSats. ``GPA*`` HAcc/VAcc m and SAcc m/s are matched to the GPS
   record of the same instance with the same (or nearest, within 100 ms) time stamp:
   ArduPilot writes GPS and GPA back to back with one time stamp.
@@ -646,7 +647,7 @@ def _gpss(log: _Log) -> list[GpsSamples]:
             alt_ref="AMSL",
         )
         g = _sorted(g)
-        out.append(replace(g, course_held=held_course(g.course)))
+        out.append(replace(g, course_held=held_course(g.course, speed=g.speed)))
     return out
 
 

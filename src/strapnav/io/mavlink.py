@@ -25,7 +25,7 @@ Units (MAVLink ``common.xml`` field units, and ArduPilot's senders in
   (``alt_ref = "AMSL"``; ``alt_ellipsoid`` only gives the geoid separation reported in
   ``meta``); ``vel`` cm/s ground speed and ``cog`` cdeg course, 65535 = unknown ->
   NaN; ``vel_ned = [vel cos cog, vel sin cog, NaN]`` (no vertical velocity in these
-  messages), ``course_held`` where ``cog`` repeats the previous fix's;
+  messages), ``course_held`` where ``cog`` repeats the previous fix's at low speed;
   ``h_acc``/``v_acc`` mm and ``vel_acc`` mm/s (MAVLink 2 extensions; 0 or absent =
   unknown -> NaN). ``eph``/``epv`` are *dilutions of precision* x 100 in
   ArduPilot (``gps.get_hdop()``), not accuracies: they are never used as ``hacc``; the
@@ -361,7 +361,7 @@ def gps_from_rows(t: np.ndarray, v: np.ndarray, instance: int, source: str,
         speed=vel, course=cog, hacc=v[:, 6], vacc=v[:, 7], sacc=v[:, 8],
         nsats=v[:, 9].astype(np.int16), instance=instance, source=source, alt_ref="AMSL",
     ).sorted()
-    return replace(g, course_held=held_course(g.course, previous_course))
+    return replace(g, course_held=held_course(g.course, previous_course, g.speed))
 
 
 # ---------------------------------------------------------------------------------------
