@@ -29,7 +29,7 @@ SPEC_COLUMNS = (
     "north_sd_m,east_sd_m,down_sd_m,vn_sd_mps,ve_sd_mps,vd_sd_mps,roll_sd_deg,pitch_sd_deg,yaw_sd_deg"
 ).split(",")
 
-COMMANDS = ("replay", "info", "report", "export", "batch", "sim", "live", "stream", "tune", "allan")
+COMMANDS = ("replay", "info", "report", "export", "batch", "holdout", "sim", "live", "stream", "tune", "allan")
 
 pytestmark = pytest.mark.skipif(not DEMO.is_file(), reason="data/demo.tlog missing (scripts/make_demo.py)")
 
@@ -368,7 +368,7 @@ def test_installed_entry_point() -> None:
     assert "replay" in res.stdout
 
 
-@pytest.mark.parametrize("command", ["replay", "info", "report", "export", "tune", "allan"])
+@pytest.mark.parametrize("command", ["replay", "info", "report", "export", "holdout", "tune", "allan"])
 def test_every_log_command_names_every_format_it_reads(command: str) -> None:
     """The LOG help of each command that reads a log names the four formats
     ``strapnav.io.open_log`` recognises (the legacy .px4log was missing from some), and a

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from . import __version__
 from .errors import InputError
 
-COMMANDS = ("replay", "info", "report", "export", "batch", "sim", "live", "stream", "tune", "allan")
+COMMANDS = ("replay", "info", "report", "export", "batch", "holdout", "sim", "live", "stream", "tune", "allan")
 
 
 DESCRIPTION = (

@@ -1,0 +1,161 @@
+"""Withheld GPS fixes (strapnav.holdout, ``strapnav holdout``): which fixes are withheld,
+the residuals against an independent computation (the simulator's own GPS error
+realisation, pymap3d for the frame), the verdict against simulated truth, and on a
+real log."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from conftest import run_cli_in_process, shared_log
+from strapnav.earth import geodetic_to_ned
+from strapnav.errors import InputError
+from strapnav.holdout import holdout, score, withheld_fixes, withhold
+from strapnav.params import FilterParams
+from strapnav.sim import simulate
+
+
+def test_withheld_fixes_are_the_last_seconds_of_each_period_after_the_skip() -> None:
+    t_us = np.arange(0, 200_000_000, 200_000, dtype=np.int64)  # 5 Hz for 200 s
+    good = np.ones(len(t_us), dtype=bool)
+    good[:50] = False  # the first good fix is at 10 s
+    held = withheld_fixes(t_us, good, block_s=5.0, every_s=30.0, skip_s=60.0)
+    since = t_us[held] * 1e-6 - 10.0
+    assert since.min() == pytest.approx(85.0)  # 60 s kept, then the last 5 s of the first 30 s
+    # blocks at 85-90, 115-120, 145-150, 175-180 s after the first fix: 25 fixes each
+    assert held.sum() == 4 * 25
+    assert set(np.floor((since - 60.0) / 30.0).astype(int)) == {0, 1, 2, 3}
+    assert np.all(np.mod(since - 60.0, 30.0) >= 25.0 - 1e-9)
+    bad = good.copy()
+    bad[500:510] = False  # a bad fix inside a block is not "withheld": it was never used
+    assert not withheld_fixes(t_us, bad)[500:510].any()
+    with pytest.raises(InputError, match="block"):
+        withheld_fixes(t_us, good, block_s=30.0, every_s=30.0)
+
+
+@pytest.fixture(scope="module")
+def flight():  # noqa: ANN201
+    return simulate("multirotor", seed=1, duration_s=150.0, imu_rate_hz=50.0)
+
+
+def test_residuals_of_the_true_path_are_the_simulated_gps_error(flight) -> None:  # noqa: ANN001
+    """A stand-in solution on the true path: its residuals at the withheld fixes are the
+    simulator's own GPS error (white + Gauss-Markov) and what pymap3d makes of the fixes
+    and the true positions; with the true Gauss-Markov part as its GPS error state, they
+    are the white part alone."""
+    log, truth = flight.log, flight.truth
+    kept, held = withhold(log, FilterParams())
+    assert len(kept.gps) == len(log.gps) - held.sum() and held.sum() > 50
+    assert not np.isin(kept.gps.t_us, log.gps.t_us[held]).any()
+    k = np.searchsorted(truth.gps_t_us, log.gps.t_us[held])
+    assert np.array_equal(truth.gps_t_us[k], log.gps.t_us[held])
+    t_s = truth.t_us * 1e-6
+    gm = np.column_stack([np.interp(t_s, truth.gps_t_us * 1e-6, truth.gps_pos_gm_ned[:, j]) for j in range(3)])
+    true_path = SimpleNamespace(time_s=t_s, llh=truth.llh, gps_error=gm,
+                                meta={"params": FilterParams()}, origin_llh=truth.origin_llh)
+    (sc,) = score(log, held, [("truth", true_path)], onboard=False).scores
+    assert sc.n == held.sum()
+    err = truth.gps_pos_err_ned[k]
+    assert sc.horiz_rms_m == pytest.approx(np.sqrt(np.mean(err[:, 0] ** 2 + err[:, 1] ** 2)), rel=1e-3)
+    assert sc.down_rms_m == pytest.approx(np.sqrt(np.mean(err[:, 2] ** 2)), rel=1e-3)
+    pymap3d = pytest.importorskip("pymap3d")
+    o = np.degrees(truth.origin_llh[:2])
+
+    def ned(lat: np.ndarray, lon: np.ndarray, h: np.ndarray) -> np.ndarray:
+        return np.column_stack(pymap3d.geodetic2ned(np.degrees(lat), np.degrees(lon), h, o[0], o[1],
+                                                    truth.origin_llh[2]))
+
+    g = log.gps
+    r = ned(g.lat[held], g.lon[held], g.alt_m[held]) - ned(*truth.gps_llh[k].T)
+    assert sc.horiz_rms_m == pytest.approx(np.sqrt(np.mean(r[:, 0] ** 2 + r[:, 1] ** 2)), rel=1e-3)
+    white = err - truth.gps_pos_gm_ned[k]
+    assert sc.pred_horiz_rms_m == pytest.approx(np.sqrt(np.mean(white[:, 0] ** 2 + white[:, 1] ** 2)),
+                                                rel=0.02, abs=0.01)
+
+
+def test_the_residual_measures_the_predicted_fix_against_the_truth(flight) -> None:  # noqa: ANN001
+    """What the holdout measures, against simulated truth: its predicted-fix RMS is the
+    fix's white error and the true error of the predicted fix (position plus GPS error
+    state, against true position plus the true Gauss-Markov error) added in quadrature,
+    within 10 %; and the smoother predicts the withheld fixes better than the filter
+    (measured on this flight: 0.59 against 1.21 m, true errors 0.37 against 1.05 m).
+
+    It is not the vehicle's position error alone: on this flight the smoothed position is
+    0.78 m from the truth at those fixes and the filter's 0.53 m. The split between the
+    vehicle's position and the receiver's slow error is what no GPS fix can check."""
+    from strapnav.api import replay
+
+    log, truth = flight.log, flight.truth
+    kept, held = withhold(log, FilterParams())
+    sols = [(name, replay(kept, FilterParams(), smooth=smooth)) for name, smooth in (("filter", False),
+                                                                                    ("smoothed", True))]
+    res = score(log, held, sols, onboard=False)
+    k = np.searchsorted(truth.gps_t_us, log.gps.t_us[held])
+    t = log.gps.t_us[held] * 1e-6
+    o = truth.origin_llh
+    true_fix = geodetic_to_ned(truth.gps_llh[k], o) + truth.gps_pos_gm_ned[k]
+    white = truth.gps_pos_err_ned[k] - truth.gps_pos_gm_ned[k]
+    white_h = np.sqrt(np.mean(white[:, 0] ** 2 + white[:, 1] ** 2))
+    true_err = {}
+    for (name, sol), sc in zip(sols, res.scores, strict=True):
+        at = np.column_stack([np.interp(t, sol.time_s, sol.llh[:, j]) for j in range(3)])
+        gb = np.column_stack([np.interp(t, sol.time_s, sol.gps_error[:, j]) for j in range(3)])
+        e = geodetic_to_ned(at, o) + gb - true_fix
+        true_err[name] = np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2))
+        assert sc.name == name
+        assert sc.pred_horiz_rms_m == pytest.approx(np.hypot(white_h, true_err[name]), rel=0.10)
+    f, s = res.score("filter"), res.score("smoothed")
+    assert s.pred_horiz_rms_m < 0.7 * f.pred_horiz_rms_m, "\n".join(res.lines())
+    assert true_err["smoothed"] < 0.7 * true_err["filter"]
+
+
+def test_holdout_scores_a_filter_and_a_smoother_run_without_the_withheld_fixes(flight) -> None:  # noqa: ANN001
+    from strapnav.api import replay
+
+    res = holdout(flight.log, FilterParams(), onboard=False)
+    kept, held = withhold(flight.log, FilterParams())
+    sols = [("filter", replay(kept, FilterParams())), ("smoothed", replay(kept, FilterParams(), smooth=True))]
+    assert res.scores == score(flight.log, held, sols, onboard=False).scores
+    assert (res.n_withheld, res.n_good) == (held.sum(), flight.log.gps.good().sum())
+    with pytest.raises(InputError, match="no fix to withhold"):
+        holdout(flight.log, FilterParams(), skip_s=200.0)
+
+
+@pytest.mark.slow
+def test_real_log_the_smoother_predicts_withheld_fixes_better_than_the_filter() -> None:
+    """DKLA (Copter, 5-s blocks every 30 s): measured 1.10 m (filter) against 0.22 m
+    (smoothed) for the predicted fix, 1.24 against 0.48 m for the position; EKF1, which
+    fused those fixes, 0.24 m."""
+    path = shared_log("DKLA_log171.bin")
+    p = run_cli_in_process("holdout", str(path), "--no-mag-cal", "-q")
+    assert p.returncode == 0, p.stderr
+    rows = {ln.split()[0]: ln.split() for ln in p.stdout.splitlines()[3:6]}
+    assert set(rows) == {"filter", "smoothed", "EKF1"}, p.stdout
+    f_pred, f_pos = float(rows["filter"][2]), float(rows["filter"][4])
+    s_pred, s_pos = float(rows["smoothed"][2]), float(rows["smoothed"][4])
+    assert s_pred < 0.5 * f_pred and s_pos < 0.6 * f_pos, p.stdout
+    assert rows["EKF1"][2] == "-" and float(rows["EKF1"][4]) < 1.0 and "fused these fixes" in p.stdout
+    assert p.stdout.startswith("withheld ") and int(rows["filter"][1]) > 100
+
+
+@pytest.mark.parametrize("args, message", [
+    (("--block", "30", "--every", "30"), "--block 30 must be above 0 and below --every 30"),
+    (("--skip", "1e6"), "no fix to withhold"),
+    (("--every", "nan"), "expected a finite number of seconds"),
+])
+def test_cli_bad_holdout_options_are_one_line(args: tuple[str, ...], message: str) -> None:
+    p = run_cli_in_process("holdout", str(shared_log("DKLA_log171.bin")), "--no-mag-cal", "-q", *args)
+    assert p.returncode == 2 and message in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert p.stdout == ""
+
+
+def test_cli_an_unreadable_log_is_one_line(tmp_path) -> None:  # noqa: ANN001
+    p = tmp_path / "random.bin"
+    p.write_bytes(np.random.default_rng(3).integers(0, 256, 20_000, dtype=np.uint8).tobytes())
+    for path in (p, tmp_path / "none.bin"):
+        res = run_cli_in_process("holdout", str(path), "-q")
+        assert res.returncode == 2 and path.name in res.stderr, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
