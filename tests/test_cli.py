@@ -359,6 +359,19 @@ def test_unknown_command_exits_2() -> None:
     assert_one_line_error(run_cli_in_process("frobnicate"), "frobnicate")
 
 
+def test_the_parser_imports_no_filter() -> None:
+    """Every command's options are built for any command line (``strapnav stream``,
+    ``--help``), so building them must not import the filter, numba or the plotting and
+    table libraries: an interpreter start of ``strapnav stream`` cost 0.9 s instead of
+    0.3 s when one command's module imported the pipeline at parser time."""
+    code = ("import sys; from strapnav.cli import build_parser; build_parser(); "
+            "print(' '.join(m for m in ('numba', 'scipy', 'filterpy', 'pymavlink', 'matplotlib', 'pandas', "
+            "'strapnav.pipeline', 'strapnav.ekf') if m in sys.modules))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "", f"imported while building the parser: {res.stdout}"
+
+
 def test_installed_entry_point() -> None:
     exe = shutil.which("strapnav")
     if exe is None:

@@ -24,15 +24,16 @@ receivers), the same for every solution.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .compare import _pick
-from .earth import geodetic_to_ned
 from .errors import InputError
-from .params import FilterParams
-from .pipeline.solution import Solution
-from .sensors import SensorLog
+
+if TYPE_CHECKING:  # the command line's parser imports this module: keep it light
+    from .params import FilterParams
+    from .pipeline.solution import Solution
+    from .sensors import SensorLog
 
 #: default blocks: 5 s of fixes withheld every 30 s, from 60 s after the first good fix
 BLOCK_S, EVERY_S, SKIP_S = 5.0, 30.0, 60.0
@@ -126,6 +127,8 @@ def _score(name: str, t_s: np.ndarray, llh: np.ndarray, gps_error: np.ndarray | 
         return None
     ft = fix_t_s[inside]
     at = np.column_stack([np.interp(ft, t_s, llh[:, k]) for k in range(3)])
+    from .earth import geodetic_to_ned
+
     r = geodetic_to_ned(fix_llh[inside], origin) - geodetic_to_ned(at, origin)
     h, d = _rms(r)
     ph = pd = float("nan")
@@ -140,6 +143,8 @@ def withhold(log: SensorLog, params: FilterParams | None = None, block_s: float 
     """(the log without the withheld fixes, the mask of withheld fixes in ``log.gps``).
     A log with several boots keeps its main boot segment only. An
     :class:`~strapnav.errors.InputError` if there is no fix to withhold."""
+    from .params import FilterParams
+
     p = params if params is not None else FilterParams()
     gps = log.gps
     good = gps.good(p.gps.min_fix) & np.isfinite(gps.lat) & np.isfinite(gps.lon) & np.isfinite(gps.alt_m)
@@ -173,6 +178,8 @@ def score(log: SensorLog, held: np.ndarray, solutions: list[tuple[str, Solution]
         if sc is not None:
             res.scores.append(sc)
     if onboard:
+        from .compare import _pick
+
         got = _pick(log.reference, lambda r: r.lat)
         if got is not None:
             name, ref = got
