@@ -159,3 +159,54 @@ def test_cli_an_unreadable_log_is_one_line(tmp_path) -> None:  # noqa: ANN001
         res = run_cli_in_process("holdout", str(path), "-q")
         assert res.returncode == 2 and path.name in res.stderr, res.stderr
         assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+
+
+def test_tune_holdout_fits_without_the_withheld_fixes_and_scores_them(flight, tmp_path, capsys,  # noqa: ANN001
+                                                                      monkeypatch) -> None:  # noqa: ANN001
+    """``tune --holdout``: the fit gets each log without its withheld fixes, and the
+    report scores the start and the fitted parameters on them."""
+    import strapnav.tuning.fit as fit
+    from strapnav.cli import main
+
+    path = tmp_path / "sim.tlog"
+    flight.write_tlog(path)
+    given = []
+    real_tune = fit.tune
+
+    def spy(logs, *a, **kw):  # noqa: ANN001, ANN002, ANN003, ANN202
+        given.extend(logs)
+        return real_tune(logs, *a, **kw)
+
+    monkeypatch.setattr(fit, "tune", spy)
+    out = tmp_path / "t.toml"
+    rc = main(["tune", str(path), "--holdout", "-o", str(out), "-q", "--jobs", "1", "--fit", "gps.pos_scale",
+               "--no-delay", "--no-soft-iron", "--max-evals", "30"])
+    text = capsys.readouterr().out
+    assert rc == 0 and out.is_file(), text
+    from strapnav.io import open_log
+
+    log = open_log(path, quiet=True)
+    _, held = withhold(log, FilterParams())
+    (kept,) = given
+    assert len(kept.gps) == len(log.gps) - held.sum()
+    assert not np.isin(kept.gps.t_us, log.gps.t_us[held]).any()
+    import re
+
+    from strapnav.api import replay
+
+    m = re.search(rf"sim\.tlog: {held.sum()} fixes; start ([0-9.]+) / ([0-9.]+), fitted ([0-9.]+) / ([0-9.]+)", text)
+    assert m, text
+    start_f, start_s, fit_f, fit_s = map(float, m.groups())
+    # the start's figure is the holdout's own for the start parameters on the kept log
+    res = score(log, held, [("filter", replay(kept, FilterParams()))], onboard=False)
+    assert start_f == pytest.approx(res.score("filter").pred_horiz_rms_m, abs=1e-3)
+    assert 0.0 < start_s < start_f and 0.0 < fit_s < fit_f
+
+
+def test_tune_holdout_on_a_log_too_short_is_one_line(tmp_path) -> None:  # noqa: ANN001
+    r = simulate("multirotor", seed=2, duration_s=40.0, imu_rate_hz=50.0)
+    path = tmp_path / "short.tlog"
+    r.write_tlog(path)
+    res = run_cli_in_process("tune", str(path), "--holdout", "-o", str(tmp_path / "t.toml"), "-q")
+    assert res.returncode == 2 and "short.tlog: --holdout: no fix to withhold" in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "t.toml").exists()

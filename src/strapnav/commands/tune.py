@@ -67,6 +67,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="leave out updates in the first S seconds after the filter starts (default 5)")
     p.add_argument("--max-evals", type=int, default=1000, metavar="N",
                    help="cap on parameter sets tried by the simplex stages (default 1000)")
+    p.add_argument("--holdout", action="store_true",
+                   help="fit without blocks of GPS fixes (5 s of every 30 s, from 60 s after the first "
+                        "fix, as `strapnav holdout`), then print how well the start and the fitted "
+                        "parameters predict them, log by log: an out-of-sample check of the fit")
     add_filter_arguments(p)
 
 
@@ -105,13 +109,16 @@ def run(args: argparse.Namespace) -> int:
 
     refuse_overwrite([("LOG", pth) for pth in paths] + [("--params", args.params and params_path(args.params))],
                      [("-o", out)])
-    res = tune(paths, start, tunables=_names(args.fit, "tunables"), sources=_names(args.sources, "sources"),
+    held = _withhold(paths, start, args) if args.holdout else None
+    res = tune([k for _, k, _ in held] if held else paths, start, tunables=_names(args.fit, "tunables"), sources=_names(args.sources, "sources"),
                fit_delay=not args.no_delay, fit_soft_iron=not args.no_soft_iron, delay_max_s=args.delay_max, delay_step_s=args.delay_step,
                motion=args.motion, jobs=jobs, skip_s=args.skip, max_evals=args.max_evals,
                imu=args.imu, gps=args.gps, mag=args.mag, joint=args.joint,
                progress=lambda m: note(m, args.quiet))
     for line in res.lines():
         print(line)
+    if held:
+        _holdout_report(held, res)
     if res.refused:
         raise InputError(f"the fitted parameters are less likely than the start (innovation NLL "
                          f"{res.nll_start:.1f} -> {res.nll_end:.1f}); nothing written to {out}")
@@ -119,3 +126,46 @@ def run(args: argparse.Namespace) -> int:
     res.params.save(out, header=res.header())
     print(f"wrote {out}")
     return 0
+
+
+def _withhold(paths: list[Path], start, args: argparse.Namespace) -> list:  # noqa: ANN001 - FilterParams
+    """(log, log without the withheld fixes, their mask) per path (``--holdout``)."""
+    from ..holdout import withhold
+    from ..io import open_log
+
+    out = []
+    for path in paths:
+        log = open_log(path, imu=args.imu, gps=args.gps, quiet=args.quiet, mag=args.mag)
+        try:
+            kept, mask = withhold(log, start)
+        except InputError as exc:
+            raise InputError(f"{path}: --holdout: {str(exc).removeprefix('holdout: ')}") from None
+        log.meta.setdefault("path", str(path))
+        out.append((log, kept, mask))
+    return out
+
+
+def _holdout_report(held: list, res) -> None:  # noqa: ANN001 - TuneResult
+    """Each log's withheld fixes against the start and the fitted parameters: the
+    predicted fix's horizontal RMS, forward filter and smoothed (:mod:`strapnav.holdout`)."""
+    from .. import api
+    from ..holdout import score
+
+    print("withheld GPS fixes (left out of the fit): horizontal RMS of fix - predicted fix [m], "
+          "filter / smoothed")
+    for log, kept, mask in held:
+        runs = [(f"{which} {kind}", api.replay(kept, params, smooth=smooth))
+                for which, params in (("start", res.start), ("fitted", res.params))
+                for kind, smooth in (("filter", False), ("smoothed", True))]
+        sc = {s.name: s.pred_horiz_rms_m for s in score(log, mask, runs, onboard=False).scores}
+        name = Path(log.meta.get("path", "log")).name
+        a, b = (sc.get("start filter"), sc.get("start smoothed")), (sc.get("fitted filter"), sc.get("fitted smoothed"))
+        if None in a or None in b:
+            print(f"  {name}: not scored (no solution at the withheld fixes)")
+            continue
+        print(f"  {name}: {int(mask.sum())} fixes; start {a[0]:.3f} / {a[1]:.3f}, fitted {b[0]:.3f} / {b[1]:.3f}")
+        worse = [f"{kind} {x:.3f} -> {y:.3f} m" for kind, x, y in (("filter", a[0], b[0]), ("smoothed", a[1], b[1]))
+                 if y > x]
+        if worse:
+            print(f"warning: {name}: the fitted parameters predict the withheld fixes worse than the start "
+                  f"({', '.join(worse)})")
