@@ -194,7 +194,7 @@ def test_tune_holdout_fits_without_the_withheld_fixes_and_scores_them(flight, tm
 
     from strapnav.api import replay
 
-    m = re.search(rf"sim\.tlog: {held.sum()} fixes; start ([0-9.]+) / ([0-9.]+), fitted ([0-9.]+) / ([0-9.]+)", text)
+    m = re.search(rf"sim\.tlog: {held.sum()} fixes; start ([0-9.]+) / ([0-9.]+); fitted ([0-9.]+) / ([0-9.]+)", text)
     assert m, text
     start_f, start_s, fit_f, fit_s = map(float, m.groups())
     # the start's figure is the holdout's own for the start parameters on the kept log
@@ -210,3 +210,80 @@ def test_tune_holdout_on_a_log_too_short_is_one_line(tmp_path) -> None:  # noqa:
     res = run_cli_in_process("tune", str(path), "--holdout", "-o", str(tmp_path / "t.toml"), "-q")
     assert res.returncode == 2 and "short.tlog: --holdout: no fix to withhold" in res.stderr, res.stderr
     assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "t.toml").exists()
+
+
+class _FakeFit:
+    """What the command reads of a TuneResult, for the selection logic alone."""
+
+    def __init__(self, start: FilterParams, params: FilterParams, name: str) -> None:
+        self.start, self.params, self.refused, self.name = start, params, False, name
+        self.nll_start = self.nll_end = 0.0
+
+    def lines(self) -> list[str]:
+        return [f"fake fit {self.name}"]
+
+    def header(self) -> str:
+        return f"fake fit {self.name}"
+
+
+@pytest.mark.parametrize("refit_score, chosen", [((0.9, 0.45), "refit"), ((1.2, 0.6), None)])
+def test_tune_holdout_refits_without_the_gps_terms_when_the_fit_predicts_worse(
+        flight, tmp_path, capsys, monkeypatch, refit_score, chosen) -> None:  # noqa: ANN001
+    """The choice ``tune --holdout`` makes (the fit and the scores stand-ins): a full fit
+    that predicts the withheld fixes worse than the start is fitted again without the
+    GPS position terms; that one is written if it beats the start, else nothing is."""
+    import strapnav.commands.tune as cmd
+    import strapnav.tuning.fit as fit
+    from strapnav.cli import main
+    from strapnav.tuning.fit import set_param
+
+    path = tmp_path / "sim.tlog"
+    flight.write_tlog(path)
+    calls = []
+
+    def fake_tune(logs, start, *, tunables, **kw):  # noqa: ANN001, ANN003, ANN202
+        calls.append(tuple(tunables))
+        p = set_param(start, "baro.sigma", 0.1 + len(calls))  # tells the two fits apart
+        if "gps.pos_scale" in tunables:
+            p = set_param(p, "gps.pos_scale", 0.01)
+        return _FakeFit(start, p, str(len(calls)))
+
+    def fake_scores(held, params):  # noqa: ANN001, ANN202
+        if params.baro.sigma == pytest.approx(1.1):
+            return [(1.5, 0.9)]  # the full fit
+        if params.baro.sigma == pytest.approx(2.1):
+            return [refit_score]
+        return [(1.0, 0.5)]  # the start
+
+    monkeypatch.setattr(fit, "tune", fake_tune)
+    monkeypatch.setattr(cmd, "_holdout_scores", fake_scores)
+    out = tmp_path / "t.toml"
+    rc = main(["tune", str(path), "--holdout", "-o", str(out), "-q", "--fit", "gps.pos_scale,gps.bias_sigma_h,baro.sigma"])
+    text = capsys.readouterr()
+    assert calls == [("gps.pos_scale", "gps.bias_sigma_h", "baro.sigma"), ("baro.sigma",)]
+    assert "fitting again with gps.pos_scale, gps.bias_sigma_h held at the start" in text.out
+    if chosen:
+        assert rc == 0
+        written = FilterParams.load(out)
+        assert written.baro.sigma == pytest.approx(2.1) and written.gps.pos_scale == FilterParams().gps.pos_scale
+        assert "# --holdout: the fitted without the GPS position terms" in out.read_text()
+    else:
+        assert rc == 2 and not out.exists()
+        assert "neither fit predicts the withheld GPS fixes better than the start" in text.err
+        assert len(text.err.strip().splitlines()) == 1
+
+
+def test_each_solution_is_scored_at_its_own_gps_delay(flight) -> None:  # noqa: ANN001
+    """Solutions run with different GPS delays, scored together, are each scored as they
+    predict the fix (at the stamp less their own delay): a run scored beside another
+    gets the figure it gets alone."""
+    from strapnav.api import replay
+
+    kept, held = withhold(flight.log, FilterParams())
+    late = FilterParams()
+    late.gps.delay_s = 0.3
+    a, b = replay(kept, FilterParams()), replay(kept, late)
+    both = score(flight.log, held, [("a", a), ("b", b)], onboard=False)
+    alone = score(flight.log, held, [("b", b)], onboard=False)
+    assert both.score("b") == alone.score("b")
+    assert both.score("a").pred_horiz_rms_m != both.score("b").pred_horiz_rms_m

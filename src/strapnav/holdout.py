@@ -160,8 +160,9 @@ def score(log: SensorLog, held: np.ndarray, solutions: list[tuple[str, Solution]
           every_s: float = EVERY_S, skip_s: float = SKIP_S, onboard: bool = True) -> Holdout:
     """Score ``solutions`` ((name, Solution), run on the log without the ``held`` fixes
     of ``log.gps``) and, with ``onboard``, the log's own estimate against those fixes.
-    Each fix is taken at its time of validity: its stamp less the GPS delay the first
-    solution's run used."""
+    Each fix is taken at its time of validity as the solution's run had it: its stamp
+    less the GPS delay that run used (the first solution's for the onboard estimate),
+    so solutions run with different delays are each scored as they predict the fix."""
     gps = log.gps
     first = solutions[0][1] if solutions else None
     p = first.meta.get("params") if first is not None else None
@@ -169,12 +170,15 @@ def score(log: SensorLog, held: np.ndarray, solutions: list[tuple[str, Solution]
     res = Holdout(block_s, every_s, skip_s, int(held.sum()), int(good.sum()))
     if first is None:
         return res
-    delay = float(p.gps.delay_s) if p is not None else 0.0
-    fix_t = gps.t_us[held] * 1e-6 - delay
+    def fix_time(sol: Solution) -> np.ndarray:
+        q = sol.meta.get("params")
+        return gps.t_us[held] * 1e-6 - (float(q.gps.delay_s) if q is not None else 0.0)
+
+    fix_t = fix_time(first)
     fix_llh = np.column_stack([gps.lat[held], gps.lon[held], gps.alt_m[held]])
     origin = first.origin_llh
     for name, s in solutions:
-        sc = _score(name, s.time_s, s.llh, s.gps_error, fix_t, fix_llh, origin)
+        sc = _score(name, s.time_s, s.llh, s.gps_error, fix_time(s), fix_llh, origin)
         if sc is not None:
             res.scores.append(sc)
     if onboard:

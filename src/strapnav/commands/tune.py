@@ -70,7 +70,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--holdout", action="store_true",
                    help="fit without blocks of GPS fixes (5 s of every 30 s, from 60 s after the first "
                         "fix, as `strapnav holdout`), then print how well the start and the fitted "
-                        "parameters predict them, log by log: an out-of-sample check of the fit")
+                        "parameters predict them, log by log. If the fit predicts them worse than the "
+                        "start, fit again with the GPS position terms held at the start and write that "
+                        "if it does better; if neither does, write nothing (exit 2)")
     add_filter_arguments(p)
 
 
@@ -110,22 +112,35 @@ def run(args: argparse.Namespace) -> int:
     refuse_overwrite([("LOG", pth) for pth in paths] + [("--params", args.params and params_path(args.params))],
                      [("-o", out)])
     held = _withhold(paths, start, args) if args.holdout else None
-    res = tune([k for _, k, _ in held] if held else paths, start, tunables=_names(args.fit, "tunables"), sources=_names(args.sources, "sources"),
-               fit_delay=not args.no_delay, fit_soft_iron=not args.no_soft_iron, delay_max_s=args.delay_max, delay_step_s=args.delay_step,
-               motion=args.motion, jobs=jobs, skip_s=args.skip, max_evals=args.max_evals,
-               imu=args.imu, gps=args.gps, mag=args.mag, joint=args.joint,
-               progress=lambda m: note(m, args.quiet))
+    tunables = _names(args.fit, "tunables")
+
+    def fit(names: list[str]):  # noqa: ANN202 - TuneResult
+        return tune([k for _, k, _ in held] if held else paths, start, tunables=names,
+                    sources=_names(args.sources, "sources"), fit_delay=not args.no_delay,
+                    fit_soft_iron=not args.no_soft_iron, delay_max_s=args.delay_max, delay_step_s=args.delay_step,
+                    motion=args.motion, jobs=jobs, skip_s=args.skip, max_evals=args.max_evals,
+                    imu=args.imu, gps=args.gps, mag=args.mag, joint=args.joint,
+                    progress=lambda m: note(m, args.quiet))
+
+    res = fit(tunables)
     for line in res.lines():
         print(line)
-    if held:
-        _holdout_report(held, res)
     if res.refused:
         raise InputError(f"the fitted parameters are less likely than the start (innovation NLL "
                          f"{res.nll_start:.1f} -> {res.nll_end:.1f}); nothing written to {out}")
+    header = ""
+    if held:
+        res, header = _holdout_choice(held, res, tunables, fit, out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    res.params.save(out, header=res.header())
+    res.params.save(out, header=res.header() + header)
     print(f"wrote {out}")
     return 0
+
+
+#: the GPS position error model: what the one-step likelihood fits from how well
+#: consecutive fixes agree, which need not say how far the receiver wanders over seconds
+GPS_POSITION_TERMS = ("gps.pos_scale", "gps.bias_sigma_h", "gps.bias_sigma_v", "gps.bias_tau_s")
+WITHOUT_GPS = "fitted without the GPS position terms"
 
 
 def _withhold(paths: list[Path], start, args: argparse.Namespace) -> list:  # noqa: ANN001 - FilterParams
@@ -145,27 +160,82 @@ def _withhold(paths: list[Path], start, args: argparse.Namespace) -> list:  # no
     return out
 
 
-def _holdout_report(held: list, res) -> None:  # noqa: ANN001 - TuneResult
-    """Each log's withheld fixes against the start and the fitted parameters: the
-    predicted fix's horizontal RMS, forward filter and smoothed (:mod:`strapnav.holdout`)."""
+def _holdout_scores(held: list, params) -> list[tuple[float, float]]:  # noqa: ANN001 - FilterParams
+    """Per log, the predicted fix's horizontal RMS at the withheld fixes: (filter,
+    smoothed) with ``params`` (NaN where a run does not reach them)."""
     from .. import api
     from ..holdout import score
 
+    out = []
+    for log, kept, mask in held:
+        runs = [(kind, api.replay(kept, params, smooth=smooth)) for kind, smooth in (("filter", False),
+                                                                                    ("smoothed", True))]
+        sc = {s.name: s.pred_horiz_rms_m for s in score(log, mask, runs, onboard=False).scores}
+        out.append((sc.get("filter", float("nan")), sc.get("smoothed", float("nan"))))
+    return out
+
+
+def _pooled(held: list, scores: list[tuple[float, float]]) -> float:
+    """One figure for a parameter set: the RMS over every log's withheld fixes of the
+    filter's and the smoothed prediction errors, both counted (inf if any is missing)."""
+    import math
+
+    num = den = 0.0
+    for (_, _, mask), (f, s) in zip(held, scores, strict=True):
+        if not (math.isfinite(f) and math.isfinite(s)):
+            return math.inf
+        n = float(mask.sum())
+        num += n * (f * f + s * s) / 2.0
+        den += n
+    return math.sqrt(num / den) if den else math.inf
+
+
+def _holdout_report(held: list, sets: list) -> list[list[tuple[float, float]]]:
+    """Print each log's withheld-fix figures for each (name, params) of ``sets``; returns
+    the scores, per set."""
+    all_scores = [_holdout_scores(held, params) for _, params in sets]
     print("withheld GPS fixes (left out of the fit): horizontal RMS of fix - predicted fix [m], "
           "filter / smoothed")
-    for log, kept, mask in held:
-        runs = [(f"{which} {kind}", api.replay(kept, params, smooth=smooth))
-                for which, params in (("start", res.start), ("fitted", res.params))
-                for kind, smooth in (("filter", False), ("smoothed", True))]
-        sc = {s.name: s.pred_horiz_rms_m for s in score(log, mask, runs, onboard=False).scores}
+    for k, (log, _, mask) in enumerate(held):
         name = Path(log.meta.get("path", "log")).name
-        a, b = (sc.get("start filter"), sc.get("start smoothed")), (sc.get("fitted filter"), sc.get("fitted smoothed"))
-        if None in a or None in b:
-            print(f"  {name}: not scored (no solution at the withheld fixes)")
-            continue
-        print(f"  {name}: {int(mask.sum())} fixes; start {a[0]:.3f} / {a[1]:.3f}, fitted {b[0]:.3f} / {b[1]:.3f}")
-        worse = [f"{kind} {x:.3f} -> {y:.3f} m" for kind, x, y in (("filter", a[0], b[0]), ("smoothed", a[1], b[1]))
-                 if y > x]
-        if worse:
-            print(f"warning: {name}: the fitted parameters predict the withheld fixes worse than the start "
-                  f"({', '.join(worse)})")
+        figs = "; ".join(f"{label} {sc[k][0]:.3f} / {sc[k][1]:.3f}" for (label, _), sc in zip(sets, all_scores,
+                                                                                              strict=True))
+        print(f"  {name}: {int(mask.sum())} fixes; {figs}")
+    if len(held) > 1:
+        print("  all logs: " + "; ".join(f"{label} {_pooled(held, sc):.3f}" for (label, _), sc
+                                         in zip(sets, all_scores, strict=True)))
+    return all_scores
+
+
+def _holdout_choice(held: list, res, tunables: list[str], fit, out: Path):  # noqa: ANN001, ANN202
+    """``--holdout``: (the fit to write, a line for its file's header). The full fit, when
+    it predicts the withheld fixes (pooled over the logs, filter and smoothed) at least as
+    well as the start. Else, if it fitted GPS position terms, the fit is run again with
+    those held at the start, and written if it beats the start. Otherwise nothing is
+    written (an :class:`InputError`, as for a fit less likely than its start)."""
+    sets = [("start", res.start), ("fitted", res.params)]
+    scores = _holdout_report(held, sets)
+    start_score, fit_score = _pooled(held, scores[0]), _pooled(held, scores[1])
+    if fit_score <= start_score:
+        return res, (f"\n--holdout: the withheld GPS fixes, predicted fix RMS {start_score:.3f} m at the start, "
+                     f"{fit_score:.3f} m fitted")
+    gps = [t for t in tunables if t in GPS_POSITION_TERMS]
+    if not gps or len(gps) == len(tunables):
+        raise InputError(f"the fitted parameters predict the withheld GPS fixes worse than the start "
+                         f"({start_score:.3f} -> {fit_score:.3f} m); nothing written to {out}")
+    print(f"the fit predicts the withheld fixes worse than the start ({start_score:.3f} -> {fit_score:.3f} m): "
+          f"fitting again with {', '.join(gps)} held at the start")
+    res2 = fit([t for t in tunables if t not in GPS_POSITION_TERMS])
+    for line in res2.lines():
+        print(line)
+    if res2.refused:
+        raise InputError(f"the fit without {', '.join(gps)} is less likely than the start; nothing written to {out}")
+    scores2 = _holdout_report(held, [(WITHOUT_GPS, res2.params)])
+    alt_score = _pooled(held, scores2[0])
+    if alt_score > start_score:
+        raise InputError(f"neither fit predicts the withheld GPS fixes better than the start ({start_score:.3f} m; "
+                         f"fitted {fit_score:.3f}, {WITHOUT_GPS} {alt_score:.3f}); nothing written to {out}")
+    why = (f"the {WITHOUT_GPS} ({', '.join(gps)}) predicts the withheld GPS fixes better: {alt_score:.3f} m, "
+           f"against {start_score:.3f} m at the start and {fit_score:.3f} m fitted with them")
+    print(f"writing {why}")
+    return res2, f"\n--holdout: {why}"
