@@ -126,19 +126,22 @@ def test_holdout_scores_a_filter_and_a_smoother_run_without_the_withheld_fixes(f
 
 @pytest.mark.slow
 def test_real_log_the_smoother_predicts_withheld_fixes_better_than_the_filter() -> None:
-    """DKLA (Copter, 5-s blocks every 30 s): measured 1.10 m (filter) against 0.22 m
-    (smoothed) for the predicted fix, 1.24 against 0.48 m for the position; EKF1, which
-    fused those fixes, 0.24 m."""
+    """DKLA (Copter, 5-s blocks every 30 s, up to its crash at 239 s): measured 1.20 m
+    (filter) against 0.16 m (smoothed) for the predicted fix, 1.34 against 0.50 m for
+    the position; EKF1, which fused those fixes, 0.21 m."""
     path = shared_log("DKLA_log171.bin")
     p = run_cli_in_process("holdout", str(path), "--no-mag-cal", "-q")
     assert p.returncode == 0, p.stderr
-    rows = {ln.split()[0]: ln.split() for ln in p.stdout.splitlines()[3:6]}
+    rows = {ln.split()[0]: ln.split() for ln in p.stdout.splitlines()
+            if ln.startswith("  ") and ln.split()[0] in ("filter", "smoothed", "EKF1")}
     assert set(rows) == {"filter", "smoothed", "EKF1"}, p.stdout
     f_pred, f_pos = float(rows["filter"][2]), float(rows["filter"][4])
     s_pred, s_pos = float(rows["smoothed"][2]), float(rows["smoothed"][4])
     assert s_pred < 0.5 * f_pred and s_pos < 0.6 * f_pos, p.stdout
     assert rows["EKF1"][2] == "-" and float(rows["EKF1"][4]) < 1.0 and "fused these fixes" in p.stdout
-    assert p.stdout.startswith("withheld ") and int(rows["filter"][1]) > 100
+    assert p.stdout.startswith("withheld ") and int(rows["filter"][1]) == int(rows["EKF1"][1]) >= 90
+    assert "first re-initialisation, at 239.0 s" in p.stdout  # the crash: fixes after it are not scored
+    assert f"filter's own 1-sigma at {rows['filter'][1]} withheld fixes: mean NIS/dof" in p.stdout
 
 
 @pytest.mark.parametrize("args, message", [
@@ -248,12 +251,15 @@ def test_tune_holdout_refits_without_the_gps_terms_when_the_fit_predicts_worse(
             p = set_param(p, "gps.pos_scale", 0.01)
         return _FakeFit(start, p, str(len(calls)))
 
-    def fake_scores(held, params):  # noqa: ANN001, ANN202
-        if params.baro.sigma == pytest.approx(1.1):
-            return [(1.5, 0.9)]  # the full fit
-        if params.baro.sigma == pytest.approx(2.1):
-            return [refit_score]
-        return [(1.0, 0.5)]  # the start
+    def fake_scores(held, sets):  # noqa: ANN001, ANN202
+        def one(params: FilterParams) -> tuple[float, float]:
+            if params.baro.sigma == pytest.approx(1.1):
+                return (1.5, 0.9)  # the full fit
+            if params.baro.sigma == pytest.approx(2.1):
+                return refit_score
+            return (1.0, 0.5)  # the start
+
+        return [[one(params)] for _, params in sets]
 
     monkeypatch.setattr(fit, "tune", fake_tune)
     monkeypatch.setattr(cmd, "_holdout_scores", fake_scores)
@@ -287,3 +293,21 @@ def test_each_solution_is_scored_at_its_own_gps_delay(flight) -> None:  # noqa: 
     alone = score(flight.log, held, [("b", b)], onboard=False)
     assert both.score("b") == alone.score("b")
     assert both.score("a").pred_horiz_rms_m != both.score("b").pred_horiz_rms_m
+
+
+def test_monitored_fixes_leave_the_filter_as_without_them(flight) -> None:  # noqa: ANN001
+    """The run that records the withheld fixes' innovations (:func:`monitored`) is the
+    withheld run to within a millimetre, and has a NIS for every withheld fix."""
+    from strapnav.api import replay
+    from strapnav.ekf.state import K_GPS_POS
+    from strapnav.holdout import fix_nis, monitored
+
+    kept, held = withhold(flight.log, FilterParams())
+    a, b = replay(kept, FilterParams()), replay(monitored(flight.log, held), FilterParams())
+    assert np.array_equal(a.t_us, b.t_us)
+    assert np.max(np.abs(a.ned - b.ned)) < 1e-3 and np.max(np.abs(a.euler - b.euler)) < 1e-5
+    nis = fix_nis(flight.log, held, b)
+    assert np.isfinite(nis).all() and (nis >= 0).all()
+    # against the covariance without the monitor's R, the same innovations look tiny
+    il = b.innovations
+    assert np.nanmax(il.nis[(il.kind == K_GPS_POS) & il.used & np.isin(il.t_us, flight.log.gps.t_us[held])]) < 1e-6

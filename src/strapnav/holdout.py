@@ -37,6 +37,11 @@ if TYPE_CHECKING:  # the command line's parser imports this module: keep it ligh
 
 #: default blocks: 5 s of fixes withheld every 30 s, from 60 s after the first good fix
 BLOCK_S, EVERY_S, SKIP_S = 5.0, 30.0, 60.0
+#: a monitored fix's position 1-sigma per axis [m] (:func:`monitored`): its weight is
+#: 1e-8 of a 1-m fix's, so the filter's state is as without it
+MONITOR_SIGMA_M = 1e4
+#: the 95 % point of chi-square with 3 degrees of freedom
+CHI2_3_95 = 7.8147
 
 
 @dataclass(frozen=True)
@@ -58,6 +63,20 @@ class HoldoutScore:
     fused: bool = False
 
 
+@dataclass(frozen=True)
+class HoldoutNis:
+    """The forward filter's own uncertainty at the withheld fixes: each fix's NIS
+    against the filter's predicted-fix covariance ``H P H' + R`` (``R`` the 1-sigma the
+    fix would have had), from a run that sees them with no weight (:func:`monitored`)."""
+
+    #: fixes with a NIS
+    n: int
+    #: mean NIS / 3 (1 when the filter's uncertainty is honest)
+    mean_per_dof: float
+    #: fraction within the chi-square 95 % bound (0.95 when honest)
+    within_95: float
+
+
 @dataclass
 class Holdout:
     """What :func:`holdout` withheld and how each solution predicts it."""
@@ -69,6 +88,11 @@ class Holdout:
     n_withheld: int
     n_good: int
     scores: list[HoldoutScore] = field(default_factory=list)
+    #: the forward filter's own 1-sigma at the withheld fixes (None: not measured)
+    nis: HoldoutNis | None = None
+    #: the first re-initialisation of the scored solutions [s] (inf: none); fixes from
+    #: then on are not scored
+    until_s: float = float("inf")
 
     def score(self, name: str) -> HoldoutScore:
         for s in self.scores:
@@ -86,10 +110,16 @@ class Holdout:
         def num(v: float) -> str:
             return f"{v:.3f}" if np.isfinite(v) else "-"
 
+        if np.isfinite(self.until_s):
+            out.append(f"  (scored up to the filter's first re-initialisation, at {self.until_s:.1f} s: a new "
+                       "alignment after a divergence or a crash)")
         for sc in self.scores:
             note = "   (fused these fixes)" if sc.fused else ""
             out.append(f"  {sc.name:{w}s} {sc.n:6d} {num(sc.pred_horiz_rms_m):>10s} {num(sc.pred_down_rms_m):>8s}   "
                        f"{num(sc.horiz_rms_m):>10s} {num(sc.down_rms_m):>8s}{note}")
+        if self.nis is not None and self.nis.n:
+            out.append(f"filter's own 1-sigma at {self.nis.n} withheld fixes: mean NIS/dof {self.nis.mean_per_dof:.2f}, "
+                       f"{100 * self.nis.within_95:.0f} % within the chi-square 95 % bound (1 and 95 % if honest)")
         out.append("predicted fix: the position plus the solution's GPS error state (the receiver's slow error),")
         out.append("  the fix it expects; position: the slow error is left in the residual. Neither is the")
         out.append("  vehicle's own position error: no GPS fix can tell that from the receiver's slow error.")
@@ -116,13 +146,22 @@ def _rms(r: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(np.mean(r[:, 0] ** 2 + r[:, 1] ** 2))), float(np.sqrt(np.mean(r[:, 2] ** 2)))
 
 
+def first_reinit_s(sol: Solution) -> float:
+    """The end of ``sol``'s first alignment [s]: a re-initialised filter (after a
+    divergence, a crash) starts a new solution that the withheld fixes are not scored
+    against."""
+    reinit = sol.meta.get("reinit_s") or []
+    return float(reinit[0]) if len(reinit) else float("inf")
+
+
 def _score(name: str, t_s: np.ndarray, llh: np.ndarray, gps_error: np.ndarray | None, fix_t_s: np.ndarray,
-           fix_llh: np.ndarray, origin: np.ndarray, fused: bool = False) -> HoldoutScore | None:
+           fix_llh: np.ndarray, origin: np.ndarray, until_s: float = float("inf"),
+           fused: bool = False) -> HoldoutScore | None:
     ok = np.isfinite(llh).all(axis=1)
     t_s, llh = t_s[ok], llh[ok]
     if len(t_s) < 2:
         return None
-    inside = (fix_t_s >= t_s[0]) & (fix_t_s <= t_s[-1])
+    inside = (fix_t_s >= t_s[0]) & (fix_t_s <= t_s[-1]) & (fix_t_s < until_s)
     if not inside.any():
         return None
     ft = fix_t_s[inside]
@@ -162,7 +201,9 @@ def score(log: SensorLog, held: np.ndarray, solutions: list[tuple[str, Solution]
     of ``log.gps``) and, with ``onboard``, the log's own estimate against those fixes.
     Each fix is taken at its time of validity as the solution's run had it: its stamp
     less the GPS delay that run used (the first solution's for the onboard estimate),
-    so solutions run with different delays are each scored as they predict the fix."""
+    so solutions run with different delays are each scored as they predict the fix.
+    Fixes from a solution's first re-initialisation on (a divergence, a crash) are not
+    scored against it."""
     gps = log.gps
     first = solutions[0][1] if solutions else None
     p = first.meta.get("params") if first is not None else None
@@ -174,11 +215,12 @@ def score(log: SensorLog, held: np.ndarray, solutions: list[tuple[str, Solution]
         q = sol.meta.get("params")
         return gps.t_us[held] * 1e-6 - (float(q.gps.delay_s) if q is not None else 0.0)
 
+    res.until_s = min(first_reinit_s(sol) for _, sol in solutions)
     fix_t = fix_time(first)
     fix_llh = np.column_stack([gps.lat[held], gps.lon[held], gps.alt_m[held]])
     origin = first.origin_llh
     for name, s in solutions:
-        sc = _score(name, s.time_s, s.llh, s.gps_error, fix_time(s), fix_llh, origin)
+        sc = _score(name, s.time_s, s.llh, s.gps_error, fix_time(s), fix_llh, origin, first_reinit_s(s))
         if sc is not None:
             res.scores.append(sc)
     if onboard:
@@ -188,23 +230,84 @@ def score(log: SensorLog, held: np.ndarray, solutions: list[tuple[str, Solution]
         if got is not None:
             name, ref = got
             llh = np.column_stack([ref.lat, ref.lon, ref.alt_m])
-            sc = _score(name, ref.t_us * 1e-6, llh, None, fix_t, fix_llh, origin, fused=True)
+            sc = _score(name, ref.t_us * 1e-6, llh, None, fix_t, fix_llh, origin, first_reinit_s(first), fused=True)
             if sc is not None:
                 res.scores.append(sc)
     return res
 
 
+def monitored(log: SensorLog, held: np.ndarray, params: FilterParams | None = None) -> SensorLog:
+    """``log`` with its ``held`` fixes kept for the innovation record only: their
+    position 1-sigma becomes :data:`MONITOR_SIGMA_M` (the reported accuracy divided by
+    ``gps.pos_scale``) and their velocity unknown. The filter then records each one's
+    innovation and covariance and barely moves (the main boot segment only, as
+    :func:`withhold`)."""
+    from .params import FilterParams
+
+    p = params if params is not None else FilterParams()
+    g = log.gps
+    acc = MONITOR_SIGMA_M / p.gps.pos_scale
+    hacc, vacc = g.hacc.copy(), g.vacc.copy()
+    hacc[held] = acc
+    vacc[held] = acc
+    vel = g.vel_ned.copy()
+    vel[held] = np.nan
+    speed, course = g.speed.copy(), g.course.copy()
+    speed[held] = np.nan
+    course[held] = np.nan
+    gps = replace(g, hacc=hacc, vacc=vacc, vel_ned=vel, speed=speed, course=course)
+    return replace(log, gps=gps, boot_segments=[])
+
+
+def fix_nis(log: SensorLog, held: np.ndarray, sol: Solution) -> np.ndarray:
+    """Per withheld fix, its NIS against the predicted-fix covariance of ``sol`` (a
+    forward run on :func:`monitored`): ``nu' (S - R_monitor + R) ^-1 nu``, with ``R``
+    the 1-sigma the fix would have had with the run's parameters. NaN where the run
+    has no record of the fix, and from its first re-initialisation on."""
+    from .ekf.aiding.gps import sigmas
+    from .ekf.state import K_GPS_POS
+
+    p = sol.meta["params"]
+    g = log.gps
+    t_valid = g.t_us[held] - np.int64(round(p.gps.delay_s * 1e6))
+    sh, sv, _ = sigmas(g.select(held), p)
+    il = sol.innovations
+    pos = np.flatnonzero((il.kind == K_GPS_POS) & il.used)
+    k = np.searchsorted(il.t_us[pos], t_valid)
+    out = np.full(len(t_valid), np.nan)
+    for j in range(len(t_valid)):
+        if k[j] >= len(pos) or il.t_us[pos[k[j]]] != t_valid[j] or t_valid[j] * 1e-6 >= first_reinit_s(sol):
+            continue
+        i = pos[k[j]]
+        nu = il.z[i] - il.z_pred[i]
+        S = il.S[i] - il.R[i] + np.diag([sh[j] ** 2, sh[j] ** 2, sv[j] ** 2])
+        out[j] = float(nu @ np.linalg.solve(S, nu))
+    return out
+
+
 def holdout(log: SensorLog, params: FilterParams | None = None, block_s: float = BLOCK_S,
             every_s: float = EVERY_S, skip_s: float = SKIP_S, rate_hz: float = 50.0,
-            smooth: bool = True, onboard: bool = True) -> Holdout:
+            smooth: bool = True, onboard: bool = True, nis: bool = True) -> Holdout:
     """Replay ``log`` with blocks of its GPS fixes withheld (:func:`withhold`) and score
     the forward filter, the smoothed solution (``smooth``) and the log's own estimate
-    (``onboard``) against them (:func:`score`). Costs two replays (the smoother
-    overwrites the forward rows it smooths, so the filter is a run of its own)."""
+    (``onboard``) against them (:func:`score`), and with ``nis`` the filter's own
+    1-sigma there (:func:`fix_nis`). Costs two replays (the smoother overwrites the
+    forward rows it smooths, so the filter is a run of its own), and one more for ``nis``."""
     from .api import replay
 
     kept, held = withhold(log, params, block_s, every_s, skip_s)
     runs = [("filter", replay(kept, params, smooth=False, rate_hz=rate_hz))]
     if smooth:
         runs.append(("smoothed", replay(kept, params, smooth=True, rate_hz=rate_hz)))
-    return score(log, held, runs, block_s, every_s, skip_s, onboard)
+    res = score(log, held, runs, block_s, every_s, skip_s, onboard)
+    if nis:
+        res.nis = nis_summary(fix_nis(log, held, replay(monitored(log, held, params), params, rate_hz=rate_hz)))
+    return res
+
+
+def nis_summary(nis: np.ndarray) -> HoldoutNis:
+    """:class:`HoldoutNis` of per-fix NIS values (NaN ones left out)."""
+    v = nis[np.isfinite(nis)]
+    if not len(v):
+        return HoldoutNis(0, float("nan"), float("nan"))
+    return HoldoutNis(len(v), float(np.mean(v) / 3.0), float(np.mean(v <= CHI2_3_95)))

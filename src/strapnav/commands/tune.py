@@ -160,18 +160,26 @@ def _withhold(paths: list[Path], start, args: argparse.Namespace) -> list:  # no
     return out
 
 
-def _holdout_scores(held: list, params) -> list[tuple[float, float]]:  # noqa: ANN001 - FilterParams
-    """Per log, the predicted fix's horizontal RMS at the withheld fixes: (filter,
-    smoothed) with ``params`` (NaN where a run does not reach them)."""
+def _holdout_scores(held: list, sets: list) -> list[list[tuple[float, float]]]:
+    """Per (name, params) of ``sets``, per log: the predicted fix's horizontal RMS at the
+    withheld fixes, (filter, smoothed). All sets are scored on the same fixes: those
+    before the first re-initialisation of any of their runs on that log. A set whose
+    runs re-initialise more than a second before another set's gets inf on that log
+    (it diverged where the other did not)."""
     from .. import api
-    from ..holdout import score
+    from ..holdout import first_reinit_s, score
 
-    out = []
+    out: list[list[tuple[float, float]]] = [[] for _ in sets]
     for log, kept, mask in held:
-        runs = [(kind, api.replay(kept, params, smooth=smooth)) for kind, smooth in (("filter", False),
-                                                                                    ("smoothed", True))]
+        runs = [(f"{k} {kind}", api.replay(kept, params, smooth=smooth)) for k, (_, params) in enumerate(sets)
+                for kind, smooth in (("filter", False), ("smoothed", True))]
+        until = [min(first_reinit_s(runs[2 * k][1]), first_reinit_s(runs[2 * k + 1][1])) for k in range(len(sets))]
         sc = {s.name: s.pred_horiz_rms_m for s in score(log, mask, runs, onboard=False).scores}
-        out.append((sc.get("filter", float("nan")), sc.get("smoothed", float("nan"))))
+        for k in range(len(sets)):
+            if until[k] < max(until) - 1.0:
+                out[k].append((float("inf"), float("inf")))
+            else:
+                out[k].append((sc.get(f"{k} filter", float("nan")), sc.get(f"{k} smoothed", float("nan"))))
     return out
 
 
@@ -192,14 +200,21 @@ def _pooled(held: list, scores: list[tuple[float, float]]) -> float:
 
 def _holdout_report(held: list, sets: list) -> list[list[tuple[float, float]]]:
     """Print each log's withheld-fix figures for each (name, params) of ``sets``; returns
-    the scores, per set."""
-    all_scores = [_holdout_scores(held, params) for _, params in sets]
+    the scores, per set (:func:`_holdout_scores`)."""
+    import math
+
+    all_scores = _holdout_scores(held, sets)
     print("withheld GPS fixes (left out of the fit): horizontal RMS of fix - predicted fix [m], "
           "filter / smoothed")
+
+    def fig(v: tuple[float, float]) -> str:
+        if math.isinf(v[0]):
+            return "diverged (its filter re-initialises before the others')"
+        return f"{v[0]:.3f} / {v[1]:.3f}"
+
     for k, (log, _, mask) in enumerate(held):
         name = Path(log.meta.get("path", "log")).name
-        figs = "; ".join(f"{label} {sc[k][0]:.3f} / {sc[k][1]:.3f}" for (label, _), sc in zip(sets, all_scores,
-                                                                                              strict=True))
+        figs = "; ".join(f"{label} {fig(sc[k])}" for (label, _), sc in zip(sets, all_scores, strict=True))
         print(f"  {name}: {int(mask.sum())} fixes; {figs}")
     if len(held) > 1:
         print("  all logs: " + "; ".join(f"{label} {_pooled(held, sc):.3f}" for (label, _), sc
@@ -213,9 +228,14 @@ def _holdout_choice(held: list, res, tunables: list[str], fit, out: Path):  # no
     well as the start. Else, if it fitted GPS position terms, the fit is run again with
     those held at the start, and written if it beats the start. Otherwise nothing is
     written (an :class:`InputError`, as for a fit less likely than its start)."""
+    import math
+
     sets = [("start", res.start), ("fitted", res.params)]
     scores = _holdout_report(held, sets)
     start_score, fit_score = _pooled(held, scores[0]), _pooled(held, scores[1])
+    if not math.isfinite(start_score):
+        print("the withheld fixes could not be scored with the start parameters: the fit is written unchecked")
+        return res, "\n--holdout: the withheld GPS fixes could not be scored with the start parameters"
     if fit_score <= start_score:
         return res, (f"\n--holdout: the withheld GPS fixes, predicted fix RMS {start_score:.3f} m at the start, "
                      f"{fit_score:.3f} m fitted")
@@ -230,8 +250,8 @@ def _holdout_choice(held: list, res, tunables: list[str], fit, out: Path):  # no
         print(line)
     if res2.refused:
         raise InputError(f"the fit without {', '.join(gps)} is less likely than the start; nothing written to {out}")
-    scores2 = _holdout_report(held, [(WITHOUT_GPS, res2.params)])
-    alt_score = _pooled(held, scores2[0])
+    scores2 = _holdout_report(held, [*sets, (WITHOUT_GPS, res2.params)])
+    start_score, fit_score, alt_score = (_pooled(held, sc) for sc in scores2)
     if alt_score > start_score:
         raise InputError(f"neither fit predicts the withheld GPS fixes better than the start ({start_score:.3f} m; "
                          f"fitted {fit_score:.3f}, {WITHOUT_GPS} {alt_score:.3f}); nothing written to {out}")
