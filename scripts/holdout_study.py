@@ -5,9 +5,11 @@ those fixes) predict fixes strapnav did not have.
 
     python scripts/holdout_study.py [--logs DIR] [--block S] [--every S] [--skip S] [--no-mag]
 
-One line per log: withheld fixes, then the horizontal RMS of fix - solution for the
-predicted fix (position plus the GPS error state; filter / smoothed, and their ratio)
-and for the position (filter / smoothed / onboard). Default parameters, as
+One line per log: scored and withheld fixes (scored up to the filter's first
+re-initialisation), the horizontal RMS of fix - solution for the predicted fix
+(position plus the GPS error state; filter / smoothed, and their ratio) and for the
+position (filter / smoothed / onboard), and the filter's own 1-sigma there (mean NIS
+per dof, share within chi-square 95 %). Default parameters, as
 :func:`strapnav.holdout.holdout` runs them (no soft-iron fit). A log too short for the
 skip says so. About 1-3 s a log.
 """
@@ -60,9 +62,11 @@ def main() -> int:
         f, s = res.score("filter"), res.score("smoothed")
         onboard = next((sc for sc in res.scores if sc.fused), None)
         ob = f"{onboard.horiz_rms_m:.2f} ({onboard.name})" if onboard else "-"
-        print(f"| {path.name} | {res.n_withheld} of {res.n_good} | {f.pred_horiz_rms_m:.2f} / "
+        nis = f"{res.nis.mean_per_dof:.2f}, {100 * res.nis.within_95:.0f} %" if res.nis and res.nis.n else "-"
+        cut = f" (to {res.until_s:.0f} s)" if res.until_s < float("inf") else ""
+        print(f"| {path.name} | {f.n} / {res.n_withheld}{cut} | {f.pred_horiz_rms_m:.2f} / "
               f"{s.pred_horiz_rms_m:.2f} m ({s.pred_horiz_rms_m / f.pred_horiz_rms_m:.2f}) | "
-              f"{f.horiz_rms_m:.2f} / {s.horiz_rms_m:.2f} / {ob} m |", flush=True)
+              f"{f.horiz_rms_m:.2f} / {s.horiz_rms_m:.2f} / {ob} m | {nis} |", flush=True)
     print(f"({time.perf_counter() - t0:.0f} s; {a.block:g} s withheld every {a.every:g} s from {a.skip:g} s "
           "after the first good fix)", file=sys.stderr)
     return 0

@@ -197,7 +197,7 @@ def test_tune_holdout_fits_without_the_withheld_fixes_and_scores_them(flight, tm
 
     from strapnav.api import replay
 
-    m = re.search(rf"sim\.tlog: {held.sum()} fixes; start ([0-9.]+) / ([0-9.]+); fitted ([0-9.]+) / ([0-9.]+)", text)
+    m = re.search(rf"sim\.tlog: {held.sum()} withheld; start ([0-9.]+) / ([0-9.]+); fitted ([0-9.]+) / ([0-9.]+)", text)
     assert m, text
     start_f, start_s, fit_f, fit_s = map(float, m.groups())
     # the start's figure is the holdout's own for the start parameters on the kept log

@@ -215,7 +215,7 @@ def _holdout_report(held: list, sets: list) -> list[list[tuple[float, float]]]:
     for k, (log, _, mask) in enumerate(held):
         name = Path(log.meta.get("path", "log")).name
         figs = "; ".join(f"{label} {fig(sc[k])}" for (label, _), sc in zip(sets, all_scores, strict=True))
-        print(f"  {name}: {int(mask.sum())} fixes; {figs}")
+        print(f"  {name}: {int(mask.sum())} withheld; {figs}")
     if len(held) > 1:
         print("  all logs: " + "; ".join(f"{label} {_pooled(held, sc):.3f}" for (label, _), sc
                                          in zip(sets, all_scores, strict=True)))
