@@ -47,8 +47,9 @@ def main() -> int:
         return 2
     params = FilterParams()
     params.mag.use = not a.no_mag
-    print("| log | withheld | predicted fix: filter / smoothed (ratio) | position: filter / smoothed / onboard |")
-    print("|---|---|---|---|")
+    print("| log | scored / withheld | predicted fix: filter / smoothed (ratio) | position: filter / smoothed / onboard "
+          "| filter's NIS/dof, within 95 % |")
+    print("|---|---|---|---|---|")
     t0 = time.perf_counter()
     for path in logs:
         with warnings.catch_warnings():

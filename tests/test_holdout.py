@@ -5,6 +5,7 @@ real log."""
 
 from __future__ import annotations
 
+import re
 from types import SimpleNamespace
 
 import numpy as np
@@ -140,7 +141,10 @@ def test_real_log_the_smoother_predicts_withheld_fixes_better_than_the_filter() 
     assert s_pred < 0.5 * f_pred and s_pos < 0.6 * f_pos, p.stdout
     assert rows["EKF1"][2] == "-" and float(rows["EKF1"][4]) < 1.0 and "fused these fixes" in p.stdout
     assert p.stdout.startswith("withheld ") and int(rows["filter"][1]) == int(rows["EKF1"][1]) >= 90
-    assert "first re-initialisation, at 239.0 s" in p.stdout  # the crash: fixes after it are not scored
+    # fixes after the crash are not scored: the re-initialisation is at the violent event
+    # that MANIFEST.md gives (t = 239.1-239.9 s, IMU rates over 10 rad/s)
+    m = re.search(r"first re-initialisation, at ([0-9.]+) s", p.stdout)
+    assert m and 238.5 <= float(m.group(1)) <= 240.0, p.stdout
     assert f"filter's own 1-sigma at {rows['filter'][1]} withheld fixes: mean NIS/dof" in p.stdout
 
 
@@ -193,8 +197,6 @@ def test_tune_holdout_fits_without_the_withheld_fixes_and_scores_them(flight, tm
     (kept,) = given
     assert len(kept.gps) == len(log.gps) - held.sum()
     assert not np.isin(kept.gps.t_us, log.gps.t_us[held]).any()
-    import re
-
     from strapnav.api import replay
 
     m = re.search(rf"sim\.tlog: {held.sum()} withheld; start ([0-9.]+) / ([0-9.]+); fitted ([0-9.]+) / ([0-9.]+)", text)
@@ -251,7 +253,7 @@ def test_tune_holdout_refits_without_the_gps_terms_when_the_fit_predicts_worse(
             p = set_param(p, "gps.pos_scale", 0.01)
         return _FakeFit(start, p, str(len(calls)))
 
-    def fake_scores(held, sets):  # noqa: ANN001, ANN202
+    def fake_scores(held, sets, cache=None):  # noqa: ANN001, ANN202
         def one(params: FilterParams) -> tuple[float, float]:
             if params.baro.sigma == pytest.approx(1.1):
                 return (1.5, 0.9)  # the full fit
@@ -308,6 +310,11 @@ def test_monitored_fixes_leave_the_filter_as_without_them(flight) -> None:  # no
     assert np.max(np.abs(a.ned - b.ned)) < 1e-3 and np.max(np.abs(a.euler - b.euler)) < 1e-5
     nis = fix_nis(flight.log, held, b)
     assert np.isfinite(nis).all() and (nis >= 0).all()
+    # the first withheld fix, which follows the same fixes in every run: its NIS is the one
+    # the filter computes when it fuses the fix as usual (a replay of the whole log)
+    full = replay(flight.log, FilterParams()).innovations
+    i = np.flatnonzero((full.kind == K_GPS_POS) & full.used & (full.t_us == flight.log.gps.t_us[held][0]))
+    assert len(i) == 1 and nis[0] == pytest.approx(full.nis[i[0]], rel=1e-4)
     # against the covariance without the monitor's R, the same innovations look tiny
     il = b.innovations
     assert np.nanmax(il.nis[(il.kind == K_GPS_POS) & il.used & np.isin(il.t_us, flight.log.gps.t_us[held])]) < 1e-6

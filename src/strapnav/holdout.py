@@ -23,25 +23,25 @@ receivers), the same for every solution.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .earth import geodetic_to_ned
 from .errors import InputError
 
 if TYPE_CHECKING:  # the command line's parser imports this module: keep it light
     from .params import FilterParams
     from .pipeline.solution import Solution
-    from .sensors import SensorLog
+    from .sensors import GpsSamples, SensorLog
 
 #: default blocks: 5 s of fixes withheld every 30 s, from 60 s after the first good fix
 BLOCK_S, EVERY_S, SKIP_S = 5.0, 30.0, 60.0
 #: a monitored fix's position 1-sigma per axis [m] (:func:`monitored`): its weight is
 #: 1e-8 of a 1-m fix's, so the filter's state is as without it
 MONITOR_SIGMA_M = 1e4
-#: the 95 % point of chi-square with 3 degrees of freedom
-CHI2_3_95 = 7.8147
 
 
 @dataclass(frozen=True)
@@ -142,14 +142,18 @@ def withheld_fixes(t_us: np.ndarray, good: np.ndarray, block_s: float = BLOCK_S,
     return good & (since >= skip_s) & (np.mod(since - skip_s, every_s) >= every_s - block_s)
 
 
+def _good(gps: GpsSamples, min_fix: int) -> np.ndarray:
+    """The fixes the filter would fuse as positions: good fix type, finite position."""
+    return gps.good(min_fix) & np.isfinite(gps.lat) & np.isfinite(gps.lon) & np.isfinite(gps.alt_m)
+
+
 def _rms(r: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(np.mean(r[:, 0] ** 2 + r[:, 1] ** 2))), float(np.sqrt(np.mean(r[:, 2] ** 2)))
 
 
 def first_reinit_s(sol: Solution) -> float:
-    """The end of ``sol``'s first alignment [s]: a re-initialised filter (after a
-    divergence, a crash) starts a new solution that the withheld fixes are not scored
-    against."""
+    """When ``sol``'s filter first re-initialised [s] (inf: never). After a divergence or
+    a crash it starts a new solution, which the withheld fixes are not scored against."""
     reinit = sol.meta.get("reinit_s") or []
     return float(reinit[0]) if len(reinit) else float("inf")
 
@@ -166,8 +170,6 @@ def _score(name: str, t_s: np.ndarray, llh: np.ndarray, gps_error: np.ndarray | 
         return None
     ft = fix_t_s[inside]
     at = np.column_stack([np.interp(ft, t_s, llh[:, k]) for k in range(3)])
-    from .earth import geodetic_to_ned
-
     r = geodetic_to_ned(fix_llh[inside], origin) - geodetic_to_ned(at, origin)
     h, d = _rms(r)
     ph = pd = float("nan")
@@ -186,7 +188,7 @@ def withhold(log: SensorLog, params: FilterParams | None = None, block_s: float 
 
     p = params if params is not None else FilterParams()
     gps = log.gps
-    good = gps.good(p.gps.min_fix) & np.isfinite(gps.lat) & np.isfinite(gps.lon) & np.isfinite(gps.alt_m)
+    good = _good(gps, p.gps.min_fix)
     held = withheld_fixes(gps.t_us, good, block_s, every_s, skip_s)
     if not held.any():
         span = float(np.ptp(gps.t_us[good])) * 1e-6 if good.any() else 0.0
@@ -207,10 +209,11 @@ def score(log: SensorLog, held: np.ndarray, solutions: list[tuple[str, Solution]
     gps = log.gps
     first = solutions[0][1] if solutions else None
     p = first.meta.get("params") if first is not None else None
-    good = gps.good(p.gps.min_fix if p is not None else 3) & np.isfinite(gps.lat)
+    good = _good(gps, p.gps.min_fix if p is not None else 3)
     res = Holdout(block_s, every_s, skip_s, int(held.sum()), int(good.sum()))
     if first is None:
         return res
+
     def fix_time(sol: Solution) -> np.ndarray:
         q = sol.meta.get("params")
         return gps.t_us[held] * 1e-6 - (float(q.gps.delay_s) if q is not None else 0.0)
@@ -273,41 +276,61 @@ def fix_nis(log: SensorLog, held: np.ndarray, sol: Solution) -> np.ndarray:
     sh, sv, _ = sigmas(g.select(held), p)
     il = sol.innovations
     pos = np.flatnonzero((il.kind == K_GPS_POS) & il.used)
-    k = np.searchsorted(il.t_us[pos], t_valid)
+    k = np.minimum(np.searchsorted(il.t_us[pos], t_valid), max(len(pos) - 1, 0))
     out = np.full(len(t_valid), np.nan)
-    for j in range(len(t_valid)):
-        if k[j] >= len(pos) or il.t_us[pos[k[j]]] != t_valid[j] or t_valid[j] * 1e-6 >= first_reinit_s(sol):
-            continue
-        i = pos[k[j]]
-        nu = il.z[i] - il.z_pred[i]
-        S = il.S[i] - il.R[i] + np.diag([sh[j] ** 2, sh[j] ** 2, sv[j] ** 2])
-        out[j] = float(nu @ np.linalg.solve(S, nu))
+    if not len(pos):
+        return out
+    i = pos[k]
+    ok = (il.t_us[i] == t_valid) & (t_valid * 1e-6 < first_reinit_s(sol))
+    i = i[ok]
+    nu = il.z[i] - il.z_pred[i]
+    S = il.S[i] - il.R[i]
+    S[:, [0, 1, 2], [0, 1, 2]] += np.column_stack([sh[ok] ** 2, sh[ok] ** 2, sv[ok] ** 2])
+    out[ok] = np.einsum("ni,ni->n", nu, np.linalg.solve(S, nu[..., None])[..., 0])
     return out
+
+
+def evaluate(log: SensorLog, kept: SensorLog, held: np.ndarray, params: FilterParams | None = None, *,
+             block_s: float = BLOCK_S, every_s: float = EVERY_S, skip_s: float = SKIP_S, rate_hz: float = 50.0,
+             smooth: bool = True, onboard: bool = True, nis: bool = True, origin_llh: np.ndarray | None = None,
+             progress: Callable[[float], None] | None = None) -> Holdout:
+    """Run the filter on ``kept`` (:func:`withhold` of ``log``), with ``smooth`` the
+    smoother in a run of its own (it overwrites the forward rows it smooths), and score
+    both and, with ``onboard``, the log's own estimate against the ``held`` fixes
+    (:func:`score`); with ``nis`` a third run on :func:`monitored` gives the filter's own
+    1-sigma there (:func:`fix_nis`). ``progress(f)``: the share of the runs done."""
+    from .api import replay
+
+    jobs = [("filter", kept, False)] + ([("smoothed", kept, True)] if smooth else [])
+    if nis:
+        jobs.append(("monitored", monitored(log, held, params), False))
+    sols = {}
+    for k, (name, lg, smoothed) in enumerate(jobs):
+        step = None if progress is None else (lambda f, k=k: progress((k + f) / len(jobs)))
+        sols[name] = replay(lg, params, smooth=smoothed, rate_hz=rate_hz, origin_llh=origin_llh, progress=step)
+    res = score(log, held, [(n, sols[n]) for n in ("filter", "smoothed") if n in sols], block_s, every_s, skip_s,
+                onboard)
+    if nis:
+        res.nis = nis_summary(fix_nis(log, held, sols["monitored"]))
+    return res
 
 
 def holdout(log: SensorLog, params: FilterParams | None = None, block_s: float = BLOCK_S,
             every_s: float = EVERY_S, skip_s: float = SKIP_S, rate_hz: float = 50.0,
             smooth: bool = True, onboard: bool = True, nis: bool = True) -> Holdout:
     """Replay ``log`` with blocks of its GPS fixes withheld (:func:`withhold`) and score
-    the forward filter, the smoothed solution (``smooth``) and the log's own estimate
-    (``onboard``) against them (:func:`score`), and with ``nis`` the filter's own
-    1-sigma there (:func:`fix_nis`). Costs two replays (the smoother overwrites the
-    forward rows it smooths, so the filter is a run of its own), and one more for ``nis``."""
-    from .api import replay
-
+    the solutions against them (:func:`evaluate`). Costs two replays, and one more for
+    ``nis``."""
     kept, held = withhold(log, params, block_s, every_s, skip_s)
-    runs = [("filter", replay(kept, params, smooth=False, rate_hz=rate_hz))]
-    if smooth:
-        runs.append(("smoothed", replay(kept, params, smooth=True, rate_hz=rate_hz)))
-    res = score(log, held, runs, block_s, every_s, skip_s, onboard)
-    if nis:
-        res.nis = nis_summary(fix_nis(log, held, replay(monitored(log, held, params), params, rate_hz=rate_hz)))
-    return res
+    return evaluate(log, kept, held, params, block_s=block_s, every_s=every_s, skip_s=skip_s, rate_hz=rate_hz,
+                    smooth=smooth, onboard=onboard, nis=nis)
 
 
 def nis_summary(nis: np.ndarray) -> HoldoutNis:
     """:class:`HoldoutNis` of per-fix NIS values (NaN ones left out)."""
+    from .ekf.gates import chi2_ppf
+
     v = nis[np.isfinite(nis)]
     if not len(v):
         return HoldoutNis(0, float("nan"), float("nan"))
-    return HoldoutNis(len(v), float(np.mean(v) / 3.0), float(np.mean(v <= CHI2_3_95)))
+    return HoldoutNis(len(v), float(np.mean(v) / 3.0), float(np.mean(v <= chi2_ppf(0.95, 3))))

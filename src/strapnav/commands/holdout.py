@@ -37,9 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .. import api
     from ..errors import InputError
-    from ..holdout import fix_nis, monitored, nis_summary, score, withhold
+    from ..holdout import evaluate, withhold
     from ..progress import Progress, note
     from .replay import fit_gps_delay, load_params, open_chosen_log, parse_origin, soft_iron_step
 
@@ -55,16 +54,9 @@ def run(args: argparse.Namespace) -> int:
     if args.gps_delay == "auto":
         params = fit_gps_delay(kept, params, args.quiet)
     params = soft_iron_step(args, kept, params)
-    runs = []
-    with Progress("filtering, smoothing, monitoring", 3.0, quiet=args.quiet) as prog:
-        for k, (name, smooth) in enumerate((("filter", False), ("smoothed", True))):
-            runs.append((name, api.replay(kept, params, smooth=smooth, rate_hz=args.rate, origin_llh=origin,
-                                          progress=lambda f, k=k: prog.update(k + f))))
-        # the filter once more, with the withheld fixes recorded at no weight: its own 1-sigma there
-        mon = api.replay(monitored(log, held, params), params, rate_hz=args.rate, origin_llh=origin,
-                         progress=lambda f: prog.update(2.0 + f))
-    res = score(log, held, runs, args.block, args.every, args.skip)
-    res.nis = nis_summary(fix_nis(log, held, mon))
+    with Progress("filtering, smoothing, monitoring", 1.0, quiet=args.quiet) as prog:
+        res = evaluate(log, kept, held, params, block_s=args.block, every_s=args.every, skip_s=args.skip,
+                       rate_hz=args.rate, origin_llh=origin, progress=prog.update)
     for line in res.lines():
         print(line)
     return 0

@@ -160,19 +160,24 @@ def _withhold(paths: list[Path], start, args: argparse.Namespace) -> list:  # no
     return out
 
 
-def _holdout_scores(held: list, sets: list) -> list[list[tuple[float, float]]]:
+def _holdout_scores(held: list, sets: list, cache: dict | None = None) -> list[list[tuple[float, float]]]:
     """Per (name, params) of ``sets``, per log: the predicted fix's horizontal RMS at the
     withheld fixes, (filter, smoothed). All sets are scored on the same fixes: those
     before the first re-initialisation of any of their runs on that log. A set whose
     runs re-initialise more than a second before another set's gets inf on that log
-    (it diverged where the other did not)."""
+    (it diverged where the other did not). ``cache`` keeps the runs by (log, name)
+    between calls, so a set scored again is not replayed again."""
     from .. import api
     from ..holdout import first_reinit_s, score
 
+    cache = {} if cache is None else cache
     out: list[list[tuple[float, float]]] = [[] for _ in sets]
-    for log, kept, mask in held:
-        runs = [(f"{k} {kind}", api.replay(kept, params, smooth=smooth)) for k, (_, params) in enumerate(sets)
-                for kind, smooth in (("filter", False), ("smoothed", True))]
+    for j, (log, kept, mask) in enumerate(held):
+        runs = []
+        for k, (name, params) in enumerate(sets):
+            if (j, name) not in cache:
+                cache[(j, name)] = [api.replay(kept, params, smooth=smooth) for smooth in (False, True)]
+            runs += [(f"{k} filter", cache[(j, name)][0]), (f"{k} smoothed", cache[(j, name)][1])]
         until = [min(first_reinit_s(runs[2 * k][1]), first_reinit_s(runs[2 * k + 1][1])) for k in range(len(sets))]
         sc = {s.name: s.pred_horiz_rms_m for s in score(log, mask, runs, onboard=False).scores}
         for k in range(len(sets)):
@@ -198,12 +203,12 @@ def _pooled(held: list, scores: list[tuple[float, float]]) -> float:
     return math.sqrt(num / den) if den else math.inf
 
 
-def _holdout_report(held: list, sets: list) -> list[list[tuple[float, float]]]:
+def _holdout_report(held: list, sets: list, cache: dict) -> list[list[tuple[float, float]]]:
     """Print each log's withheld-fix figures for each (name, params) of ``sets``; returns
-    the scores, per set (:func:`_holdout_scores`)."""
+    the scores, per set (:func:`_holdout_scores`, with its run ``cache``)."""
     import math
 
-    all_scores = _holdout_scores(held, sets)
+    all_scores = _holdout_scores(held, sets, cache)
     print("withheld GPS fixes (left out of the fit): horizontal RMS of fix - predicted fix [m], "
           "filter / smoothed")
 
@@ -231,7 +236,8 @@ def _holdout_choice(held: list, res, tunables: list[str], fit, out: Path):  # no
     import math
 
     sets = [("start", res.start), ("fitted", res.params)]
-    scores = _holdout_report(held, sets)
+    cache: dict = {}
+    scores = _holdout_report(held, sets, cache)
     start_score, fit_score = _pooled(held, scores[0]), _pooled(held, scores[1])
     if not math.isfinite(start_score):
         print("the withheld fixes could not be scored with the start parameters: the fit is written unchecked")
@@ -250,7 +256,7 @@ def _holdout_choice(held: list, res, tunables: list[str], fit, out: Path):  # no
         print(line)
     if res2.refused:
         raise InputError(f"the fit without {', '.join(gps)} is less likely than the start; nothing written to {out}")
-    scores2 = _holdout_report(held, [*sets, (WITHOUT_GPS, res2.params)])
+    scores2 = _holdout_report(held, [*sets, (WITHOUT_GPS, res2.params)], cache)
     start_score, fit_score, alt_score = (_pooled(held, sc) for sc in scores2)
     if alt_score > start_score:
         raise InputError(f"neither fit predicts the withheld GPS fixes better than the start ({start_score:.3f} m; "
