@@ -287,16 +287,9 @@ def test_sparse_covariance_step_equals_dense_phi_p_phi_t() -> None:
         assert np.array_equal(P, P.T)
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_inflation_scales_by_the_root_of_nis_over_gate(seed: int) -> None:
-    """``inflate_to_innovation`` multiplies P's position and velocity rows and columns by
-    k = sqrt(NIS / gate), with the rejected fix's NIS y' S^-1 y computed here by numpy's
-    solver; where those rows alone make S, the fix's NIS is then at the gate. A fix inside
-    the gate leaves P as it was."""
-    from strapnav.ekf.aiding.gps import inflate_to_innovation
-    from strapnav.ekf.packing import P_GATE_POS3
-    from strapnav.ekf.state import E_POS0, E_VEL0, N_ERROR
-
+def _inflation_case(seed: int) -> tuple:
+    """A random state and covariance, a reference 1e-4 rad away, the packed defaults, the
+    predicted fix, H and a small fix noise R (the diagonal)."""
     rng = np.random.default_rng(300 + seed)
     x = random_state(rng)
     ref = np.array([x[I_LAT] + 1e-4, x[I_LON] - 1e-4, 100.0])
@@ -304,24 +297,92 @@ def test_inflation_scales_by_the_root_of_nis_over_gate(seed: int) -> None:
     a = rng.normal(size=(N_ERROR, N_ERROR))
     P0 = a @ a.T * 1e-2 + np.eye(N_ERROR)
     p = pack(FilterParams())
-    gate = p[P_GATE_POS3]
     zp, H = position_model(x, ref_e, c_ref)
     r = np.array([0.02, 0.03, 0.05])
+    return x, ref_e, c_ref, P0, p, zp, H[:3], r
 
-    def nis(P: np.ndarray, z: np.ndarray) -> float:
-        S = H[:3] @ P @ H[:3].T + np.diag(r)
-        y = z - zp
-        return float(y @ np.linalg.solve(S, y))
 
+def _nis(P: np.ndarray, H: np.ndarray, r: np.ndarray, y: np.ndarray, rows: slice = slice(0, 3)) -> float:
+    """y' S^-1 y of the part ``rows`` of a fix, by numpy's solver."""
+    S = (H @ P @ H.T + np.diag(r))[rows, rows]
+    return float(y[rows] @ np.linalg.solve(S, y[rows]))
+
+
+def _gate(dof: int) -> float:
+    from scipy.stats import chi2
+    return float(chi2.ppf(FilterParams().gps.gate_pos, dof))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_inflation_widens_each_part_of_a_rejected_fix_by_its_own_nis(seed: int) -> None:
+    """``inflate_to_innovation`` tests the horizontal (2 dof) and the vertical (1 dof) part
+    of a rejected fix on their own, against scipy's chi-square quantiles, and multiplies
+    P's rows and columns by k = sqrt(NIS / gate) of each part that fails: north/east
+    position and velocity by the horizontal k; down position, down velocity and the GPS
+    down error state by the vertical k. A fix inside the gate leaves P as it was."""
+    from strapnav.ekf.aiding.gps import inflate_to_innovation
+    from strapnav.ekf.state import E_D, E_E, E_GBD, E_N, E_VD, E_VE, E_VN
+
+    x, ref_e, c_ref, P0, p, zp, H, r = _inflation_case(seed)
     far = zp + np.array([40.0, -25.0, 30.0])
+    y = far - zp
     k = np.ones(N_ERROR)
-    k[E_POS0:E_VEL0 + 3] = np.sqrt(nis(P0, far) / gate)
-    assert k[E_POS0] > 2.0
+    k[[E_N, E_E, E_VN, E_VE]] = np.sqrt(_nis(P0, H, r, y, slice(0, 2)) / _gate(2))
+    k[[E_D, E_VD, E_GBD]] = np.sqrt(_nis(P0, H, r, y, slice(2, 3)) / _gate(1))
+    assert k.min() == 1.0 and k[E_N] > 2.0 and k[E_D] > 2.0
     P = P0.copy()
     assert inflate_to_innovation(x, P, np.r_[far, 0.0, 0.0, 0.0], r, p, ref_e, c_ref)
     np.testing.assert_allclose(P, P0 * np.outer(k, k), rtol=1e-12, atol=0)
-    assert gate < nis(P, far) < nis(P0, far) / 2.0  # closer (the GPS-bias block is not scaled)
+    # each part is then near its gate: the vertical just above it (its fix noise R is
+    # not scaled); the horizontal closer (the GPS north/east error is not scaled)
+    assert _gate(1) <= _nis(P, H, r, y, slice(2, 3)) < 1.05 * _gate(1)
+    assert _gate(2) < _nis(P, H, r, y, slice(0, 2)) < _nis(P0, H, r, y, slice(0, 2)) / 2.0
     near = zp + 0.1
     P = P0.copy()
     assert not inflate_to_innovation(x, P, np.r_[near, 0.0, 0.0, 0.0], r, p, ref_e, c_ref)
     np.testing.assert_array_equal(P, P0)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_inflation_leaves_the_horizontal_of_a_fix_rejected_on_its_height(seed: int) -> None:
+    """A fix that agrees horizontally but not in height (ERLE copter 218 at takeoff with a
+    tuned set: 2.7 m against a height sigma of 0.22 m) widens only the vertical: the
+    horizontal rows and columns of P are unchanged to the bit, and the fix's height NIS
+    comes down to its gate. Widening all six rows by the 3-dof NIS, as before, widened
+    the horizontal at every rejected fix, to 443 m in 1.2 s there."""
+    from strapnav.ekf.aiding.gps import inflate_to_innovation
+    from strapnav.ekf.state import E_D, E_GBD, E_VD
+
+    x, ref_e, c_ref, P0, p, zp, H, r = _inflation_case(seed)
+    S = H @ P0 @ H.T + np.diag(r)
+    z = zp + np.array([0.0, 0.0, 6.0 * np.sqrt(S[2, 2])])  # 36 against the 1-dof gate 19.5
+    assert _nis(P0, H, r, z - zp) > _gate(3) and _nis(P0, H, r, z - zp, slice(0, 2)) < 1e-20 + _gate(2) / 10
+    P = P0.copy()
+    assert inflate_to_innovation(x, P, np.r_[z, 0.0, 0.0, 0.0], r, p, ref_e, c_ref)
+    vertical = [E_D, E_VD, E_GBD]
+    rest = np.setdiff1d(np.arange(N_ERROR), vertical)
+    np.testing.assert_array_equal(P[np.ix_(rest, rest)], P0[np.ix_(rest, rest)])
+    kv = np.sqrt(36.0 / _gate(1))
+    np.testing.assert_allclose(P[np.ix_(vertical, vertical)], P0[np.ix_(vertical, vertical)] * kv**2, rtol=1e-12)
+    assert _gate(1) <= _nis(P, H, r, z - zp, slice(2, 3)) < 1.05 * _gate(1)
+
+
+def test_inflation_of_a_fix_only_its_3_dof_test_rejects() -> None:
+    """Both parts inside their own gates but the whole fix outside (the three together are
+    unlikely): both parts take sqrt(NIS / gate) of the whole (the six position and
+    velocity rows, and the GPS down error state)."""
+    from strapnav.ekf.aiding.gps import inflate_to_innovation
+    from strapnav.ekf.state import E_GBD, E_POS0, E_VEL0
+
+    x, ref_e, c_ref, P0, p, zp, H, r = _inflation_case(0)
+    S = H @ P0 @ H.T + np.diag(r)
+    u = np.linalg.cholesky(S[:2, :2]) @ np.array([0.6, 0.8])  # horizontal NIS 1 along u
+    y = np.r_[np.sqrt(0.9 * _gate(2)) * u, 0.0]
+    y[2] = np.sqrt(0.9 * _gate(1) * S[2, 2])
+    nis3 = _nis(P0, H, r, y)
+    assert _nis(P0, H, r, y, slice(0, 2)) < _gate(2) and _nis(P0, H, r, y, slice(2, 3)) < _gate(1) < _gate(3) < nis3
+    k = np.ones(N_ERROR)
+    k[E_POS0:E_VEL0 + 3] = k[E_GBD] = np.sqrt(nis3 / _gate(3))
+    P = P0.copy()
+    assert inflate_to_innovation(x, P, np.r_[zp + y, 0.0, 0.0, 0.0], r, p, ref_e, c_ref)
+    np.testing.assert_allclose(P, P0 * np.outer(k, k), rtol=1e-12, atol=0)

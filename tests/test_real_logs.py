@@ -542,6 +542,51 @@ def test_a_burst_of_rejected_velocity_fixes_is_not_a_wrong_heading() -> None:
     yaw = compare(sol, log, skip_s=30.0).stats()["yaw_deg"][0]
     assert yaw <= 3.3, f"yaw vs ATT {yaw:.2f} deg RMS"
 
+#: ``strapnav tune ERLE_pxf_copter_5-12-2014_218.BIN`` (default tunables, session 26's fit:
+#: 1306 evaluations, NLL 6952.8 -> -11807.5): a GPS white part of about 3 mm
+#: (``gps.pos_scale`` at the edge of what the logs determine), the rest of the GPS error
+#: in its Gauss-Markov state
+ERLE_TUNED = {"imu.accel_noise": 0.1432, "imu.gyro_noise": 0.004917, "imu.accel_motion": 0.0,
+              "imu.gyro_motion": 0.0, "gps.pos_scale": 0.002132, "gps.vel_scale": 0.2166,
+              "gps.bias_sigma_h": 1.261, "gps.bias_sigma_v": 1.404, "gps.bias_tau_s": 449.4,
+              "mag.heading_sigma": 0.07535, "baro.sigma": 0.2514, "gps.delay_s": 0.1081,
+              "mag.delay_s": 0.0385, "mag.soft_iron_half_diff": -0.04224, "mag.soft_iron_xy": 0.04012}
+
+
+def test_a_tuned_set_does_not_diverge_at_takeoff_on_a_height_disagreement() -> None:
+    """ERLE copter with the set ``tune`` fits on it. At takeoff (95.1 s) its fixes go
+    2.7 m above the filter's barometer-held height, against a height sigma of 0.22 m, and
+    1.4 m east. After 1 s of rejected fixes the covariance is widened, horizontally and
+    vertically each by its own part of the innovation (and the vertical through the GPS
+    error state, which the barometer does not pin). One widening is enough: the
+    filter fuses fixes again within a second, its horizontal sigma stays a few metres,
+    and it does not re-initialise. Widening all position and velocity rows by the
+    3-dof NIS, as before, left the height rejected and compounded the horizontal to
+    443 m by 97.3 s, where the divergence test re-initialised the filter."""
+    from strapnav.ekf.state import FLAG_GPS_INFLATED, K_GPS_POS
+    from strapnav.io import open_log
+    from strapnav.params import FilterParams
+    from strapnav.pipeline import replay
+    from strapnav.tuning.fit import set_param
+
+    log = open_log(shared_log("ERLE_pxf_copter_5-12-2014_218.BIN"), quiet=True)
+    p = FilterParams()
+    for k, v in ERLE_TUNED.items():
+        p = set_param(p, k, v)
+    p.gps.delay_auto = p.mag.delay_auto = False  # as tune writes them
+    sol = replay(log, p, smooth=False)
+    assert sol.meta["reinit_s"] == []
+    t = sol.time_s
+    widened = t[(sol.flags & FLAG_GPS_INFLATED) != 0]
+    assert 1 <= widened.size <= 6 and np.any((widened > 96.0) & (widened < 97.0))
+    sd_h = np.hypot(sol.sd_pos_ned[:, 0], sol.sd_pos_ned[:, 1])
+    assert sd_h[t > 90.0].max() < 10.0
+    inn = sol.innovations
+    ti = inn.t_us * 1e-6
+    ok = ti[(inn.kind == K_GPS_POS) & inn.accepted]
+    assert ok[ok > widened[0]].min() < widened[0] + 1.0
+
+
 def test_after_a_crash_sigma_and_flags_tell_the_truth() -> None:
     """DKLA tumbles at 239.1 s (|gyro| > 10 rad/s, |accel| ~108 m/s^2) and lies on the
     ground after it. The solution must not run away from GPS while claiming metres:

@@ -64,8 +64,11 @@ P_MAG_BIAS_FRAC, P_MAG_EARTH_SIGMA = 68, 69
 #: zero side force (fixed wing): switch, 1-sigma of a window's mean [m/s^2], gate
 #: (chi-square 1 dof), least horizontal speed [m/s]
 P_USE_SIDE, P_SIDE_SIGMA, P_GATE_SIDE, P_SIDE_MIN_SPEED = 70, 71, 72, 73
+#: GPS position gates of the horizontal (2 dof) and the vertical (1 dof) part alone, at
+#: gps.gate_pos: which part of a rejected fix the widening after rejections applies to
+P_GATE_POS2, P_GATE_POS1 = 74, 75
 #: the GSF tuning array (:func:`strapnav.ekf.gsf.gsf_config`, N_CFG entries) from here
-P_GSF_CFG = 74
+P_GSF_CFG = 76
 N_P = P_GSF_CFG + N_CFG
 
 def pack(params: FilterParams) -> np.ndarray:
@@ -82,6 +85,8 @@ def pack(params: FilterParams) -> np.ndarray:
     p[P_COV_PERIOD] = 1.0 / params.covariance_rate_hz
     p[P_EARTH_RATE] = 1.0 if params.earth_rate else 0.0
     p[P_GATE_POS3] = chi2_ppf(gp.gate_pos, 3)
+    p[P_GATE_POS2] = chi2_ppf(gp.gate_pos, 2)
+    p[P_GATE_POS1] = chi2_ppf(gp.gate_pos, 1)
     p[P_GATE_VEL3] = chi2_ppf(gp.gate_vel, 3)
     p[P_GATE_VEL2] = chi2_ppf(gp.gate_vel, 2)
     p[P_GATE_MAG] = chi2_ppf(mp.gate, 1)

@@ -29,6 +29,8 @@ from .._jit import jit
 from ..events import Events, Origin
 from ..model import C_n_e, boxplus, geodetic_to_ecef
 from ..packing import (
+    P_GATE_POS1,
+    P_GATE_POS2,
     P_GATE_POS3,
     P_GATE_VEL2,
     P_GATE_VEL3,
@@ -45,12 +47,18 @@ from ..state import (
     A_LAST_VEL_OK,
     A_POS_REJECT_SINCE,
     A_RESETS,
+    E_D,
+    E_E,
     E_GB0,
     E_GBD,
     E_GBE,
     E_GBN,
+    E_N,
     E_POS0,
+    E_VD,
+    E_VE,
     E_VEL0,
+    E_VN,
     I_GB0,
     I_H,
     I_LAT,
@@ -340,11 +348,28 @@ def pos_after(
 def inflate_to_innovation(x: np.ndarray, P: np.ndarray, z_in: np.ndarray, r_in: np.ndarray, p: np.ndarray,
                           ref_e: np.ndarray, c_ref: np.ndarray) -> bool:
     """Every fix rejected for ``gps.inflate_after_s``: the filter is further from GPS than
-    its covariance allows. Scale the position and velocity rows and columns of P (a
-    congruence, so P stays positive definite) by sqrt(NIS / gate), which puts this
-    fix's NIS at the gate where those rows make S (the fix's noise and the GPS-bias
-    block are not scaled, so it stays somewhat above): the sigma then says how far off
-    the solution may be, and the next consistent fix is fused rather than rejected."""
+    its covariance allows. Widen P where the fix disagrees, by a congruence (rows and
+    columns times k, so P stays positive definite), then the next consistent fix is fused
+    rather than rejected and the sigma says how far off the solution may have been.
+
+    The horizontal and the vertical part of the innovation are tested on their own
+    (chi-square at ``gps.gate_pos`` with 2 and 1 dof) and widened apart, each by
+    sqrt(NIS / gate) of its own part:
+
+    * horizontal: the north and east position and velocity rows;
+    * vertical: the down position and velocity rows and the GPS down error state. The
+      barometer holds the height, so widening the height alone is undone by the next
+      barometer update; the GPS error state lets the next fix say where GPS's height
+      is, apart from the barometer's.
+
+    A part within its gate is left alone. ERLE copter 218 with a tuned set (GPS white
+    noise of a few mm) shows why. At takeoff its fixes are 1.4 m east and 2.7 m above
+    the filter. One widening of all six rows by the 3-dof NIS brought the horizontal
+    in, at 0.8 m against sigma 5.6 m, but each later fix was still rejected on its
+    height (2.7 m against 0.22 m). So every 0.2 s the widening compounded, the
+    horizontal sigma reached 443 m in 1.2 s and the filter re-initialised.
+
+    When only the 3-dof test fails, both parts take sqrt(NIS / gate) of the whole."""
     zp, H = position_model(x, ref_e, c_ref)
     S = np.zeros((3, 3))
     for a in range(3):
@@ -361,14 +386,23 @@ def inflate_to_innovation(x: np.ndarray, P: np.ndarray, z_in: np.ndarray, r_in: 
     # y' S^-1 y with the closed-form 3x3 inverse: np.linalg.solve here compiled LAPACK's
     # binding and its error messages, 7 s of a fresh checkout's first run
     nis = quad_form(y, inv_small(S))
-    gate = p[P_GATE_POS3]
-    if not (nis > gate):
+    if not (nis > p[P_GATE_POS3]):
         return False
-    k = math.sqrt(nis / gate)
-    for i in range(E_POS0, E_VEL0 + 3):
+    det_h = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+    nis_h = (S[1, 1] * y[0] * y[0] - (S[0, 1] + S[1, 0]) * y[0] * y[1] + S[0, 0] * y[1] * y[1]) / det_h
+    nis_v = y[2] * y[2] / S[2, 2]
+    k_h = math.sqrt(nis_h / p[P_GATE_POS2]) if nis_h > p[P_GATE_POS2] else 1.0
+    k_v = math.sqrt(nis_v / p[P_GATE_POS1]) if nis_v > p[P_GATE_POS1] else 1.0
+    if k_h == 1.0 and k_v == 1.0:
+        k_h = k_v = math.sqrt(nis / p[P_GATE_POS3])
+    k = np.ones(N_ERROR)
+    for i in (E_N, E_E, E_VN, E_VE):
+        k[i] = k_h
+    for i in (E_D, E_VD, E_GBD):
+        k[i] = k_v
+    for i in range(N_ERROR):
         for j in range(N_ERROR):
-            P[i, j] *= k
-            P[j, i] *= k
+            P[i, j] *= k[i] * k[j]
     return True
 
 
