@@ -313,66 +313,77 @@ def _gate(dof: int) -> float:
     return float(chi2.ppf(FilterParams().gps.gate_pos, dof))
 
 
+def _widened(P0: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """P - P0 must be a non-negative diagonal: the widening only adds variance."""
+    d = P - P0
+    np.testing.assert_array_equal(d, np.diag(np.diag(d)))
+    assert np.all(np.diag(d) >= 0.0)
+    return np.diag(d)
+
+
+@pytest.mark.parametrize("baro_holds", [False, True])
 @pytest.mark.parametrize("seed", range(3))
-def test_inflation_widens_each_part_of_a_rejected_fix_by_its_own_nis(seed: int) -> None:
+def test_inflation_widens_each_part_of_a_rejected_fix_by_its_own_nis(seed: int, baro_holds: bool) -> None:
     """``inflate_to_innovation`` tests the horizontal (2 dof) and the vertical (1 dof) part
-    of a rejected fix on their own, against scipy's chi-square quantiles, and multiplies
-    P's rows and columns by k = sqrt(NIS / gate) of each part that fails: north/east
-    position and velocity by the horizontal k; down position, down velocity and the GPS
-    down error state by the vertical k. A fix inside the gate leaves P as it was."""
+    of a rejected fix on their own, against scipy's chi-square quantiles. For each part
+    that fails it adds variance, and only variance (P - P0 is a non-negative diagonal):
+    to north/east position, or to the height (the GPS down error state while the
+    barometer holds the height), until that part of this fix is a 1-sigma one (NIS =
+    dof, by numpy's solver); and to the velocity, times NIS / gate of the part. A fix
+    inside the gate leaves P as it was."""
     from strapnav.ekf.aiding.gps import inflate_to_innovation
     from strapnav.ekf.state import E_D, E_E, E_GBD, E_N, E_VD, E_VE, E_VN
 
     x, ref_e, c_ref, P0, p, zp, H, r = _inflation_case(seed)
     far = zp + np.array([40.0, -25.0, 30.0])
     y = far - zp
-    k = np.ones(N_ERROR)
-    k[[E_N, E_E, E_VN, E_VE]] = np.sqrt(_nis(P0, H, r, y, slice(0, 2)) / _gate(2))
-    k[[E_D, E_VD, E_GBD]] = np.sqrt(_nis(P0, H, r, y, slice(2, 3)) / _gate(1))
-    assert k.min() == 1.0 and k[E_N] > 2.0 and k[E_D] > 2.0
+    nis_h, nis_v = _nis(P0, H, r, y, slice(0, 2)), _nis(P0, H, r, y, slice(2, 3))
+    assert nis_h > _gate(2) and nis_v > _gate(1)
     P = P0.copy()
-    assert inflate_to_innovation(x, P, np.r_[far, 0.0, 0.0, 0.0], r, p, ref_e, c_ref)
-    np.testing.assert_allclose(P, P0 * np.outer(k, k), rtol=1e-12, atol=0)
-    # each part is then near its gate: the vertical just above it (its fix noise R is
-    # not scaled); the horizontal closer (the GPS north/east error is not scaled)
-    assert _gate(1) <= _nis(P, H, r, y, slice(2, 3)) < 1.05 * _gate(1)
-    assert _gate(2) < _nis(P, H, r, y, slice(0, 2)) < _nis(P0, H, r, y, slice(0, 2)) / 2.0
+    assert inflate_to_innovation(x, P, np.r_[far, 0.0, 0.0, 0.0], r, p, ref_e, c_ref, baro_holds)
+    d = _widened(P0, P)
+    height = E_GBD if baro_holds else E_D
+    assert np.flatnonzero(d).tolist() == sorted([E_N, E_E, height, E_VN, E_VE, E_VD])
+    assert d[E_N] == d[E_E] > 0.0
+    np.testing.assert_allclose(d[[E_VN, E_VE]], P0[[E_VN, E_VE], [E_VN, E_VE]] * (nis_h / _gate(2) - 1), rtol=1e-9)
+    np.testing.assert_allclose(d[E_VD], P0[E_VD, E_VD] * (nis_v / _gate(1) - 1), rtol=1e-9)
+    # H maps the origin's NED onto the vehicle's (1e-4 rad apart): within 1e-3 of dof
+    assert _nis(P, H, r, y, slice(0, 2)) == pytest.approx(2.0, rel=1e-3)
+    assert _nis(P, H, r, y, slice(2, 3)) == pytest.approx(1.0, rel=1e-3)
     near = zp + 0.1
     P = P0.copy()
-    assert not inflate_to_innovation(x, P, np.r_[near, 0.0, 0.0, 0.0], r, p, ref_e, c_ref)
+    assert not inflate_to_innovation(x, P, np.r_[near, 0.0, 0.0, 0.0], r, p, ref_e, c_ref, baro_holds)
     np.testing.assert_array_equal(P, P0)
 
 
 @pytest.mark.parametrize("seed", range(3))
 def test_inflation_leaves_the_horizontal_of_a_fix_rejected_on_its_height(seed: int) -> None:
     """A fix that agrees horizontally but not in height (ERLE copter 218 at takeoff with a
-    tuned set: 2.7 m against a height sigma of 0.22 m) widens only the vertical: the
-    horizontal rows and columns of P are unchanged to the bit, and the fix's height NIS
-    comes down to its gate. Widening all six rows by the 3-dof NIS, as before, widened
-    the horizontal at every rejected fix, to 443 m in 1.2 s there."""
+    tuned set: 2.7 m against a height sigma of 0.22 m) widens only the vertical: nothing
+    but the height (here the GPS down error state: the barometer holds the height) and
+    the down velocity changes. Widening all six rows by the 3-dof NIS, as before,
+    widened the horizontal at every rejected fix, to 443 m in 1.2 s there."""
     from strapnav.ekf.aiding.gps import inflate_to_innovation
-    from strapnav.ekf.state import E_D, E_GBD, E_VD
+    from strapnav.ekf.state import E_GBD, E_VD
 
     x, ref_e, c_ref, P0, p, zp, H, r = _inflation_case(seed)
     S = H @ P0 @ H.T + np.diag(r)
-    z = zp + np.array([0.0, 0.0, 6.0 * np.sqrt(S[2, 2])])  # 36 against the 1-dof gate 19.5
-    assert _nis(P0, H, r, z - zp) > _gate(3) and _nis(P0, H, r, z - zp, slice(0, 2)) < 1e-20 + _gate(2) / 10
+    z = zp + np.array([0.0, 0.0, 6.0 * np.sqrt(S[2, 2])])  # NIS 36 against the 1-dof gate 19.5
+    assert _nis(P0, H, r, z - zp) > _gate(3) and _nis(P0, H, r, z - zp, slice(0, 2)) < _gate(2) / 10
     P = P0.copy()
-    assert inflate_to_innovation(x, P, np.r_[z, 0.0, 0.0, 0.0], r, p, ref_e, c_ref)
-    vertical = [E_D, E_VD, E_GBD]
-    rest = np.setdiff1d(np.arange(N_ERROR), vertical)
-    np.testing.assert_array_equal(P[np.ix_(rest, rest)], P0[np.ix_(rest, rest)])
-    kv = np.sqrt(36.0 / _gate(1))
-    np.testing.assert_allclose(P[np.ix_(vertical, vertical)], P0[np.ix_(vertical, vertical)] * kv**2, rtol=1e-12)
-    assert _gate(1) <= _nis(P, H, r, z - zp, slice(2, 3)) < 1.05 * _gate(1)
+    assert inflate_to_innovation(x, P, np.r_[z, 0.0, 0.0, 0.0], r, p, ref_e, c_ref, True)
+    d = _widened(P0, P)
+    assert np.flatnonzero(d).tolist() == [E_VD, E_GBD]
+    assert d[E_GBD] == pytest.approx(35.0 * S[2, 2], rel=1e-12)
+    assert _nis(P, H, r, z - zp, slice(2, 3)) == pytest.approx(1.0, rel=1e-12)
 
 
 def test_inflation_of_a_fix_only_its_3_dof_test_rejects() -> None:
     """Both parts inside their own gates but the whole fix outside (the three together are
-    unlikely): both parts take sqrt(NIS / gate) of the whole (the six position and
-    velocity rows, and the GPS down error state)."""
+    unlikely): the same variance goes to north, east and the height, making the whole
+    fix NIS = 3; the velocity variance takes NIS / gate of the whole."""
     from strapnav.ekf.aiding.gps import inflate_to_innovation
-    from strapnav.ekf.state import E_GBD, E_POS0, E_VEL0
+    from strapnav.ekf.state import E_D, E_E, E_N, E_VD, E_VE, E_VN
 
     x, ref_e, c_ref, P0, p, zp, H, r = _inflation_case(0)
     S = H @ P0 @ H.T + np.diag(r)
@@ -381,8 +392,45 @@ def test_inflation_of_a_fix_only_its_3_dof_test_rejects() -> None:
     y[2] = np.sqrt(0.9 * _gate(1) * S[2, 2])
     nis3 = _nis(P0, H, r, y)
     assert _nis(P0, H, r, y, slice(0, 2)) < _gate(2) and _nis(P0, H, r, y, slice(2, 3)) < _gate(1) < _gate(3) < nis3
-    k = np.ones(N_ERROR)
-    k[E_POS0:E_VEL0 + 3] = k[E_GBD] = np.sqrt(nis3 / _gate(3))
     P = P0.copy()
-    assert inflate_to_innovation(x, P, np.r_[zp + y, 0.0, 0.0, 0.0], r, p, ref_e, c_ref)
-    np.testing.assert_allclose(P, P0 * np.outer(k, k), rtol=1e-12, atol=0)
+    assert inflate_to_innovation(x, P, np.r_[zp + y, 0.0, 0.0, 0.0], r, p, ref_e, c_ref, False)
+    d = _widened(P0, P)
+    assert np.flatnonzero(d).tolist() == [E_N, E_E, E_D, E_VN, E_VE, E_VD]
+    assert d[E_N] == d[E_E] == d[E_D]
+    np.testing.assert_allclose(d[[E_VN, E_VE, E_VD]], np.diag(P0)[[E_VN, E_VE, E_VD]] * (nis3 / _gate(3) - 1),
+                               rtol=1e-9)  # NIS by two solvers
+    assert _nis(P, H, r, y) == pytest.approx(3.0, rel=1e-3)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_widening_and_a_fix_never_leave_less_uncertainty_than_the_fix_alone(seed: int) -> None:
+    """The widened P is at least the old one, so the fix fused after it leaves at least
+    the uncertainty the fix fused without it would (the Kalman posterior grows with the
+    prior). With the position tied to the GPS error state, as fixes tie them, the old
+    row-and-column scaling broke that: on ERLE copter 218 with a tuned set one fix after
+    the widening took the horizontal sigma from 4.3 m to 0.15 m, below the 1.25 m
+    before the widening. Checked here with a textbook Kalman update in numpy."""
+    from strapnav.ekf.aiding.gps import inflate_to_innovation
+    from strapnav.ekf.state import E_GB0, E_POS0
+
+    x, ref_e, c_ref, P0, p, zp, H, r = _inflation_case(seed)
+    for i in range(3):  # fix = position + GPS error known to 5 cm, each alone to 1.3 m
+        P0[E_POS0 + i, :] = P0[:, E_POS0 + i] = P0[E_GB0 + i, :] = P0[:, E_GB0 + i] = 0.0
+        P0[E_POS0 + i, E_POS0 + i] = P0[E_GB0 + i, E_GB0 + i] = 1.3**2
+        P0[E_POS0 + i, E_GB0 + i] = P0[E_GB0 + i, E_POS0 + i] = -(1.3**2) + 0.05**2 / 2
+    z = zp + np.array([3.0, -2.0, 0.5])
+
+    def posterior(P: np.ndarray) -> np.ndarray:
+        S = H @ P @ H.T + np.diag(r)
+        K = P @ H.T @ np.linalg.inv(S)
+        return P - K @ S @ K.T
+
+    P = P0.copy()
+    assert inflate_to_innovation(x, P, np.r_[z, 0.0, 0.0, 0.0], r, p, ref_e, c_ref, True)
+    _widened(P0, P)
+    assert np.linalg.eigvalsh(posterior(P) - posterior(P0)).min() > -1e-12
+    # the scaling it replaces: rows and columns of position and velocity times k
+    k = np.ones(N_ERROR)
+    k[E_POS0:E_POS0 + 6] = np.sqrt(_nis(P0, H, r, z - zp) / _gate(3))
+    scaled = P0 * np.outer(k, k)
+    assert np.linalg.eigvalsh(posterior(scaled) - posterior(P0)).min() < -0.1

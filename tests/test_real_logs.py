@@ -553,38 +553,83 @@ ERLE_TUNED = {"imu.accel_noise": 0.1432, "imu.gyro_noise": 0.004917, "imu.accel_
               "mag.delay_s": 0.0385, "mag.soft_iron_half_diff": -0.04224, "mag.soft_iron_xy": 0.04012}
 
 
-def test_a_tuned_set_does_not_diverge_at_takeoff_on_a_height_disagreement() -> None:
-    """ERLE copter with the set ``tune`` fits on it. At takeoff (95.1 s) its fixes go
-    2.7 m above the filter's barometer-held height, against a height sigma of 0.22 m, and
-    1.4 m east. After 1 s of rejected fixes the covariance is widened, horizontally and
-    vertically each by its own part of the innovation (and the vertical through the GPS
-    error state, which the barometer does not pin). One widening is enough: the
-    filter fuses fixes again within a second, its horizontal sigma stays a few metres,
-    and it does not re-initialise. Widening all position and velocity rows by the
-    3-dof NIS, as before, left the height rejected and compounded the horizontal to
-    443 m by 97.3 s, where the divergence test re-initialised the filter."""
-    from strapnav.ekf.state import FLAG_GPS_INFLATED, K_GPS_POS
-    from strapnav.io import open_log
+def _tuned(values: dict) -> object:
     from strapnav.params import FilterParams
-    from strapnav.pipeline import replay
     from strapnav.tuning.fit import set_param
 
-    log = open_log(shared_log("ERLE_pxf_copter_5-12-2014_218.BIN"), quiet=True)
     p = FilterParams()
-    for k, v in ERLE_TUNED.items():
+    for k, v in values.items():
         p = set_param(p, k, v)
     p.gps.delay_auto = p.mag.delay_auto = False  # as tune writes them
-    sol = replay(log, p, smooth=False)
+    return p
+
+
+def test_a_tuned_set_does_not_diverge_at_takeoff_on_a_height_disagreement() -> None:
+    """ERLE copter with the set ``tune`` fits on it. At takeoff (95.1 s) its fixes climb
+    away from the filter's barometer-held height (2.7 m against a sigma of 0.22 m) and
+    go 1.4 m east. After 1 s of rejected fixes variance is added where the fix
+    disagrees: here only vertically, to the GPS down error state, since the barometer
+    still agrees with the filter. One widening is enough: the next fix is fused, the
+    horizontal sigma is the same before and after (no false certainty), and the
+    filter does not re-initialise. Widening all position and velocity rows by the
+    3-dof NIS, as before, left the height rejected and compounded the horizontal sigma
+    to 443 m by 97.3 s, where the divergence test re-initialised the filter; scaling
+    rows per part took the horizontal sigma from 1.25 m to 0.15 m with one fix."""
+    from strapnav.ekf.state import FLAG_GPS_INFLATED, K_GPS_POS
+    from strapnav.io import open_log
+    from strapnav.pipeline import replay
+
+    log = open_log(shared_log("ERLE_pxf_copter_5-12-2014_218.BIN"), quiet=True)
+    sol = replay(log, _tuned(ERLE_TUNED), smooth=False)
     assert sol.meta["reinit_s"] == []
     t = sol.time_s
     widened = t[(sol.flags & FLAG_GPS_INFLATED) != 0]
-    assert 1 <= widened.size <= 6 and np.any((widened > 96.0) & (widened < 97.0))
-    sd_h = np.hypot(sol.sd_pos_ned[:, 0], sol.sd_pos_ned[:, 1])
-    assert sd_h[t > 90.0].max() < 10.0
+    assert 1 <= widened.size <= 6 and np.count_nonzero((widened > 95.0) & (widened < 100.0)) == 1
+    w = widened[0]
     inn = sol.innovations
     ti = inn.t_us * 1e-6
     ok = ti[(inn.kind == K_GPS_POS) & inn.accepted]
-    assert ok[ok > widened[0]].min() < widened[0] + 1.0
+    assert ok[ok > w - 0.3].min() < w + 0.5  # the next fix (the widening runs at a rejected fix)
+    sd_h = np.hypot(sol.sd_pos_ned[:, 0], sol.sd_pos_ned[:, 1])
+    before, after = sd_h[t < w][-1], sd_h[(t > w + 0.5) & (t < w + 1.0)]
+    assert np.all(after > 0.9 * before) and sd_h[t > 90.0].max() < 5.0
+
+
+#: ``strapnav tune DKLA_log171.bin`` (default tunables, session 26): a GPS velocity of
+#: 1.6 mm/s (tune warns of it), the GPS error almost all in its Gauss-Markov state
+DKLA_TUNED = {"imu.accel_noise": 0.1967, "imu.gyro_noise": 0.01307, "imu.accel_motion": 0.0,
+              "imu.gyro_motion": 0.0, "gps.pos_scale": 0.001121, "gps.vel_scale": 0.005219,
+              "gps.bias_sigma_h": 5.476, "gps.bias_sigma_v": 2.062, "gps.bias_tau_s": 2474.0,
+              "mag.heading_sigma": 0.004538, "baro.sigma": 0.3673, "gps.delay_s": 0.2389,
+              "mag.delay_s": 0.0353}
+
+
+def test_a_widening_opens_the_height_when_the_barometer_disagrees_too() -> None:
+    """DKLA with the set ``tune`` fits on it: at arming (73-75.6 s) the filter's own
+    height runs 9 m below both GPS and the barometer, so both are rejected. The widening
+    then adds the variance to the height (not to the GPS down error state, as when the
+    barometer still agrees with the filter), and the next fix brings it back: the
+    height is within 1 m of GPS's within 2 s and stays with EKF1's (1.5 m RMS over
+    docs/compare.md's window). Put into the GPS error state, the 9 m stayed there for
+    the whole flight, 9.4 m RMS from EKF1. (Scaling the rows by the 3-dof NIS, as
+    before: 1.93 m down, 1.33 m horizontal RMS; now 0.90 and 0.61 m.)"""
+    from strapnav.compare import compare, comparison_window
+    from strapnav.io import open_log
+    from strapnav.pipeline import replay
+
+    log = open_log(shared_log("DKLA_log171.bin"), quiet=True)
+    sol = replay(log, _tuned(DKLA_TUNED), smooth=False)
+    t, g, b = sol.time_s, log.gps, log.baro
+    gps_down = sol.origin_llh[2] - np.interp(t, g.t_us * 1e-6, g.alt_m)
+    baro_down = -np.interp(t, b.t_us * 1e-6, b.alt_m)
+    off = sol.ned[:, 2] - gps_down
+    i = np.searchsorted(t, 75.4)
+    assert off[i] > 5.0 and sol.ned[i, 2] - baro_down[i] > 5.0
+    after = (t > 77.0) & (t < 90.0)
+    assert np.abs(off[after]).max() < 1.0
+    w = comparison_window(sol, log)
+    st = compare(sol, log, skip_s=w.skip_s, until_s=w.until_s).stats()
+    assert st["down_m"][0] < 1.5 and st["horiz_m"][0] < 1.0
 
 
 def test_after_a_crash_sigma_and_flags_tell_the_truth() -> None:

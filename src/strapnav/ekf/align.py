@@ -54,6 +54,7 @@ from .packing import gsf_cfg
 from .rest import STILL_ACCEL_STD, STILL_RATE, STILL_SPEED, imu_window_static
 from .state import (
     A_LAST_BARO,
+    A_LAST_BARO_OK,
     A_LAST_MAG,
     A_LAST_POS_OK,
     A_LAST_VIOLENT,
@@ -731,6 +732,7 @@ class Aligner:
         aux[A_POS_REJECT_SINCE] = -1.0
         aux[A_LAST_MAG] = -1e18
         aux[A_LAST_BARO] = -1e18
+        aux[A_LAST_BARO_OK] = -1e18
         aux[A_LAST_VIOLENT] = -1e18
         self.result = InitialState(int(t_us), x, P, aux, self.origin, source, self._static,
                                    self._gsf.copy() if self._gsf_on else None)

@@ -115,7 +115,9 @@ A_MOVED = 14
 #: 1 once a zero-rate update has been accepted since the last motion (the gyro bias is a
 #: rest measurement: the first motion widens it)
 A_ZARU_FUSED = 15
-N_AUX = 16
+#: time of the latest accepted barometer update [s] (which height a GPS widening opens)
+A_LAST_BARO_OK = 16
+N_AUX = 17
 
 # -------------------------------------------- work (scalars of the step routine)
 W_COV_ACC = 0  #: covariance interval accumulated since the last flush [s]

@@ -20,6 +20,7 @@ from ..packing import P_BARO_PERIOD, P_BARO_SIGMA, P_GATE_BARO, P_USE_BARO
 from ..state import (
     A_BARO_VALID,
     A_LAST_BARO,
+    A_LAST_BARO_OK,
     E_BB,
     E_D,
     I_BB,
@@ -99,4 +100,6 @@ def after(
     dim: int, t_s: float, aux: np.ndarray, p: np.ndarray, ref_e: np.ndarray, c_ref: np.ndarray,
 ) -> bool:
     mark(t_s, aux)
+    if accepted:
+        aux[A_LAST_BARO_OK] = t_s
     return False

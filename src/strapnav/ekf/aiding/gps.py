@@ -12,13 +12,12 @@
 * **Model.** Position z = R_n/e(ref) (P_e(x) - P_e,ref) (eq. 2.23) + GPS error state;
   velocity: the vehicle-carried NED velocity (eq. 2.39: both NED frames share axes).
 * **Gate.** Chi-square at ``gate_pos`` / ``gate_vel``.
-* **After.** Position: after ``reset_after_s`` with every fix rejected, position (and
-  its GPS error state) are reset to the fix and their covariance reopened.
+* **After.** Position: after ``inflate_after_s`` with every fix rejected, variance is
+  added where the fix disagrees (:func:`inflate_to_innovation`); after ``reset_after_s``,
+  position (and its GPS error state) are reset to the fix and their covariance reopened.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 
@@ -43,6 +42,7 @@ from ..packing import (
 )
 from ..state import (
     A_INFLATED,
+    A_LAST_BARO_OK,
     A_LAST_POS_OK,
     A_LAST_VEL_OK,
     A_POS_REJECT_SINCE,
@@ -312,7 +312,7 @@ def pos_after(
     if aux[A_POS_REJECT_SINCE] < 0.0:
         aux[A_POS_REJECT_SINCE] = t_s
     if t_s - aux[A_POS_REJECT_SINCE] >= p[P_GPS_INFLATE] and t_s - aux[A_LAST_POS_OK] >= p[P_GPS_INFLATE]:
-        if inflate_to_innovation(x, P, z_in, r_in, p, ref_e, c_ref):
+        if inflate_to_innovation(x, P, z_in, r_in, p, ref_e, c_ref, t_s - aux[A_LAST_BARO_OK] < p[P_GPS_INFLATE]):
             aux[A_INFLATED] = 1.0
     if t_s - aux[A_POS_REJECT_SINCE] >= p[P_GPS_RESET] and t_s - aux[A_LAST_POS_OK] >= p[P_GPS_RESET]:
         zp, _ = position_model(x, ref_e, c_ref)
@@ -345,31 +345,66 @@ def pos_after(
 
 
 @jit
+def variance_to_nis(S: np.ndarray, y: np.ndarray, nis: float) -> float:
+    """The variance a >= 0 that, added to every axis of the innovation covariance ``S``,
+    makes y' (S + a I)^-1 y equal ``nis`` (0 if it is already at most that). That NIS
+    falls with a and is at most |y|^2 / a, so bisection on [0, |y|^2 / nis] finds it."""
+    m = y.shape[0]
+    if not (quad_form(y, inv_small(S)) > nis):
+        return 0.0
+    hi = 0.0
+    for i in range(m):
+        hi += y[i] * y[i]
+    hi /= nis
+    lo = 0.0
+    A = S.copy()
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        for i in range(m):
+            A[i, i] = S[i, i] + mid
+        if quad_form(y, inv_small(A)) > nis:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+@jit
 def inflate_to_innovation(x: np.ndarray, P: np.ndarray, z_in: np.ndarray, r_in: np.ndarray, p: np.ndarray,
-                          ref_e: np.ndarray, c_ref: np.ndarray) -> bool:
+                          ref_e: np.ndarray, c_ref: np.ndarray, baro_holds: bool = False) -> bool:
     """Every fix rejected for ``gps.inflate_after_s``: the filter is further from GPS than
-    its covariance allows. Widen P where the fix disagrees, by a congruence (rows and
-    columns times k, so P stays positive definite), then the next consistent fix is fused
-    rather than rejected and the sigma says how far off the solution may have been.
+    its covariance allows. Widen P where the fix disagrees, by as much as this fix says,
+    so that the sigma tells how far off the solution may be and the next consistent fix
+    is fused rather than rejected. Returns False (P untouched) for a fix inside the gate.
 
     The horizontal and the vertical part of the innovation are tested on their own
-    (chi-square at ``gps.gate_pos`` with 2 and 1 dof) and widened apart, each by
-    sqrt(NIS / gate) of its own part:
+    (chi-square at ``gps.gate_pos`` with 2 and 1 dof); each part that fails is widened:
 
-    * horizontal: the north and east position and velocity rows;
-    * vertical: the down position and velocity rows and the GPS down error state. The
-      barometer holds the height, so widening the height alone is undone by the next
-      barometer update; the GPS error state lets the next fix say where GPS's height
-      is, apart from the barometer's.
+    * position: a variance added to north and east (horizontal) or to the height row
+      (vertical), just enough that this fix becomes a 1-sigma one, NIS = dof
+      (:func:`variance_to_nis`; innovation-based covariance matching);
+    * velocity: its variance (north/east, or down) times NIS / gate of the part.
 
-    A part within its gate is left alone. ERLE copter 218 with a tuned set (GPS white
-    noise of a few mm) shows why. At takeoff its fixes are 1.4 m east and 2.7 m above
-    the filter. One widening of all six rows by the 3-dof NIS brought the horizontal
-    in, at 0.8 m against sigma 5.6 m, but each later fix was still rejected on its
-    height (2.7 m against 0.22 m). So every 0.2 s the widening compounded, the
-    horizontal sigma reached 443 m in 1.2 s and the filter re-initialised.
+    The height row is the GPS down error state while the barometer is being accepted
+    (``baro_holds``: the barometer agrees with the filter's height, so the disagreement is
+    GPS's; widening the height would be undone by the next barometer update), else the
+    height itself (the filter's height is what is off). When only the 3-dof test fails,
+    both parts are widened together, to NIS = 3.
 
-    When only the 3-dof test fails, both parts take sqrt(NIS / gate) of the whole."""
+    **Only variance is added**: P grows by a non-negative diagonal, so no covariance
+    between states changes. Scaling rows and columns instead (as this did before) is
+    not a widening when a state is tied to one left unscaled. The fixes tie the
+    position to the GPS error state (their sum is known to the fix's noise, each alone
+    to the error state's sigma); scaled, that tie became a second, false measurement, and
+    the next fix seemed to pin both. On ERLE copter 218 with a tuned set the horizontal
+    sigma went 1.25 m -> 4.3 m (the widening) -> 0.15 m (one fix); now 1.25 -> 1.72 ->
+    1.25 m.
+
+    Why the parts are apart, on the same flight: at takeoff its fixes are 1.4 m east and
+    2.7 m above the filter, whose height the barometer holds. Widening all six position
+    and velocity rows by the 3-dof NIS brought the horizontal in, but each later fix was
+    still rejected on its height, so the widening compounded every 0.2 s, the horizontal
+    sigma reached 443 m in 1.2 s and the filter re-initialised."""
     zp, H = position_model(x, ref_e, c_ref)
     S = np.zeros((3, 3))
     for a in range(3):
@@ -388,21 +423,27 @@ def inflate_to_innovation(x: np.ndarray, P: np.ndarray, z_in: np.ndarray, r_in: 
     nis = quad_form(y, inv_small(S))
     if not (nis > p[P_GATE_POS3]):
         return False
-    det_h = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-    nis_h = (S[1, 1] * y[0] * y[0] - (S[0, 1] + S[1, 0]) * y[0] * y[1] + S[0, 0] * y[1] * y[1]) / det_h
+    nis_h = quad_form(y[:2], inv_small(S[:2, :2]))
     nis_v = y[2] * y[2] / S[2, 2]
-    k_h = math.sqrt(nis_h / p[P_GATE_POS2]) if nis_h > p[P_GATE_POS2] else 1.0
-    k_v = math.sqrt(nis_v / p[P_GATE_POS1]) if nis_v > p[P_GATE_POS1] else 1.0
-    if k_h == 1.0 and k_v == 1.0:
-        k_h = k_v = math.sqrt(nis / p[P_GATE_POS3])
-    k = np.ones(N_ERROR)
-    for i in (E_N, E_E, E_VN, E_VE):
-        k[i] = k_h
-    for i in (E_D, E_VD, E_GBD):
-        k[i] = k_v
-    for i in range(N_ERROR):
-        for j in range(N_ERROR):
-            P[i, j] *= k[i] * k[j]
+    add = np.zeros(3)  # variance added to north, east and the height row
+    k2 = np.ones(2)  # velocity variance factor: north/east, down
+    if nis_h > p[P_GATE_POS2] or nis_v > p[P_GATE_POS1]:
+        if nis_h > p[P_GATE_POS2]:
+            add[0] = add[1] = variance_to_nis(S[:2, :2], y[:2], 2.0)
+            k2[0] = nis_h / p[P_GATE_POS2]
+        if nis_v > p[P_GATE_POS1]:
+            add[2] = (nis_v - 1.0) * S[2, 2]
+            k2[1] = nis_v / p[P_GATE_POS1]
+    else:
+        add[0] = add[1] = add[2] = variance_to_nis(S, y, 3.0)
+        k2[0] = k2[1] = nis / p[P_GATE_POS3]
+    height = E_GBD if baro_holds else E_D
+    P[E_N, E_N] += add[0]
+    P[E_E, E_E] += add[1]
+    P[height, height] += add[2]
+    P[E_VN, E_VN] *= k2[0]
+    P[E_VE, E_VE] *= k2[0]
+    P[E_VD, E_VD] *= k2[1]
     return True
 
 
