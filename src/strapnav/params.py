@@ -136,8 +136,10 @@ class GpsParams:
     gate_vel: float = 0.99999
     #: after this long with every fix rejected, reset position/velocity to GPS [s]
     reset_after_s: float = 5.0
-    #: after this long with every fix rejected, widen the position/velocity covariance
-    #: to the fixes' innovations (sigma honest while the filter is off) [s]
+    #: after this long with every fix rejected, add variance to position and velocity
+    #: (or the GPS down error state) where the fix disagrees, until it is a 1-sigma one
+    #: (:func:`strapnav.ekf.aiding.gps.inflate_to_innovation`; sigma honest while the
+    #: filter is off) [s]
     inflate_after_s: float = 1.0
     #: fuse GPS velocity
     use_vel: bool = True
