@@ -350,6 +350,11 @@ def test_inflation_widens_each_part_of_a_rejected_fix_by_its_own_nis(seed: int, 
     # H maps the origin's NED onto the vehicle's (1e-4 rad apart): within 1e-3 of dof
     assert _nis(P, H, r, y, slice(0, 2)) == pytest.approx(2.0, rel=1e-3)
     assert _nis(P, H, r, y, slice(2, 3)) == pytest.approx(1.0, rel=1e-3)
+    # the readable path (plain Python: STRAPNAV_NO_NUMBA=1) gives the same P
+    plain = getattr(inflate_to_innovation, "py_func", inflate_to_innovation)
+    Pp = P0.copy()
+    assert plain(x, Pp, np.r_[far, 0.0, 0.0, 0.0], r, p, ref_e, c_ref, baro_holds)
+    np.testing.assert_allclose(Pp, P, rtol=1e-13, atol=0)
     near = zp + 0.1
     P = P0.copy()
     assert not inflate_to_innovation(x, P, np.r_[near, 0.0, 0.0, 0.0], r, p, ref_e, c_ref, baro_holds)
