@@ -231,12 +231,19 @@ class _FakeFit:
         return f"fake fit {self.name}"
 
 
-@pytest.mark.parametrize("refit_score, chosen", [((0.9, 0.45), "refit"), ((1.2, 0.6), None)])
-def test_tune_holdout_refits_without_the_gps_terms_when_the_fit_predicts_worse(
-        flight, tmp_path, capsys, monkeypatch, refit_score, chosen) -> None:  # noqa: ANN001
-    """The choice ``tune --holdout`` makes (the fit and the scores stand-ins): a full fit
-    that predicts the withheld fixes worse than the start is fitted again without the
-    GPS position terms; that one is written if it beats the start, else nothing is."""
+@pytest.mark.parametrize("full_score, refit_score, chosen", [
+    ((1.5, 0.9), (0.9, 0.45), "refit"),  # the full fit worse than the start, the refit better
+    ((1.5, 0.9), (1.2, 0.6), None),  # both worse: nothing written
+    ((0.8, 0.4), (0.7, 0.3), "refit"),  # both better: the better one
+    ((0.8, 0.4), (0.9, 0.45), "full"),
+])
+def test_tune_holdout_refits_without_the_gps_terms_and_writes_the_better(
+        flight, tmp_path, capsys, monkeypatch, full_score, refit_score, chosen) -> None:  # noqa: ANN001
+    """The choice ``tune --holdout`` makes (the fit and the scores stand-ins; the start
+    predicts the withheld fixes at 1.0 / 0.5 m): a full fit with GPS position terms is
+    fitted again without them, and of the two the one that predicts the withheld fixes
+    best (pooled RMS of filter and smoothed) is written if it beats the start, else
+    nothing is."""
     import strapnav.commands.tune as cmd
     import strapnav.tuning.fit as fit
     from strapnav.cli import main
@@ -256,7 +263,7 @@ def test_tune_holdout_refits_without_the_gps_terms_when_the_fit_predicts_worse(
     def fake_scores(held, sets, cache=None):  # noqa: ANN001, ANN202
         def one(params: FilterParams) -> tuple[float, float]:
             if params.baro.sigma == pytest.approx(1.1):
-                return (1.5, 0.9)  # the full fit
+                return full_score
             if params.baro.sigma == pytest.approx(2.1):
                 return refit_score
             return (1.0, 0.5)  # the start
@@ -270,11 +277,16 @@ def test_tune_holdout_refits_without_the_gps_terms_when_the_fit_predicts_worse(
     text = capsys.readouterr()
     assert calls == [("gps.pos_scale", "gps.bias_sigma_h", "baro.sigma"), ("baro.sigma",)]
     assert "fitting again with gps.pos_scale, gps.bias_sigma_h held at the start" in text.out
-    if chosen:
+    if chosen == "refit":
         assert rc == 0
         written = FilterParams.load(out)
         assert written.baro.sigma == pytest.approx(2.1) and written.gps.pos_scale == FilterParams().gps.pos_scale
         assert "# --holdout: the fitted without the GPS position terms" in out.read_text()
+    elif chosen == "full":
+        assert rc == 0
+        written = FilterParams.load(out)
+        assert written.baro.sigma == pytest.approx(1.1) and written.gps.pos_scale == pytest.approx(0.01)
+        assert "# --holdout: the full fit predicts the withheld GPS fixes best" in out.read_text()
     else:
         assert rc == 2 and not out.exists()
         assert "neither fit predicts the withheld GPS fixes better than the start" in text.err

@@ -70,9 +70,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--holdout", action="store_true",
                    help="fit without blocks of GPS fixes (5 s of every 30 s, from 60 s after the first "
                         "fix, as `strapnav holdout`), then print how well the start and the fitted "
-                        "parameters predict them, log by log. If the fit predicts them worse than the "
-                        "start, fit again with the GPS position terms held at the start and write that "
-                        "if it does better; if neither does, write nothing (exit 2)")
+                        "parameters predict them, log by log. When GPS position terms were fitted, fit "
+                        "again with them held at the start and write whichever of the two predicts "
+                        "them best; if neither beats the start, write nothing (exit 2)")
     add_filter_arguments(p)
 
 
@@ -228,11 +228,13 @@ def _holdout_report(held: list, sets: list, cache: dict) -> list[list[tuple[floa
 
 
 def _holdout_choice(held: list, res, tunables: list[str], fit, out: Path):  # noqa: ANN001, ANN202
-    """``--holdout``: (the fit to write, a line for its file's header). The full fit, when
-    it predicts the withheld fixes (pooled over the logs, filter and smoothed) at least as
-    well as the start. Else, if it fitted GPS position terms, the fit is run again with
-    those held at the start, and written if it beats the start. Otherwise nothing is
-    written (an :class:`InputError`, as for a fit less likely than its start)."""
+    """``--holdout``: (the fit to write, a line for its file's header). The likelihood
+    cannot see how far the receiver wanders over seconds, so when the fit took GPS
+    position terms (and other terms too) it is run again with those held at the start,
+    and of the two, the one that predicts the withheld fixes best (pooled over the logs,
+    filter and smoothed) is written, if it predicts them at least as well as the start.
+    Otherwise nothing is written (an :class:`InputError`, as for a fit less likely than
+    its start)."""
     import math
 
     sets = [("start", res.start), ("fitted", res.params)]
@@ -242,26 +244,37 @@ def _holdout_choice(held: list, res, tunables: list[str], fit, out: Path):  # no
     if not math.isfinite(start_score):
         print("the withheld fixes could not be scored with the start parameters: the fit is written unchecked")
         return res, "\n--holdout: the withheld GPS fixes could not be scored with the start parameters"
-    if fit_score <= start_score:
-        return res, (f"\n--holdout: the withheld GPS fixes, predicted fix RMS {start_score:.3f} m at the start, "
-                     f"{fit_score:.3f} m fitted")
+    full = (res, (f"\n--holdout: the withheld GPS fixes, predicted fix RMS {start_score:.3f} m at the start, "
+                  f"{fit_score:.3f} m fitted"))
     gps = [t for t in tunables if t in GPS_POSITION_TERMS]
     if not gps or len(gps) == len(tunables):
+        if fit_score <= start_score:
+            return full
         raise InputError(f"the fitted parameters predict the withheld GPS fixes worse than the start "
                          f"({start_score:.3f} -> {fit_score:.3f} m); nothing written to {out}")
-    print(f"the fit predicts the withheld fixes worse than the start ({start_score:.3f} -> {fit_score:.3f} m): "
-          f"fitting again with {', '.join(gps)} held at the start")
+    worse = fit_score > start_score
+    print(f"the fit predicts the withheld fixes {'worse' if worse else 'better'} than the start "
+          f"({start_score:.3f} -> {fit_score:.3f} m): fitting again with {', '.join(gps)} held at the start"
+          f"{'' if worse else ' to compare'}")
     res2 = fit([t for t in tunables if t not in GPS_POSITION_TERMS])
     for line in res2.lines():
         print(line)
     if res2.refused:
+        if not worse:
+            print(f"the fit without {', '.join(gps)} is less likely than the start: writing the full fit")
+            return full
         raise InputError(f"the fit without {', '.join(gps)} is less likely than the start; nothing written to {out}")
     scores2 = _holdout_report(held, [*sets, (WITHOUT_GPS, res2.params)], cache)
     start_score, fit_score, alt_score = (_pooled(held, sc) for sc in scores2)
-    if alt_score > start_score:
+    if alt_score > start_score and fit_score > start_score:
         raise InputError(f"neither fit predicts the withheld GPS fixes better than the start ({start_score:.3f} m; "
                          f"fitted {fit_score:.3f}, {WITHOUT_GPS} {alt_score:.3f}); nothing written to {out}")
-    why = (f"the {WITHOUT_GPS} ({', '.join(gps)}) predicts the withheld GPS fixes better: {alt_score:.3f} m, "
-           f"against {start_score:.3f} m at the start and {fit_score:.3f} m fitted with them")
-    print(f"writing {why}")
+    if fit_score <= alt_score:
+        why = (f"the full fit predicts the withheld GPS fixes best ({fit_score:.3f} m, against {start_score:.3f} m "
+               f"at the start and {alt_score:.3f} m {WITHOUT_GPS}: {', '.join(gps)})")
+        print(f"{why}; writing it")
+        return res, f"\n--holdout: {why}"
+    why = (f"the {WITHOUT_GPS} ({', '.join(gps)}) predicts the withheld GPS fixes best ({alt_score:.3f} m, "
+           f"against {start_score:.3f} m at the start and {fit_score:.3f} m fitted with them)")
+    print(f"{why}; writing it")
     return res2, f"\n--holdout: {why}"
