@@ -21,6 +21,7 @@ from strapnav.ekf.state import (
     I_BAX,
     I_BAY,
     I_BG0,
+    I_VN,
     I_YAW,
     N_ERROR,
     N_NOMINAL,
@@ -285,6 +286,7 @@ def test_gsf_heading_is_fused_only_while_the_yaw_sigma_is_above_the_floor() -> N
         w, _, _ = new_memory(bank)
         x = np.zeros(N_NOMINAL)
         x[I_YAW] = yaw_gsf + math.radians(1.0)
+        x[I_VN] = 5.0  # flying, not hovering (see the next test)
         P = np.eye(N_ERROR) * 1e-4
         P[E_YAW, E_YAW] = math.radians(sd_deg) ** 2
         aux = np.zeros(N_AUX)
@@ -296,6 +298,53 @@ def test_gsf_heading_is_fused_only_while_the_yaw_sigma_is_above_the_floor() -> N
         else:
             np.testing.assert_array_equal(P, P0)
             np.testing.assert_array_equal(x, x0)
+
+
+@pytest.mark.parametrize("sd_deg", [5.0, 8.0, 20.0])
+def test_in_a_hover_the_gsf_heading_leaves_the_yaw_no_surer_than_the_bank(sd_deg: float) -> None:
+    """Below GSF_HOVER_SPEED the GSF heading update moves the yaw exactly as at speed, but
+    leaves its variance at least min(before, (GSF_HOVER_SD_FRACTION * the bank's sigma)^2):
+    in a hover the bank's yaw drifts with the filter's own gyro, and fused every second
+    it would make the filter surer than the bank. Every other entry of P is the
+    ordinary update's."""
+    from strapnav.ekf.gsf import gsf_yaw
+    from strapnav.ekf.packing import pack
+    from strapnav.ekf.state import A_LAST_MAG, N_AUX
+    from strapnav.ekf.step import (
+        GSF_HOVER_SD_FRACTION,
+        GSF_HOVER_SPEED,
+        NO_TIME,
+        gsf_heading,
+        new_memory,
+    )
+
+    bank = _ready_bank()
+    yaw_gsf, sd_gsf = (float(v) for v in gsf_yaw(bank)[:2])  # sigma 4.9 deg
+    params = FilterParams()
+    params.gsf.heading_sigma_scale = 0.5  # a strong update: one of them reaches the bound
+    p = pack(params)
+    out = {}
+    for speed in (GSF_HOVER_SPEED + 2.0, GSF_HOVER_SPEED - 2.0):
+        w, _, _ = new_memory(bank)
+        x = np.zeros(N_NOMINAL)
+        x[I_YAW] = yaw_gsf + math.radians(1.0)
+        x[I_VN] = speed
+        a = np.random.default_rng(7).normal(size=(N_ERROR, N_ERROR))
+        P = a @ a.T * 1e-6 + np.eye(N_ERROR) * 1e-4
+        P[E_YAW, E_YAW] = math.radians(sd_deg) ** 2
+        aux = np.zeros(N_AUX)
+        aux[A_LAST_MAG] = NO_TIME
+        P0 = P.copy()
+        assert gsf_heading(x, P, aux, w, p, 100.0)
+        out[speed] = (x, P, P0)
+    (x_fly, P_fly, P0), (x_hov, P_hov, _) = out.values()
+    np.testing.assert_array_equal(x_hov[I_YAW], x_fly[I_YAW])  # the same correction
+    least = min(P0[E_YAW, E_YAW], (GSF_HOVER_SD_FRACTION * sd_gsf) ** 2)
+    assert P_fly[E_YAW, E_YAW] < least  # what the ordinary update leaves
+    assert P_hov[E_YAW, E_YAW] == least
+    rest = np.ones_like(P_fly, dtype=bool)
+    rest[E_YAW, E_YAW] = False
+    np.testing.assert_array_equal(P_hov[rest], P_fly[rest])
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])

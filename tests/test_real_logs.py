@@ -744,3 +744,35 @@ def test_gps_vertical_velocity_bias_check(capsys: pytest.CaptureFixture) -> None
     assert "disagree" in plane and "not confirmed by a barometer" in plane
     dkla = run_info("DKLA_log171.bin", capsys).text
     assert "GPS vertical velocity against" in dkla and "disagree" not in dkla
+
+
+@pytest.mark.parametrize(("name", "max_rms", "min_within"), [
+    ("ERLE_pxf_copter_5-12-2014_218.BIN", 9.6, 0.85),
+    ("ALD_log_0036_mechanical_failure.bin", 1.15, 0.99),
+])
+def test_without_compass_a_hover_does_not_make_the_yaw_surer_than_the_gsf(name: str, max_rms: float,
+                                                                          min_within: float) -> None:
+    """Without the compass the filter's heading in a hover comes only from the GSF bank,
+    whose yaw drifts there with the same gyro. Fused every second, the bank used to pin
+    the filter's yaw sigma at the 4-deg floor while ERLE copter's yaw drifted 8-17 deg
+    off on a gyro-z bias it cannot see: 9.73 deg RMS from ATT with 77.7 % of rows
+    within 3 sigma. In a hover the update now leaves the yaw variance at least
+    min(before, (0.6 sigma_GSF)^2): measured 9.28 deg and 87.4 %; ALD_0036 1.32 ->
+    0.95 deg (100 %), over docs/compare.md's windows."""
+    from strapnav.compare import compare, comparison_window
+    from strapnav.io import open_log
+    from strapnav.params import FilterParams
+    from strapnav.pipeline import replay
+
+    log = open_log(shared_log(name), quiet=True)
+    p = FilterParams()
+    p.mag.use = False
+    sol = replay(log, p, rate_hz=10.0)
+    w = comparison_window(sol, log)
+    c = compare(sol, log, skip_s=w.skip_s, until_s=w.until_s)
+    rms = c.stats()["yaw_deg"][0]
+    assert rms <= max_rms, f"{name}: yaw {rms:.2f} deg RMS from the onboard estimate"
+    sel = (c.t_s >= c.window[0]) & (c.t_s <= c.window[1]) & np.isfinite(c.diffs["yaw_deg"])
+    sd = np.degrees(np.interp(c.t_s[sel], sol.t_us * 1e-6, sol.sd_euler[:, 2]))
+    within = np.mean(np.abs(c.diffs["yaw_deg"][sel]) <= 3.0 * sd)
+    assert within >= min_within, f"{name}: {within:.1%} of rows within 3 sigma"

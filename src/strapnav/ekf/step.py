@@ -352,6 +352,13 @@ def mag_far_angle(sd: float, P: np.ndarray, p: np.ndarray) -> float:
     return min(p[P_YAW_RESET_ANGLE], max(MAG_FAR_MIN, MAG_FAR_K * math.sqrt(sd * sd + P[E_YAW, E_YAW])))
 
 
+#: below this horizontal speed [m/s] (a hover: GPS velocity says nothing of yaw) a GSF
+#: heading update may not leave the yaw variance below its value before the update or
+#: (GSF_HOVER_SD_FRACTION * the bank's 1-sigma)^2, whichever is smaller
+GSF_HOVER_SPEED = 3.0
+GSF_HOVER_SD_FRACTION = 0.6
+
+
 @jit
 def gsf_heading(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p: np.ndarray, t_s: float) -> bool:
     """While no magnetometer is fused (none in the last 5 s, or off after a reset), fuse
@@ -362,7 +369,19 @@ def gsf_heading(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p:
     ``P_GSF_YAW_FLOOR``. As ArduPilot EKF3's GSF yaw source, it keeps a vehicle flying
     straight from drifting on its gyro-z bias; the floor keeps the bank's slowly varying
     error (up to 1.5 deg per flight) out of a yaw the GPS velocity already determines
-    better. True when fused."""
+    better. True when fused.
+
+    **In a hover** (horizontal speed below ``GSF_HOVER_SPEED``) nothing but the bank
+    tells the filter its yaw, and the bank's own yaw drifts there with the same gyro:
+    fused every second, the same error would make the filter surer than the bank. So
+    there the update moves the yaw as usual, but its variance stays at least
+    min(before the update, (``GSF_HOVER_SD_FRACTION`` * σ_GSF)^2). ERLE copter 218
+    without its compass (a hover with a gyro-z bias the filter cannot see): 9.73 ->
+    9.28 deg RMS from ATT, 77.7 -> 87.4 % of rows within 3 sigma (the sigma was pinned
+    at the 4-deg floor while the yaw drifted 8-17 deg off); ALD_0036 without compass
+    1.32 -> 0.95 deg. Simulated flights fuse the bank at speed and are unchanged. At any
+    speed (the rule without the speed test), fixed wing seed 0's first turn entry went
+    4.88 -> 5.02 deg."""
     if p[P_GSF_YAW_PERIOD] <= 0.0 or t_s - w[W_GSF_YAW_T] < p[P_GSF_YAW_PERIOD] - 1e-9:
         return False
     if w[W_MAG_OFF] == 0.0 and t_s - aux[A_LAST_MAG] < 5.0:
@@ -380,7 +399,12 @@ def gsf_heading(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p:
     R[0, 0] = (p[P_GSF_YAW_SCALE] * sd) ** 2
     y = np.zeros(1)
     y[0] = d
+    before = P[E_YAW, E_YAW]
     _, acc, _, _ = kalman_update(x, P, y, H, R, p[P_GATE_GSF_YAW])
+    if acc and math.hypot(x[I_VN], x[I_VE]) < GSF_HOVER_SPEED:
+        least = min(before, (GSF_HOVER_SD_FRACTION * sd) ** 2)
+        if P[E_YAW, E_YAW] < least:
+            P[E_YAW, E_YAW] = least  # a larger diagonal: P stays positive definite
     return acc
 
 
