@@ -747,7 +747,7 @@ def test_gps_vertical_velocity_bias_check(capsys: pytest.CaptureFixture) -> None
 
 
 @pytest.mark.parametrize(("name", "max_rms", "min_within"), [
-    ("ERLE_pxf_copter_5-12-2014_218.BIN", 9.6, 0.85),
+    ("ERLE_pxf_copter_5-12-2014_218.BIN", 9.4, 0.95),
     ("ALD_log_0036_mechanical_failure.bin", 1.15, 0.99),
 ])
 def test_without_compass_a_hover_does_not_make_the_yaw_surer_than_the_gsf(name: str, max_rms: float,
@@ -757,8 +757,8 @@ def test_without_compass_a_hover_does_not_make_the_yaw_surer_than_the_gsf(name: 
     the filter's yaw sigma at the 4-deg floor while ERLE copter's yaw drifted 8-17 deg
     off on a gyro-z bias it cannot see: 9.73 deg RMS from ATT with 77.7 % of rows
     within 3 sigma. In a hover the update now leaves the yaw variance at least
-    min(before, (0.6 sigma_GSF)^2): measured 9.28 deg and 87.4 %; ALD_0036 1.32 ->
-    0.95 deg (100 %), over docs/compare.md's windows."""
+    min(before, (0.75 sigma_GSF)^2): measured 9.03 deg and 96.2 %; ALD_0036 1.32 ->
+    0.97 deg (100 %), over docs/compare.md's windows."""
     from strapnav.compare import compare, comparison_window
     from strapnav.io import open_log
     from strapnav.params import FilterParams

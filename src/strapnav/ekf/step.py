@@ -356,7 +356,7 @@ def mag_far_angle(sd: float, P: np.ndarray, p: np.ndarray) -> float:
 #: heading update may not leave the yaw variance below its value before the update or
 #: (GSF_HOVER_SD_FRACTION * the bank's 1-sigma)^2, whichever is smaller
 GSF_HOVER_SPEED = 3.0
-GSF_HOVER_SD_FRACTION = 0.6
+GSF_HOVER_SD_FRACTION = 0.75
 
 
 @jit
@@ -377,11 +377,11 @@ def gsf_heading(x: np.ndarray, P: np.ndarray, aux: np.ndarray, w: np.ndarray, p:
     there the update moves the yaw as usual, but its variance stays at least
     min(before the update, (``GSF_HOVER_SD_FRACTION`` * σ_GSF)^2). ERLE copter 218
     without its compass (a hover with a gyro-z bias the filter cannot see): 9.73 ->
-    9.28 deg RMS from ATT, 77.7 -> 87.4 % of rows within 3 sigma (the sigma was pinned
+    9.03 deg RMS from ATT, 77.7 -> 96.2 % of rows within 3 sigma (the sigma was pinned
     at the 4-deg floor while the yaw drifted 8-17 deg off); ALD_0036 without compass
-    1.32 -> 0.95 deg. Simulated flights fuse the bank at speed and are unchanged. At any
-    speed (the rule without the speed test), fixed wing seed 0's first turn entry went
-    4.88 -> 5.02 deg."""
+    1.32 -> 0.97 deg. With 0.6 instead of 0.75: 9.28 deg and 87.4 %. Simulated flights
+    fuse the bank at speed and are unchanged. At any speed (the rule without the speed
+    test, 0.6), fixed wing seed 0's first turn entry went 4.88 -> 5.02 deg."""
     if p[P_GSF_YAW_PERIOD] <= 0.0 or t_s - w[W_GSF_YAW_T] < p[P_GSF_YAW_PERIOD] - 1e-9:
         return False
     if w[W_MAG_OFF] == 0.0 and t_s - aux[A_LAST_MAG] < 5.0:
