@@ -486,6 +486,19 @@ ALD_TUNED = {"imu.accel_noise": 0.08506, "imu.gyro_noise": 0.002509, "imu.accel_
              "mag.soft_iron_half_diff": -0.06529, "mag.soft_iron_xy": -0.03762}
 
 
+def _tuned(values: dict) -> object:
+    """FilterParams with ``values`` set as a ``tune`` params file has them: the fitted
+    GPS delay and the measured compass lag, not the log's (``delay_auto`` off)."""
+    from strapnav.params import FilterParams
+    from strapnav.tuning.fit import set_param
+
+    p = FilterParams()
+    for k, v in values.items():
+        p = set_param(p, k, v)
+    p.gps.delay_auto = p.mag.delay_auto = False
+    return p
+
+
 def test_ald_yaw_within_2_deg_of_ekf2_after_tune() -> None:
     """Issue 9's gate for ALD_0036 (yaw vs NKF1 <= 2 deg RMS over docs/compare.md's
     window) holds with the parameters ``strapnav tune`` fits on the log: 1.32 deg (1.49
@@ -498,17 +511,10 @@ def test_ald_yaw_within_2_deg_of_ekf2_after_tune() -> None:
     0.5 m of the autopilot's. The fit measures the compass lag at 67.6 ms."""
     from strapnav.compare import compare, comparison_window
     from strapnav.io import open_log
-    from strapnav.params import FilterParams
     from strapnav.pipeline import replay
-    from strapnav.tuning.fit import set_param
 
     log = open_log(shared_log("ALD_log_0036_mechanical_failure.bin"), quiet=True)
-    p = FilterParams()
-    for k, v in ALD_TUNED.items():
-        p = set_param(p, k, v)
-    p.gps.delay_auto = False  # as tune writes it: the fitted delay, not the autopilot's
-    p.mag.delay_auto = False  # and the measured compass lag, not the reader's
-    sol = replay(log, p)
+    sol = replay(log, _tuned(ALD_TUNED))
     w = comparison_window(sol, log)
     st = compare(sol, log, skip_s=w.skip_s, until_s=w.until_s).stats()
     assert st["yaw_deg"][3] > 1000
@@ -551,17 +557,6 @@ ERLE_TUNED = {"imu.accel_noise": 0.1432, "imu.gyro_noise": 0.004917, "imu.accel_
               "gps.bias_sigma_h": 1.261, "gps.bias_sigma_v": 1.404, "gps.bias_tau_s": 449.4,
               "mag.heading_sigma": 0.07535, "baro.sigma": 0.2514, "gps.delay_s": 0.1081,
               "mag.delay_s": 0.0385, "mag.soft_iron_half_diff": -0.04224, "mag.soft_iron_xy": 0.04012}
-
-
-def _tuned(values: dict) -> object:
-    from strapnav.params import FilterParams
-    from strapnav.tuning.fit import set_param
-
-    p = FilterParams()
-    for k, v in values.items():
-        p = set_param(p, k, v)
-    p.gps.delay_auto = p.mag.delay_auto = False  # as tune writes them
-    return p
 
 
 def test_a_tuned_set_does_not_diverge_at_takeoff_on_a_height_disagreement() -> None:
