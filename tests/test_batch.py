@@ -19,6 +19,8 @@ import numpy as np
 import pytest
 
 from conftest import SHARED_LOGS
+from strapnav.ekf.state import FLAG_YAW_RESET
+from strapnav.output import read_solution_csv
 
 pd = pytest.importorskip("pandas")
 pytest.importorskip("pyarrow")
@@ -87,6 +89,18 @@ def test_batch_local_and_dask_agree_and_a_bad_log_is_a_row(shared_logs_dir: Path
         n_lines = len(out.read_text().splitlines()) - 1
         assert n_lines == r["rows"] > 0, r["log"]
         assert r["gps_accepted"] > 0 and r["format"]
+        # the yaw resets the summary counts are the output's rows flagged so
+        flags = read_solution_csv(out)["flags"].astype(np.int64)
+        assert r["yaw_resets"] == np.count_nonzero(flags & FLAG_YAW_RESET), r["log"]
+        if np.isfinite(r["rms_yaw_deg"]):
+            assert 0.0 <= r["yaw_in_3sd"] <= 1.0 and r["sd_yaw_deg"] > 0.0, r["log"]
+    by_name = {Path(v).name: r for v, (_, r) in zip(local["log"], local.iterrows(), strict=True)}
+    # DKLA crashes at 239 s (re-initialised after it); ERLE copter flies through; both
+    # fuse their compass as a 3-axis field
+    assert by_name["DKLA_log171.bin"]["reinits"] >= 1 and by_name["ERLE_pxf_copter_5-12-2014_218.BIN"]["reinits"] == 0
+    for name in ("DKLA_log171.bin", "ERLE_pxf_copter_5-12-2014_218.BIN"):
+        assert 0.0 < by_name[name]["nis_dof_mag3d"] < 1.0, name
+        assert by_name[name]["yaw_in_3sd"] > 0.9, name
     # durations within the logs' own IMU spans
     span = {p.name: strapnav.open_log(p).imu.duration_s for p in logs[:3]}
     for _, r in local.iterrows():

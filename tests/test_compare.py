@@ -84,3 +84,45 @@ def test_a_reference_with_all_bias_axes_and_an_unknown_one_are_said_so(dcm_like)
             assert ", z " not in lines[-2]
             full = compare(sol, dataclasses.replace(other, reference={"ATTITUDE": log.reference["ATT"]}))
             assert not np.allclose(cmp.bias_tilt, full.bias_tilt)
+
+
+def test_within_3sd_against_the_truth_as_the_onboard_estimate() -> None:
+    """With the simulator's truth as the "onboard" estimate, sampled at the solution's
+    own rows (so nothing is interpolated), ``Comparison.within`` is the fraction of
+    rows whose true error is within 3 of strapnav's sigma, computed here from the truth
+    directly; an honest filter has >= 95 % on every channel (measured on this flight:
+    100 % on each), and a sigma 5x too small shows (<= 70 %; measured 16 % east)."""
+    from strapnav.earth import geodetic_to_ned
+
+    res = simulate("multirotor", seed=2, duration_s=120.0, imu_rate_hz=100.0)
+    sol = replay(res.log)
+    tr = res.truth
+    k = np.searchsorted(tr.t_us, sol.t_us)
+    assert np.array_equal(tr.t_us[k], sol.t_us)
+    onboard = ReferenceSolution(sol.t_us, tr.llh[k, 0], tr.llh[k, 1], tr.llh[k, 2], tr.vel_ned[k], tr.euler[k])
+    log = dataclasses.replace(res.log, reference={"EKF3": onboard})
+    cmp = compare(sol, log)
+    got = cmp.within(3.0)
+    t = sol.t_us * 1e-6
+    sel = (t >= cmp.window[0]) & (t <= cmp.window[1])
+    err = {}
+    ned = geodetic_to_ned(sol.x[:, [I_LAT, I_LON, I_H]], sol.origin_llh) - tr.ned[k]
+    for i, c in enumerate(("north_m", "east_m", "down_m")):
+        err[c] = (ned[:, i], sol.sd_pos_ned[:, i])
+    for i, c in enumerate(("vn_mps", "ve_mps", "vd_mps")):
+        err[c] = (sol.vel_ned[:, i] - tr.vel_ned[k, i], sol.sd_vel[:, i])
+    d_att = (sol.euler - tr.euler[k] + np.pi) % (2 * np.pi) - np.pi
+    for i, c in enumerate(("roll_deg", "pitch_deg", "yaw_deg")):
+        err[c] = (np.degrees(d_att[:, i]), np.degrees(sol.sd_euler[:, i]))
+    assert set(got) == set(err)  # every channel but horiz_m
+    for c, (e, sd) in err.items():
+        want = float(np.mean(np.abs(e[sel]) <= 3.0 * sd[sel]))
+        assert got[c] == pytest.approx(want, abs=1e-9), c
+        assert got[c] >= 0.95, (c, got[c])
+    narrow = dataclasses.replace(sol, sd=sol.sd / 5.0)
+    low = compare(narrow, log).within(3.0)
+    assert min(low.values()) <= 0.7, low
+    lines = format_stats(cmp)
+    yaw = next(ln for ln in lines if ln.strip().startswith("yaw_deg"))
+    assert yaw.rstrip().endswith(f"{100 * got['yaw_deg']:.1f}%")
+    assert next(ln for ln in lines if ln.strip().startswith("horiz_m")).rstrip().endswith(str(len(sel.nonzero()[0])))

@@ -417,7 +417,11 @@ def test_case9_compare_uses_the_tables_window_and_legend_matches(tmp_path: Path,
     assert leg and f"rms {horiz:.3f}" in leg[0], (leg, horiz)
     stats = (tmp_path / "x_compare_stats.csv").read_text().splitlines()
     row = next(r for r in stats if r.startswith("horiz_m,"))
-    assert abs(float(row.split(",")[1]) - horiz) < 1e-3 and row.endswith(f"{float(m.group(2)):.3f}")
+    cols = row.split(",")
+    assert abs(float(cols[1]) - horiz) < 1e-3 and cols[7] == f"{float(m.group(2)):.3f}"
+    assert cols[8] == ""  # no sigma for a horizontal distance; the axes have theirs
+    north = next(r for r in stats if r.startswith("north_m,")).split(",")
+    assert 0.0 <= float(north[8]) <= 1.0
 
 
 def test_case9_short_log_window_is_explained(sim, tmp_path: Path, capsys) -> None:  # noqa: ANN001

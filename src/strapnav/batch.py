@@ -34,14 +34,16 @@ LOG_SUFFIXES = (".bin", ".tlog", ".ulg", ".px4log")
 #: the summary's columns, in order
 SUMMARY_COLUMNS = (
     "log", "format", "vehicle", "duration_s", "rows",
-    "gps_accepted", "gps_rejected", "gps_vel_accepted", "gps_vel_rejected",
-    "nis_dof_gps_pos", "nis_dof_gps_vel", "nis_dof_mag", "nis_dof_baro",
+    "gps_accepted", "gps_rejected", "gps_vel_accepted", "gps_vel_rejected", "yaw_resets", "reinits",
+    "nis_dof_gps_pos", "nis_dof_gps_vel", "nis_dof_mag", "nis_dof_mag3d", "nis_dof_baro",
     "onboard", "rms_horiz_m", "rms_down_m", "rms_vn_mps", "rms_ve_mps", "rms_vd_mps",
-    "rms_roll_deg", "rms_pitch_deg", "rms_yaw_deg", "soft_iron_half_diff", "soft_iron_xy",
+    "rms_roll_deg", "rms_pitch_deg", "rms_yaw_deg", "sd_yaw_deg", "yaw_in_3sd",
+    "soft_iron_half_diff", "soft_iron_xy",
     "output", "status", "error",
 )
-_FLOAT = {c for c in SUMMARY_COLUMNS if c.startswith(("nis_", "rms_", "soft_iron_")) or c == "duration_s"}
-_INT = {"rows", "gps_accepted", "gps_rejected", "gps_vel_accepted", "gps_vel_rejected"}
+_FLOAT = {c for c in SUMMARY_COLUMNS if c.startswith(("nis_", "rms_", "soft_iron_"))
+          or c in ("duration_s", "sd_yaw_deg", "yaw_in_3sd")}
+_INT = {"rows", "gps_accepted", "gps_rejected", "gps_vel_accepted", "gps_vel_rejected", "yaw_resets", "reinits"}
 
 
 @dataclass
@@ -126,8 +128,11 @@ def process_log(path: str | Path, out_path: str | Path, opts: BatchOptions) -> d
 
 
 def _process(path: Path, out: Path, opts: BatchOptions, row: dict[str, Any]) -> None:
+    import numpy as np
+
     from . import api
     from .compare import compare
+    from .ekf.state import FLAG_YAW_RESET
     from .output import write_solution_csv
 
     log = api.open_log(path, imu=opts.imu, gps=opts.gps, mag=opts.mag)
@@ -161,10 +166,12 @@ def _process(path: Path, out: Path, opts: BatchOptions, row: dict[str, Any]) -> 
                         ("gps_vel", ("gps_vel_accepted", "gps_vel_rejected"))):
         s = summ.get(src)
         row[a], row[r] = (int(s["accepted"]), int(s["rejected"])) if s else (0, 0)
-    for src in ("gps_pos", "gps_vel", "mag", "baro"):
+    for src in ("gps_pos", "gps_vel", "mag", "mag3d", "baro"):
         s = summ.get(src)
         if s and s["dof"] and math.isfinite(s["mean_nis"]):
             row[f"nis_dof_{src}"] = float(s["mean_nis"] / s["dof"])
+    row["yaw_resets"] = int(np.count_nonzero(sol.flags & FLAG_YAW_RESET))
+    row["reinits"] = len(sol.meta.get("reinit_s") or [])
     cmp = compare(sol, log)
     if cmp is not None:
         st = cmp.stats()
@@ -172,6 +179,12 @@ def _process(path: Path, out: Path, opts: BatchOptions, row: dict[str, Any]) -> 
         for ch in ("horiz_m", "down_m", "vn_mps", "ve_mps", "vd_mps", "roll_deg", "pitch_deg", "yaw_deg"):
             if ch in st:
                 row[f"rms_{ch}"] = float(st[ch][0])
+        inside = cmp.within(3.0)
+        if "yaw_deg" in inside and cmp.sd is not None:
+            sel = (cmp.t_s >= cmp.window[0]) & (cmp.t_s <= cmp.window[1]) & np.isfinite(cmp.diffs["yaw_deg"])
+            sd = cmp.sd["yaw_deg"][sel]
+            row["sd_yaw_deg"] = float(np.median(sd[np.isfinite(sd)]))
+            row["yaw_in_3sd"] = inside["yaw_deg"]
     if out.exists() and out.resolve() == path.resolve():
         raise InputError(f"{out}: refusing to overwrite the input log")
     if opts.out_format == "parquet":

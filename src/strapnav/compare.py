@@ -76,6 +76,9 @@ class Comparison:
     #: (axes, description) of the attitude reference's accelerometer-bias states
     #: (:data:`ACCEL_BIAS_STATES`), None when not known
     bias_states: tuple[str, str] | None = None
+    #: strapnav's own 1-sigma at ``t_s``, per channel of ``diffs`` (not ``horiz_m``),
+    #: in the same units
+    sd: dict[str, np.ndarray] | None = None
 
     def stats(self) -> dict[str, tuple[float, float, float, int]]:
         """channel -> (RMS, 95th percentile of |diff|, max |diff|, samples) in the window."""
@@ -88,6 +91,24 @@ class Comparison:
                 continue
             a = np.abs(v)
             out[name] = (float(np.sqrt(np.mean(v * v))), float(np.percentile(a, 95)), float(a.max()), int(v.size))
+        return out
+
+    def within(self, k: float = 3.0) -> dict[str, float]:
+        """channel -> fraction of the window's samples with ``|diff| <= k * sd``, strapnav's
+        own 1-sigma alone. The difference also holds the onboard estimate's error, so
+        for an honest sigma this is at most the fraction against the truth: a check
+        that can only make strapnav's sigma look too small, never too large."""
+        out: dict[str, float] = {}
+        if not self.sd:
+            return out
+        sel = (self.t_s >= self.window[0]) & (self.t_s <= self.window[1])
+        for name, d in self.diffs.items():
+            sd = self.sd.get(name)
+            if sd is None:
+                continue
+            ok = sel & np.isfinite(d) & np.isfinite(sd)
+            if ok.any():
+                out[name] = float(np.mean(np.abs(d[ok]) <= k * sd[ok]))
         return out
 
 
@@ -169,6 +190,9 @@ def compare(sol, log: SensorLog, skip_s: float = 30.0, until_s: float | None = N
         return None
     gap = max(1.0, 3.0 * float(np.median(np.diff(t_sol))))  # sparse-IMU logs have ~1 s rows
     s = _interp(t_sol, sol_cols, t_ref, max_gap_s=gap)
+    sd_i = _interp(t_sol, np.column_stack([sol.sd_pos_ned, sol.sd_vel, np.degrees(sol.sd_euler)]), t_ref,
+                   max_gap_s=gap)
+    sd: dict[str, np.ndarray] = {}
     diffs: dict[str, np.ndarray] = {}
     sources: dict[str, str] = {}
     if pos:
@@ -179,12 +203,14 @@ def compare(sol, log: SensorLog, skip_s: float = 30.0, until_s: float | None = N
         d = s[:, 0:3] - ned_i
         diffs["north_m"], diffs["east_m"], diffs["down_m"] = d[:, 0], d[:, 1], d[:, 2]
         diffs["horiz_m"] = np.hypot(d[:, 0], d[:, 1])
+        sd["north_m"], sd["east_m"], sd["down_m"] = sd_i[:, 0], sd_i[:, 1], sd_i[:, 2]
         sources["position"] = name
     if vel:
         name, r = vel
         v_i = _interp(r.t_us * 1e-6, r.vel_ned, t_ref, max_gap_s=2.0)
         d = s[:, 3:6] - v_i
         diffs["vn_mps"], diffs["ve_mps"], diffs["vd_mps"] = d[:, 0], d[:, 1], d[:, 2]
+        sd["vn_mps"], sd["ve_mps"], sd["vd_mps"] = sd_i[:, 3], sd_i[:, 4], sd_i[:, 5]
         sources["velocity"] = name
     if att:
         name, r = att
@@ -196,6 +222,9 @@ def compare(sol, log: SensorLog, skip_s: float = 30.0, until_s: float | None = N
         d = s[:, 6:9] - e_i
         d = (d + np.pi) % (2 * np.pi) - np.pi
         diffs["roll_deg"], diffs["pitch_deg"], diffs["yaw_deg"] = (np.degrees(d[:, i]) for i in range(3))
+        # the sigma of strapnav's Euler angles; the vehicle frame (the autopilot's trim)
+        # differs from the body frame by a fraction of a degree
+        sd["roll_deg"], sd["pitch_deg"], sd["yaw_deg"] = sd_i[:, 6], sd_i[:, 7], sd_i[:, 8]
         sources["attitude"] = name
         kind = "DCM" if name == "ATT" and params.get("AHRS_EKF_USE", 1.0) == 0.0 else name
         states = ACCEL_BIAS_STATES.get(kind)
@@ -209,8 +238,8 @@ def compare(sol, log: SensorLog, skip_s: float = 30.0, until_s: float | None = N
     t0 = t_sol[0] + skip_s
     t1 = t_sol[-1] if until_s is None else until_s
     if not att:
-        return Comparison(t_ref, diffs, sources, (t0, t1))
-    return Comparison(t_ref, diffs, sources, (t0, t1), bias, tilt, states)
+        return Comparison(t_ref, diffs, sources, (t0, t1), sd=sd)
+    return Comparison(t_ref, diffs, sources, (t0, t1), bias, tilt, states, sd)
 
 
 def violent_event(log: SensorLog, t0_s: float, t1_s: float) -> tuple[float, float, float] | None:
@@ -284,11 +313,13 @@ def format_stats(cmp: Comparison, notes: list[str] | None = None) -> list[str]:
         f"t = {cmp.window[0]:.1f} .. {cmp.window[1]:.1f} s",
     ]
     lines += [f"  window: {n}" for n in (notes or [])]
-    lines.append(f"  {'channel':10s} {'RMS':>9s} {'p95':>9s} {'max':>9s} {'n':>7s}")
+    inside = cmp.within(3.0)
+    lines.append(f"  {'channel':10s} {'RMS':>9s} {'p95':>9s} {'max':>9s} {'n':>7s} {'in 3sd':>7s}")
     for name in CHANNELS:
         if name in st:
             r, p, m, n = st[name]
-            lines.append(f"  {name:10s} {r:9.3f} {p:9.3f} {m:9.3f} {n:7d}")
+            f = f"{100 * inside[name]:6.1f}%" if name in inside else ""
+            lines.append(f"  {name:10s} {r:9.3f} {p:9.3f} {m:9.3f} {n:7d} {f:>7s}".rstrip())
     lines += bias_tilt_lines(cmp)
     return lines
 
@@ -360,13 +391,15 @@ def run_compare(sol, log: SensorLog, out_csv: Path, quiet: bool = False,  # noqa
     table = np.column_stack([cmp.t_s] + [cmp.diffs[c] for c in names])
     np.savetxt(paths[0], table, delimiter=",", fmt="%.5f", header=",".join(["time_s"] + names), comments="")
     with paths[1].open("w") as fh:
-        fh.write("channel,rms,p95,max,n,source,t_from_s,t_to_s\n")
+        fh.write("channel,rms,p95,max,n,source,t_from_s,t_to_s,in_3sd\n")
         src = {"n": "position", "e": "position", "d": "position", "h": "position", "v": "velocity",
                "r": "attitude", "p": "attitude", "y": "attitude"}
+        inside = cmp.within(3.0)
         for name, (r, p, m, n) in cmp.stats().items():
             group = src[name[0]] if not name.startswith("v") else "velocity"
+            f = f"{inside[name]:.4f}" if name in inside else ""
             fh.write(f"{name},{r:.5f},{p:.5f},{m:.5f},{n},{cmp.sources.get(group, '')},"
-                     f"{cmp.window[0]:.3f},{cmp.window[1]:.3f}\n")
+                     f"{cmp.window[0]:.3f},{cmp.window[1]:.3f},{f}\n")
     plot_compare(str(paths[2]), cmp.t_s, cmp.diffs, title=f"strapnav - onboard: {Path(log.meta.get('path', '')).name}",
                  window=cmp.window)
     return paths
