@@ -45,6 +45,8 @@ class Row:
     window: tuple[float, float] | None = None
     sources: dict[str, str] = field(default_factory=dict)
     stats: dict[str, tuple[float, float, float, int]] = field(default_factory=dict)
+    #: channel -> fraction of the window's samples within 3 of strapnav's 1-sigma
+    within: dict[str, float] = field(default_factory=dict)
     gps_vs_ref_h: float = float("nan")
     sol_vs_gps_h: float = float("nan")
     error: str = ""
@@ -155,6 +157,7 @@ def analyse(path: Path, skip_s: float) -> Row:
             st["vel_mps"] = (float(np.sqrt(np.mean(vnorm**2))), float(np.percentile(vnorm, 95)),
                              float(vnorm.max()), int(vnorm.size))
     row.stats = st
+    row.within = cmp.within(3.0)
     if ev:
         full = compare(sol, log, skip_s=skip, until_s=None).stats()
         if "roll_deg" in full and "horiz_m" in full:
@@ -353,22 +356,26 @@ def markdown(rows: list[Row], skip_s: float, logs_dir: Path) -> str:
         "*down* the vertical difference, *vel* the norm of the 3-D velocity difference; attitude in "
         "degrees. *GPS-onb* is the horizontal RMS distance between the GPS fixes and the onboard position "
         "over the same window, and *nav-GPS* strapnav's own horizontal RMS distance from those fixes: "
-        "where nav-GPS is large, strapnav is at fault; where GPS-onb is large, the references disagree.",
+        "where nav-GPS is large, strapnav is at fault; where GPS-onb is large, the references disagree. "
+        "*yaw in 3σ* is the fraction of the samples whose yaw difference is within 3 of strapnav's own yaw "
+        "1σ (`Comparison.within`); the onboard estimate's own error can only lower it.",
         "",
         "| log | format | vehicle | IMU Hz | window [s] | onboard (pos / vel / att) | horiz [m] | down [m] "
-        "| vel [m/s] | roll [deg] | pitch [deg] | yaw [deg] | GPS-onb [m] | nav-GPS [m] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| vel [m/s] | roll [deg] | pitch [deg] | yaw [deg] | yaw in 3σ | GPS-onb [m] | nav-GPS [m] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if r.window is None:
-            lines.append(f"| {r.name} | {r.fmt} | {r.vehicle} | {r.imu_hz:.1f} | - | {r.error} |" + " - |" * 8)
+            lines.append(f"| {r.name} | {r.fmt} | {r.vehicle} | {r.imu_hz:.1f} | - | {r.error} |" + " - |" * 9)
             continue
         win = f"{r.window[0]:.1f} - {r.window[1]:.1f}"
         src = " / ".join(r.sources.get(k, "-") for k in ("position", "velocity", "attitude"))
+        in3 = f"{100 * r.within['yaw_deg']:.1f} %" if "yaw_deg" in r.within else "-"
         lines.append(
             f"| {r.name} | {r.fmt} | {r.vehicle} | {r.imu_hz:.1f} | {win} | {src} | {_fmt3(r.stats, 'horiz_m')} "
             f"| {_fmt3(r.stats, 'down_m')} | {_fmt3(r.stats, 'vel_mps')} | {_fmt3(r.stats, 'roll_deg')} "
-            f"| {_fmt3(r.stats, 'pitch_deg')} | {_fmt3(r.stats, 'yaw_deg')} | {r.gps_vs_ref_h:.2f} "
+            f"| {_fmt3(r.stats, 'pitch_deg')} | {_fmt3(r.stats, 'yaw_deg')} "
+            f"| {in3} | {r.gps_vs_ref_h:.2f} "
             f"| {r.sol_vs_gps_h:.2f} |"
         )
     lines += [
