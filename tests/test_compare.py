@@ -126,3 +126,14 @@ def test_within_3sd_against_the_truth_as_the_onboard_estimate() -> None:
     yaw = next(ln for ln in lines if ln.strip().startswith("yaw_deg"))
     assert yaw.rstrip().endswith(f"{100 * got['yaw_deg']:.1f}%")
     assert next(ln for ln in lines if ln.strip().startswith("horiz_m")).rstrip().endswith(str(len(sel.nonzero()[0])))
+    # the notebook frames carry the same: the sigma beside each difference, the fraction per channel
+    pytest.importorskip("pandas")
+    from strapnav.api import comparison_frame, comparison_stats_frame
+
+    df = comparison_frame(sol, log)
+    # (row 0: the interpolation takes no sample at the solution's very first time)
+    np.testing.assert_allclose(df["yaw_sd_deg"].to_numpy()[1:], np.degrees(sol.sd_euler[1:, 2]), rtol=1e-12)
+    np.testing.assert_allclose(df["north_sd_m"].to_numpy()[1:], sol.sd_pos_ned[1:, 0], rtol=1e-12)
+    assert "horiz_sd_m" not in df
+    st = comparison_stats_frame(sol, log)
+    assert st.loc["yaw_deg", "in_3sd"] == pytest.approx(got["yaw_deg"]) and np.isnan(st.loc["horiz_m", "in_3sd"])

@@ -265,8 +265,10 @@ def _log_of(sol: Solution, log: SensorLog | None) -> SensorLog:
 
 def comparison_frame(sol: Solution, log: SensorLog | None = None, skip_s: float = 30.0) -> pd.DataFrame:
     """strapnav - onboard at the onboard estimate's epochs (``time_s`` index; columns
-    north_m ... yaw_deg as in ``replay --compare``). ``attrs["sources"]`` names the
-    onboard messages used and ``attrs["window"]`` the time window of the statistics."""
+    north_m ... yaw_deg as in ``replay --compare``, then strapnav's own 1-sigma of each
+    but ``horiz_m``, named as in the solution CSV: north_sd_m ... yaw_sd_deg).
+    ``attrs["sources"]`` names the onboard messages used and ``attrs["window"]`` the
+    time window of the statistics."""
     from .compare import CHANNELS, compare
     from .errors import NoUsableData
 
@@ -275,7 +277,9 @@ def comparison_frame(sol: Solution, log: SensorLog | None = None, skip_s: float 
     cmp = compare(sol, log, skip_s=skip_s)
     if cmp is None:
         raise NoUsableData(f"{log.meta.get('path', 'log')}: the log has no onboard estimate to compare with")
-    df = pd.DataFrame({"time_s": cmp.t_s, **{c: cmp.diffs[c] for c in CHANNELS if c in cmp.diffs}})
+    sd = cmp.sd or {}
+    df = pd.DataFrame({"time_s": cmp.t_s, **{c: cmp.diffs[c] for c in CHANNELS if c in cmp.diffs},
+                       **{c.replace("_", "_sd_", 1): sd[c] for c in CHANNELS if c in sd}})
     df = df.set_index("time_s")
     df.attrs["sources"] = dict(cmp.sources)
     df.attrs["window"] = tuple(cmp.window)
@@ -283,7 +287,9 @@ def comparison_frame(sol: Solution, log: SensorLog | None = None, skip_s: float 
 
 
 def comparison_stats_frame(sol: Solution, log: SensorLog | None = None, skip_s: float = 30.0) -> pd.DataFrame:
-    """RMS, p95, max of |strapnav - onboard| and the sample count per channel."""
+    """RMS, p95, max of |strapnav - onboard|, the sample count, and the fraction of the
+    samples within 3 of strapnav's 1-sigma (``in_3sd``, :meth:`strapnav.compare.
+    Comparison.within`; NaN for ``horiz_m``) per channel."""
     from .compare import compare
     from .errors import NoUsableData
 
@@ -293,5 +299,6 @@ def comparison_stats_frame(sol: Solution, log: SensorLog | None = None, skip_s: 
     if cmp is None:
         raise NoUsableData(f"{log.meta.get('path', 'log')}: the log has no onboard estimate to compare with")
     st = cmp.stats()
-    return pd.DataFrame([(k, *v) for k, v in st.items()],
-                        columns=["channel", "rms", "p95", "max", "n"]).set_index("channel")
+    inside = cmp.within(3.0)
+    return pd.DataFrame([(k, *v, inside.get(k, float("nan"))) for k, v in st.items()],
+                        columns=["channel", "rms", "p95", "max", "n", "in_3sd"]).set_index("channel")
