@@ -25,11 +25,11 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_LOGS = ROOT.parent / "shared" / "data" / "logs"
-SUFFIXES = (".bin", ".tlog", ".ulg")
 
 #: the issue's gates (RMS of strapnav - onboard) on real copter logs with IMU >= 40 Hz
 GATES = {"roll_deg": 2.0, "pitch_deg": 2.0, "yaw_deg": 5.0, "horiz_m": 3.0, "vel_mps": 0.5}
 GATE_LOGS = ("DKLA_log171.bin", "ERLE_pxf_copter_5-12-2014_218.BIN")
+from strapnav.batch import LOG_SUFFIXES as SUFFIXES  # noqa: E402 - every format strapnav reads
 from strapnav.tuning.static import EVENT_GYRO  # noqa: E402
 
 #: strapnav further than this from the GPS it fuses (horizontal RMS) counts as diverged
