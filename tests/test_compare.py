@@ -131,9 +131,9 @@ def test_within_3sd_against_the_truth_as_the_onboard_estimate() -> None:
     from strapnav.api import comparison_frame, comparison_stats_frame
 
     df = comparison_frame(sol, log)
-    # (row 0: the interpolation takes no sample at the solution's very first time)
-    np.testing.assert_allclose(df["yaw_sd_deg"].to_numpy()[1:], np.degrees(sol.sd_euler[1:, 2]), rtol=1e-12)
-    np.testing.assert_allclose(df["north_sd_m"].to_numpy()[1:], sol.sd_pos_ned[1:, 0], rtol=1e-12)
+    # every row, the first and the last included (the first was NaN before)
+    np.testing.assert_allclose(df["yaw_sd_deg"].to_numpy(), np.degrees(sol.sd_euler[:, 2]), rtol=1e-12)
+    np.testing.assert_allclose(df["north_sd_m"].to_numpy(), sol.sd_pos_ned[:, 0], rtol=1e-12)
     assert "horiz_sd_m" not in df
     st = comparison_stats_frame(sol, log)
     assert st.loc["yaw_deg", "in_3sd"] == pytest.approx(got["yaw_deg"]) and np.isnan(st.loc["horiz_m", "in_3sd"])

@@ -134,10 +134,10 @@ def _interp(t_src: np.ndarray, y: np.ndarray, t: np.ndarray, max_gap_s: float = 
     out = np.full((t.shape[0], y.shape[1]), np.nan)
     if t_src.shape[0] < 2:
         return out
-    j = np.searchsorted(t_src, t)
-    ok = (j > 0) & (j < t_src.shape[0])
-    j0 = np.clip(j - 1, 0, t_src.shape[0] - 1)
-    j1 = np.clip(j, 0, t_src.shape[0] - 1)
+    n = t_src.shape[0]
+    ok = (t >= t_src[0]) & (t <= t_src[-1])  # the end points included
+    j1 = np.clip(np.searchsorted(t_src, t), 1, n - 1)
+    j0 = j1 - 1
     span = t_src[j1] - t_src[j0]
     ok &= span <= max_gap_s
     w = np.where(span > 0, (t - t_src[j0]) / np.where(span > 0, span, 1.0), 0.0)
