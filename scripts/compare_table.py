@@ -64,6 +64,16 @@ def _fmt3(st: dict, key: str, digits: int = 2) -> str:
     return f"{r:.{digits}f} / {p:.{digits}f} / {m:.{digits}f}"
 
 
+def _mav_type(v: int) -> str:
+    """MAVLink's name of a MAV_TYPE value (14: "octorotor"), from pymavlink's enum."""
+    from pymavlink.dialects.v20 import common
+
+    entry = common.enums["MAV_TYPE"].get(v)
+    if entry is None or not entry.name.startswith("MAV_TYPE_"):
+        return f"MAV_TYPE {v}"
+    return entry.name.removeprefix("MAV_TYPE_").lower().replace("_", " ")
+
+
 def _vehicle(log) -> str:  # noqa: ANN001
     meta = log.meta
     fw = str(meta.get("firmware", ""))
@@ -80,7 +90,7 @@ def _vehicle(log) -> str:  # noqa: ANN001
     if meta.get("vehicle_type"):
         parts.append(str(meta["vehicle_type"]).lower())
     elif "MAV_TYPE" in params:
-        parts.append({1: "fixed wing", 2: "quadrotor"}.get(int(params["MAV_TYPE"]), f"MAV_TYPE {int(params['MAV_TYPE'])}"))
+        parts.append(_mav_type(int(params["MAV_TYPE"])))
     if meta.get("hardware"):
         parts.append(str(meta["hardware"]))
     return ", ".join(parts) or "?"
