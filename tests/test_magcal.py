@@ -258,10 +258,10 @@ def test_the_fits_sigma_covers_a_correlated_compass_error(soft: tuple | None) ->
 def test_replay_says_it_takes_a_params_files_soft_iron_out(tmp_path) -> None:  # noqa: ANN001
     """The offline commands fit the soft iron by default; a params file that sets the
     soft iron is used as it is unless ``--mag-cal`` asks for this log's; ``--no-mag-cal``
-    fits none."""
-    from conftest import ROOT
-
-    demo = str(ROOT / "data" / "demo.tlog")
+    fits none. (A 60-s simulated tlog with a compass: five replays of the 180-s demo
+    took 6.4 s of the suite.)"""
+    demo = str(tmp_path / "short.tlog")
+    simulate("multirotor", seed=0, duration_s=60.0, imu_rate_hz=50.0).write_tlog(demo)
     prm = tmp_path / "p.toml"
     prm.write_text("[mag]\nsoft_iron_half_diff = 0.03\nsoft_iron_xy = -0.01\n")
     res = run_cli_in_process("replay", demo, "--params", str(prm), "--rate", "2", "-o", str(tmp_path / "o.csv"))
