@@ -190,9 +190,8 @@ def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, eng
     first_init: InitialState | None = None
     seg_log = log
     k_base = 0  # index of seg_log.imu[0] in log.imu
+    init, k0 = align_log(log, params, origin_llh, increments=(dt_all, gm_all, am_all))
     while True:
-        init, k0 = align_log(seg_log, params, origin_llh if first_init is None else first_init.origin.llh,
-                             increments=(dt_all[k_base:], gm_all[k_base:], am_all[k_base:]))
         first_init = first_init or init
         p = pack(params)  # after alignment: it sets the declination
         k0 += k_base
@@ -246,8 +245,9 @@ def _replay_one(log: SensorLog, params: FilterParams | None, rate_hz: float, eng
         reinits.append(t_stop * 1e-6)
         k_base = k0 + k_stop
         seg_log = _log_from(log, t_stop)
-        try:
-            align_log(seg_log, params, first_init.origin.llh)
+        try:  # the next segment's alignment; none possible: the solution ends here
+            init, k0 = align_log(seg_log, params, first_init.origin.llh,
+                                 increments=(dt_all[k_base:], gm_all[k_base:], am_all[k_base:]))
         except NoUsableData:
             break
     assert first_init is not None
