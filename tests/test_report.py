@@ -86,3 +86,28 @@ def test_report_renders_in_headless_chromium(report: Path, tmp_path: Path) -> No
         lines = re.findall(r'<path class="js-line" d="M[0-9.,-]+L', part)
         points = re.findall(r'<path class="point"', part)
         assert lines or points, f"{fig}: traces have no drawn data"
+
+
+def test_report_compares_over_the_window_of_replay_compare(report: Path) -> None:
+    """DKLA crashes at 239 s. The report's strapnav - onboard table must end 1 s before the
+    first violent IMU sample (|gyro| > 10 rad/s or |accel| > 5 g, found here from the log's
+    own IMU), as ``replay --compare`` and docs/compare.md do; it used to run to the end
+    of the log, crash included."""
+    import html
+
+    import numpy as np
+
+    from strapnav.io import open_log
+
+    imu = open_log(shared_log(LOG)).imu
+    t = imu.t_us * 1e-6
+    violent = (np.linalg.norm(imu.gyro, axis=1) > 10.0) | (np.linalg.norm(imu.accel, axis=1) > 5 * 9.80665)
+    first = float(t[np.flatnonzero(violent & (t > t[0] + 60.0))[0]])
+    assert 238.0 < first < 240.0  # the crash the manifest describes (239.1-239.9 s)
+    text = html.unescape(report.read_text())
+    section = text.split("strapnav − onboard</h2>", 1)[1].split("</pre>", 1)[0]
+    m = re.search(r"t = ([\d.]+) \.\. ([\d.]+) s", section)
+    assert m, section
+    assert float(m.group(2)) <= first - 1.0 + 0.2, section  # onboard rows are 10 Hz
+    assert float(m.group(2)) > first - 2.0, section
+    assert "violent event" in section

@@ -262,7 +262,7 @@ def build_report(sol: Any, log: Any = None) -> str:
     from .. import __version__
     from ..api import require, utc_offset_us
     from ..commands.info import describe
-    from ..compare import compare, format_stats
+    from ..compare import compare, comparison_window, format_stats
     from ..output import summary_lines
 
     require("plotly", "the HTML report")
@@ -275,8 +275,11 @@ def build_report(sol: Any, log: Any = None) -> str:
         raise InputError(f"{log.meta.get('path', 'log')}: fewer than 2 solution rows, nothing to report")
     onboard = _onboard(log, sol)
     name = Path(log.meta.get("path", "log")).name
-    cmp = compare(sol, log)
-    cmp_text = "\n".join(format_stats(cmp)) if cmp is not None else "the log has no onboard estimate"
+    # the window of `replay --compare` and docs/compare.md: the start skipped, the end
+    # before a violent event (a crash), with the reasons printed
+    win = comparison_window(sol, log)
+    cmp = compare(sol, log, skip_s=win.skip_s, until_s=win.until_s)
+    cmp_text = "\n".join(format_stats(cmp, win.notes)) if cmp is not None else "the log has no onboard estimate"
     off = utc_offset_us(log.meta)
     utc = ""
     if off is not None:
