@@ -137,3 +137,35 @@ def test_within_3sd_against_the_truth_as_the_onboard_estimate() -> None:
     assert "horiz_sd_m" not in df
     st = comparison_stats_frame(sol, log)
     assert st.loc["yaw_deg", "in_3sd"] == pytest.approx(got["yaw_deg"]) and np.isnan(st.loc["horiz_m", "in_3sd"])
+
+
+def test_api_statistics_cover_the_window_of_replay_compare() -> None:
+    """DKLA crashes at 239 s. ``comparison_stats_frame`` must end its window 1 s before the
+    first violent IMU sample (|gyro| > 10 rad/s or |accel| > 5 g, found here from the
+    log's own IMU), as ``replay --compare``, the report and docs/compare.md do; with
+    ``until_s=None`` it runs to the end, crash included, and the attitude differences
+    grow (the tumble). Before, the API's statistics always ran to the end."""
+    pytest.importorskip("pandas")
+    from conftest import shared_log
+    from strapnav.api import comparison_frame, comparison_stats_frame
+    from strapnav.errors import InputError
+    from strapnav.io import open_log
+
+    log = open_log(shared_log("DKLA_log171.bin"), quiet=True)
+    t = log.imu.t_us * 1e-6
+    violent = (np.linalg.norm(log.imu.gyro, axis=1) > 10.0) | (np.linalg.norm(log.imu.accel, axis=1) > 5 * G)
+    first = float(t[np.flatnonzero(violent & (t > t[0] + 60.0))[0]])
+    sol = replay(log, FilterParams(), rate_hz=2.0)
+    auto = comparison_stats_frame(sol, log)
+    assert first - 2.0 < auto.attrs["window"][1] <= first - 1.0 + 0.2, (auto.attrs, first)
+    whole = comparison_stats_frame(sol, log, until_s=None)
+    assert whole.attrs["window"][1] > first + 0.5
+    assert whole.loc["roll_deg", "max"] > 5.0 * auto.loc["roll_deg", "max"]
+    assert whole.loc["yaw_deg", "n"] > auto.loc["yaw_deg", "n"]
+    fixed = comparison_stats_frame(sol, log, until_s=150.0)
+    assert fixed.attrs["window"][1] == pytest.approx(150.0)
+    # the time series keeps every row; only its window (attrs) follows until_s
+    assert len(comparison_frame(sol, log)) == len(comparison_frame(sol, log, until_s=None))
+    assert comparison_frame(sol, log).attrs["window"] == auto.attrs["window"]
+    with pytest.raises(InputError, match="until_s"):
+        comparison_stats_frame(sol, log, until_s="end")

@@ -263,20 +263,38 @@ def _log_of(sol: Solution, log: SensorLog | None) -> SensorLog:
     return log
 
 
-def comparison_frame(sol: Solution, log: SensorLog | None = None, skip_s: float = 30.0) -> pd.DataFrame:
+def _comparison(sol: Solution, log: SensorLog, skip_s: float, until_s: float | str | None):  # noqa: ANN202
+    from .compare import compare, comparison_window
+    from .errors import NoUsableData
+
+    if until_s == "auto":  # the window of replay --compare
+        win = comparison_window(sol, log, skip_s)
+        skip_s, until = win.skip_s, win.until_s
+    elif until_s is None or isinstance(until_s, (int, float)):
+        until = None if until_s is None else float(until_s)
+    else:
+        raise InputError(f"until_s: expected 'auto', None or a time in seconds, got {until_s!r}")
+    cmp = compare(sol, log, skip_s=skip_s, until_s=until)
+    if cmp is None:
+        raise NoUsableData(f"{log.meta.get('path', 'log')}: the log has no onboard estimate to compare with")
+    return cmp
+
+
+def comparison_frame(sol: Solution, log: SensorLog | None = None, skip_s: float = 30.0,
+                     until_s: float | str | None = "auto") -> pd.DataFrame:
     """strapnav - onboard at the onboard estimate's epochs (``time_s`` index; columns
     north_m ... yaw_deg as in ``replay --compare``, then strapnav's own 1-sigma of each
-    but ``horiz_m``, named as in the solution CSV: north_sd_m ... yaw_sd_deg).
-    ``attrs["sources"]`` names the onboard messages used and ``attrs["window"]`` the
-    time window of the statistics."""
-    from .compare import CHANNELS, compare
-    from .errors import NoUsableData
+    but ``horiz_m``, named as in the solution CSV: north_sd_m ... yaw_sd_deg), over the
+    whole overlap. ``attrs["sources"]`` names the onboard messages used and
+    ``attrs["window"]`` the time window of the statistics: with ``until_s="auto"``
+    that of ``replay --compare`` (the first ``skip_s`` skipped, shortened on a short
+    log, and the end 1 s before a violent event such as a crash); ``None``: to the end
+    of the solution; a number: to that time [s]."""
+    from .compare import CHANNELS
 
     pd = _pd()
     log = _log_of(sol, log)
-    cmp = compare(sol, log, skip_s=skip_s)
-    if cmp is None:
-        raise NoUsableData(f"{log.meta.get('path', 'log')}: the log has no onboard estimate to compare with")
+    cmp = _comparison(sol, log, skip_s, until_s)
     sd = cmp.sd or {}
     df = pd.DataFrame({"time_s": cmp.t_s, **{c: cmp.diffs[c] for c in CHANNELS if c in cmp.diffs},
                        **{c.replace("_", "_sd_", 1): sd[c] for c in CHANNELS if c in sd}})
@@ -286,19 +304,19 @@ def comparison_frame(sol: Solution, log: SensorLog | None = None, skip_s: float 
     return df
 
 
-def comparison_stats_frame(sol: Solution, log: SensorLog | None = None, skip_s: float = 30.0) -> pd.DataFrame:
+def comparison_stats_frame(sol: Solution, log: SensorLog | None = None, skip_s: float = 30.0,
+                           until_s: float | str | None = "auto") -> pd.DataFrame:
     """RMS, p95, max of |strapnav - onboard|, the sample count, and the fraction of the
     samples within 3 of strapnav's 1-sigma (``in_3sd``, :meth:`strapnav.compare.
-    Comparison.within`; NaN for ``horiz_m``) per channel."""
-    from .compare import compare
-    from .errors import NoUsableData
-
+    Comparison.within`; NaN for ``horiz_m``) per channel, over the window of
+    :func:`comparison_frame` (by default that of ``replay --compare``, so the figures
+    are those of its ``_compare_stats.csv``; ``attrs["window"]`` gives it)."""
     pd = _pd()
     log = _log_of(sol, log)
-    cmp = compare(sol, log, skip_s=skip_s)
-    if cmp is None:
-        raise NoUsableData(f"{log.meta.get('path', 'log')}: the log has no onboard estimate to compare with")
+    cmp = _comparison(sol, log, skip_s, until_s)
     st = cmp.stats()
     inside = cmp.within(3.0)
-    return pd.DataFrame([(k, *v, inside.get(k, float("nan"))) for k, v in st.items()],
-                        columns=["channel", "rms", "p95", "max", "n", "in_3sd"]).set_index("channel")
+    df = pd.DataFrame([(k, *v, inside.get(k, float("nan"))) for k, v in st.items()],
+                      columns=["channel", "rms", "p95", "max", "n", "in_3sd"]).set_index("channel")
+    df.attrs["window"] = tuple(cmp.window)
+    return df
