@@ -119,3 +119,28 @@ def test_unwritable_path_is_input_error(tmp_path: Path) -> None:
 def test_degree_wrapping_used_for_angle_differences() -> None:
     w = _wrap_deg(np.array([359.0, -181.0, 180.0, -180.0, 540.0, 0.5, -720.25]))
     np.testing.assert_allclose(w, [-1.0, 179.0, 180.0, 180.0, 180.0, 0.5, -0.25])
+
+
+def test_compare_axis_follows_the_window_when_a_crash_would_flatten_it() -> None:
+    """A tumble after the window (yaw differences of 100 deg against 1-3 deg inside it,
+    as ALD_0036's mechanical failure gives) must not set the attitude axis: the limits
+    are the window's range and 0, padded by 8 %, and the largest value left off is
+    reported. Modest excursions outside the window (within twice its range) keep the
+    full range, and a window without data leaves the axis alone."""
+    from strapnav.plot import _window_ylim
+
+    t = np.arange(1000) * 0.1
+    inside = (t >= 30.0) & (t <= 90.0)
+    yaw = np.where(inside, 3.0 * np.sin(t), 0.0)
+    yaw[t > 95.0] = -110.0 * np.sin(t[t > 95.0])
+    roll = np.where(inside, 1.0, 0.0)
+    lim, off = _window_ylim([yaw, roll], inside)
+    lo, hi = float(yaw[inside].min()), float(yaw[inside].max())
+    span = hi - lo
+    assert lim == pytest.approx((lo - 0.08 * span, hi + 0.08 * span))
+    assert abs(off) == pytest.approx(np.max(np.abs(yaw[t > 95.0])))
+    modest = np.where(inside, yaw, 4.0)
+    assert _window_ylim([modest], inside) == (None, pytest.approx(np.nan, nan_ok=True))
+    assert _window_ylim([yaw], np.zeros(t.size, dtype=bool))[0] is None
+    allnan = np.full(t.size, np.nan)
+    assert _window_ylim([allnan], inside)[0] is None

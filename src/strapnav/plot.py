@@ -11,7 +11,7 @@ SPEC §1); times are seconds on the log's boot clock (SPEC §2).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -338,6 +338,28 @@ _GROUPS: tuple[tuple[str, str, str], ...] = (
 )
 
 
+def _window_ylim(ys: Sequence[np.ndarray], in_win: np.ndarray) -> tuple[tuple[float, float] | None, float]:
+    """The y-limits of a comparison panel: the range of the differences inside the
+    statistics' window (and 0), padded by 8 %, when those outside it (a crash, the
+    alignment before the window) would otherwise stretch the axis past twice that range
+    and flatten what the statistics cover. Returns (limits or None when everything
+    fits, the value off the axis that is largest in magnitude, or NaN)."""
+    every = [y[np.isfinite(y)] for y in ys]
+    inside = [y[np.isfinite(y) & in_win] for y in ys]
+    if not any(v.size for v in inside):
+        return None, math.nan
+    allv, winv = np.concatenate(every), np.concatenate(inside)
+    lo, hi = min(float(winv.min()), 0.0), max(float(winv.max()), 0.0)
+    span = hi - lo
+    if span <= 0.0:
+        span = max(abs(lo), abs(hi), 1e-9)
+    if max(float(allv.max()), 0.0) - min(float(allv.min()), 0.0) <= 2.0 * span:
+        return None, math.nan
+    lim = (lo - 0.08 * span, hi + 0.08 * span)
+    off = allv[(allv < lim[0]) | (allv > lim[1])]
+    return lim, float(off[np.argmax(np.abs(off))])
+
+
 def plot_compare(
     path: str | Path,
     t_s: ArrayLike,
@@ -353,8 +375,10 @@ def plot_compare(
     (``roll_deg``); any other name gets a panel of its own. ``*_deg`` differences are
     wrapped to (-180, 180] deg before drawing. Each legend entry shows the RMS and the
     largest absolute difference over ``window`` (``(t0, t1)`` s; default: all times), the
-    statistics ``--compare`` prints; outside it the plot is shaded. Returns the legend
-    labels.
+    statistics ``--compare`` prints; outside it the plot is shaded, and where the
+    differences there would flatten the window's (a crash), the axis is scaled to the
+    window and says how far off scale they go (:func:`_window_ylim`). Returns the
+    legend labels.
     """
     t = np.asarray(t_s, dtype=np.float64).reshape(-1)
     n = t.shape[0]
@@ -385,10 +409,12 @@ def plot_compare(
     in_win = np.ones(n, dtype=bool) if window is None else (t >= window[0]) & (t <= window[1])
     labels: list[str] = []
     for ax, (ptitle, unit, keys) in zip(axes, panels, strict=True):
+        drawn: list[np.ndarray] = []
         for j, key in enumerate(keys):
             y = series[key]
             if key.endswith("_deg"):
                 y = _wrap_deg(y)
+            drawn.append(y)
             good = np.isfinite(y) & in_win
             if good.any():
                 rms = float(np.sqrt(np.mean(y[good] ** 2)))
@@ -405,6 +431,11 @@ def plot_compare(
             for a, b in ((t[0], window[0]), (window[1], t[-1])):
                 if b > a:
                     ax.axvspan(a, b, color="0.85", zorder=0)
+            lim, off = _window_ylim(drawn, in_win)
+            if lim is not None:
+                ax.set_ylim(*lim)
+                ax.text(0.005, 0.02, f"off scale outside the window: up to {off:+.3g}{' ' + unit if unit else ''}",
+                        transform=ax.transAxes, fontsize="small", color="0.35", ha="left", va="bottom")
         ax.axhline(0.0, color="black", lw=0.6)
         ax.set_title(ptitle)
         ax.set_ylabel(f"strapnav - onboard [{unit}]" if unit else "strapnav - onboard")
