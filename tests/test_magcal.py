@@ -322,10 +322,9 @@ def test_batch_fits_each_log_and_says_what_it_used(tmp_path) -> None:  # noqa: A
     assert row["status"] == "ok" and row["soft_iron_half_diff"] == 0.0 and row["soft_iron_xy"] == 0.0
     row = process_log(ald, tmp_path / "ald0.csv", BatchOptions(rate_hz=5.0, mag_cal=False))
     assert row["soft_iron_half_diff"] == 0.0
-    # closer to the autopilot's EKF2 with the fit: over the whole log, which ends in the
-    # mechanical failure (both runs about 8 deg RMS; measured 7.99 against 8.27). Before
-    # the failure the fit's gain is 2.78 -> 1.26 deg (test_ald_yaw_within_2_deg_of_ekf2_...)
-    assert fitted_yaw < row["rms_yaw_deg"] - 0.2
+    # closer to the autopilot's EKF2 with the fit, over replay --compare's window (which
+    # ends before the mechanical failure): measured 1.26 against 2.78 deg
+    assert fitted_yaw < row["rms_yaw_deg"] - 1.0
 
 
 def test_export_takes_mag_cal_too(tmp_path) -> None:  # noqa: ANN001

@@ -38,11 +38,11 @@ SUMMARY_COLUMNS = (
     "nis_dof_gps_pos", "nis_dof_gps_vel", "nis_dof_mag", "nis_dof_mag3d", "nis_dof_baro",
     "onboard", "rms_horiz_m", "rms_down_m", "rms_vn_mps", "rms_ve_mps", "rms_vd_mps",
     "rms_roll_deg", "rms_pitch_deg", "rms_yaw_deg", "sd_yaw_deg", "yaw_in_3sd",
-    "soft_iron_half_diff", "soft_iron_xy",
+    "compare_from_s", "compare_to_s", "soft_iron_half_diff", "soft_iron_xy",
     "output", "status", "error",
 )
 _FLOAT = {c for c in SUMMARY_COLUMNS if c.startswith(("nis_", "rms_", "soft_iron_"))
-          or c in ("duration_s", "sd_yaw_deg", "yaw_in_3sd")}
+          or c in ("duration_s", "sd_yaw_deg", "yaw_in_3sd", "compare_from_s", "compare_to_s")}
 _INT = {"rows", "gps_accepted", "gps_rejected", "gps_vel_accepted", "gps_vel_rejected", "yaw_resets", "reinits"}
 
 
@@ -131,7 +131,7 @@ def _process(path: Path, out: Path, opts: BatchOptions, row: dict[str, Any]) -> 
     import numpy as np
 
     from . import api
-    from .compare import compare
+    from .compare import compare, comparison_window
     from .ekf.state import FLAG_YAW_RESET
     from .output import write_solution_csv
 
@@ -172,10 +172,13 @@ def _process(path: Path, out: Path, opts: BatchOptions, row: dict[str, Any]) -> 
             row[f"nis_dof_{src}"] = float(s["mean_nis"] / s["dof"])
     row["yaw_resets"] = int(np.count_nonzero(sol.flags & FLAG_YAW_RESET))
     row["reinits"] = len(sol.meta.get("reinit_s") or [])
-    cmp = compare(sol, log)
+    # the window of replay --compare: the start skipped, the end before a violent event
+    win = comparison_window(sol, log)
+    cmp = compare(sol, log, skip_s=win.skip_s, until_s=win.until_s)
     if cmp is not None:
         st = cmp.stats()
         row["onboard"] = ",".join(f"{k}={v}" for k, v in cmp.sources.items())
+        row["compare_from_s"], row["compare_to_s"] = float(cmp.window[0]), float(cmp.window[1])
         for ch in ("horiz_m", "down_m", "vn_mps", "ve_mps", "vd_mps", "roll_deg", "pitch_deg", "yaw_deg"):
             if ch in st:
                 row[f"rms_{ch}"] = float(st[ch][0])
