@@ -113,6 +113,17 @@ def shared_log(name: str) -> Path:
     return path
 
 
+def first_violent_imu_s(imu, after_s: float = 60.0) -> float:  # noqa: ANN001
+    """Boot time [s] of the first IMU sample with |gyro| > 10 rad/s or |accel| > 5 g
+    more than ``after_s`` into the log, computed here from the samples (the tests'
+    own reference for where the comparison window must end)."""
+    import numpy as np
+
+    t = imu.t_us * 1e-6
+    violent = (np.linalg.norm(imu.gyro, axis=1) > 10.0) | (np.linalg.norm(imu.accel, axis=1) > 5 * 9.80665)
+    return float(t[np.flatnonzero(violent & (t > t[0] + after_s))[0]])
+
+
 @pytest.fixture
 def shared_logs_dir() -> Path:
     if not SHARED_LOGS.is_dir():

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import SHARED_LOGS
+from conftest import SHARED_LOGS, first_violent_imu_s
 from strapnav.ekf.state import FLAG_YAW_RESET
 from strapnav.output import read_solution_csv
 
@@ -103,10 +103,7 @@ def test_batch_local_and_dask_agree_and_a_bad_log_is_a_row(shared_logs_dir: Path
         assert by_name[name]["yaw_in_3sd"] > 0.9, name
     # the rms_* window is replay --compare's: it ends 1 s before DKLA's first violent IMU
     # sample (|gyro| > 10 rad/s or |accel| > 5 g, found here from the log's own IMU)
-    imu = strapnav.open_log(shared_logs_dir / "DKLA_log171.bin").imu
-    t = imu.t_us * 1e-6
-    violent = (np.linalg.norm(imu.gyro, axis=1) > 10.0) | (np.linalg.norm(imu.accel, axis=1) > 49.03325)
-    first = float(t[np.flatnonzero(violent & (t > t[0] + 60.0))[0]])
+    first = first_violent_imu_s(strapnav.open_log(shared_logs_dir / "DKLA_log171.bin").imu)
     dkla = by_name["DKLA_log171.bin"]
     assert first - 2.0 < dkla["compare_to_s"] <= first - 1.0 + 1.0, (dkla["compare_to_s"], first)  # 1 Hz rows
     assert dkla["compare_from_s"] < dkla["compare_to_s"]

@@ -146,15 +146,13 @@ def test_api_statistics_cover_the_window_of_replay_compare() -> None:
     ``until_s=None`` it runs to the end, crash included, and the attitude differences
     grow (the tumble). Before, the API's statistics always ran to the end."""
     pytest.importorskip("pandas")
-    from conftest import shared_log
+    from conftest import first_violent_imu_s, shared_log
     from strapnav.api import comparison_frame, comparison_stats_frame
     from strapnav.errors import InputError
     from strapnav.io import open_log
 
     log = open_log(shared_log("DKLA_log171.bin"), quiet=True)
-    t = log.imu.t_us * 1e-6
-    violent = (np.linalg.norm(log.imu.gyro, axis=1) > 10.0) | (np.linalg.norm(log.imu.accel, axis=1) > 5 * G)
-    first = float(t[np.flatnonzero(violent & (t > t[0] + 60.0))[0]])
+    first = first_violent_imu_s(log.imu)
     sol = replay(log, FilterParams(), rate_hz=2.0)
     auto = comparison_stats_frame(sol, log)
     assert first - 2.0 < auto.attrs["window"][1] <= first - 1.0 + 0.2, (auto.attrs, first)

@@ -95,14 +95,10 @@ def test_report_compares_over_the_window_of_replay_compare(report: Path) -> None
     of the log, crash included."""
     import html
 
-    import numpy as np
-
+    from conftest import first_violent_imu_s
     from strapnav.io import open_log
 
-    imu = open_log(shared_log(LOG)).imu
-    t = imu.t_us * 1e-6
-    violent = (np.linalg.norm(imu.gyro, axis=1) > 10.0) | (np.linalg.norm(imu.accel, axis=1) > 5 * 9.80665)
-    first = float(t[np.flatnonzero(violent & (t > t[0] + 60.0))[0]])
+    first = first_violent_imu_s(open_log(shared_log(LOG)).imu)
     assert 238.0 < first < 240.0  # the crash the manifest describes (239.1-239.9 s)
     text = html.unescape(report.read_text())
     section = text.split("strapnav − onboard</h2>", 1)[1].split("</pre>", 1)[0]
