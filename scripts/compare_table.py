@@ -112,7 +112,7 @@ def _wrap_deg(a: np.ndarray) -> np.ndarray:
 
 
 def analyse(path: Path, skip_s: float) -> Row:
-    from strapnav.compare import compare, comparison_window
+    from strapnav.compare import compare, compare_over_window
     from strapnav.earth import geodetic_to_ned
     from strapnav.errors import InputError
     from strapnav.io import open_log
@@ -148,18 +148,16 @@ def analyse(path: Path, skip_s: float) -> Row:
     t_sol = sol.t_us * 1e-6
     notes = row.notes
     # -- the window: the same rules as `replay --compare` (strapnav.compare) ------------
-    win = comparison_window(sol, log, skip_s)
-    skip, until = win.skip_s, win.until_s
-    ev = until is not None
+    cmp, win = compare_over_window(sol, log, skip_s)
+    ev = win.until_s is not None
     notes.extend(win.notes)
-    cmp = compare(sol, log, skip_s=skip, until_s=until)
     if cmp is None:
         row.error = "no onboard estimate to compare with"
         return row
     row.window = cmp.window
     row.sources = dict(cmp.sources)
     st = cmp.stats()
-    sel = (cmp.t_s >= cmp.window[0]) & (cmp.t_s <= cmp.window[1])
+    sel = cmp.in_window()
     if all(k in cmp.diffs for k in ("vn_mps", "ve_mps", "vd_mps")):
         vnorm = np.sqrt(cmp.diffs["vn_mps"] ** 2 + cmp.diffs["ve_mps"] ** 2 + cmp.diffs["vd_mps"] ** 2)[sel]
         vnorm = vnorm[np.isfinite(vnorm)]
@@ -169,7 +167,7 @@ def analyse(path: Path, skip_s: float) -> Row:
     row.stats = st
     row.within = cmp.within(3.0)
     if ev:
-        full = compare(sol, log, skip_s=skip, until_s=None).stats()
+        full = compare(sol, log, skip_s=win.skip_s, until_s=None).stats()
         if "roll_deg" in full and "horiz_m" in full:
             notes.append(f"including the event: roll RMS {full['roll_deg'][0]:.1f} deg (max {full['roll_deg'][2]:.0f}), "
                          f"yaw RMS {full['yaw_deg'][0]:.1f} deg, horizontal RMS {full['horiz_m'][0]:.2f} m")
@@ -287,7 +285,7 @@ def analyse(path: Path, skip_s: float) -> Row:
         if ch.fitted:
             q = copy.deepcopy(base)
             q.gps.delay_auto, q.gps.delay_s = False, ch.delay_s
-            st2 = compare(replay(log, q), log, skip_s=skip, until_s=until).stats()
+            st2 = compare(replay(log, q), log, skip_s=win.skip_s, until_s=win.until_s).stats()
             row.delay_stats = {k: st2[k][0] for k in ("horiz_m", "yaw_deg") if k in st2}
     row.seconds = time.perf_counter() - t_start
     return row

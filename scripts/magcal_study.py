@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from strapnav.compare import compare, comparison_window
+from strapnav.compare import compare_over_window
 from strapnav.ekf.state import K_GPS_VEL
 from strapnav.io import open_log
 from strapnav.params import FilterParams
@@ -78,8 +78,7 @@ def real_part() -> None:
         rows = []
         for p in (FilterParams(), fit.apply(FilterParams())):
             sol = replay(log, p)
-            w = comparison_window(sol, log)
-            st = compare(sol, log, skip_s=w.skip_s, until_s=w.until_s).stats()
+            st = compare_over_window(sol, log)[0].stats()
             rows.append((st["yaw_deg"][0], st["roll_deg"][0], st["horiz_m"][0], gps_vel_nll(sol)))
         (y0, r0, h0, n0), (y1, r1, h1, n1) = rows
         print(f"{name}: {fit.message} ({dt:.2f} s)")

@@ -264,17 +264,15 @@ def _log_of(sol: Solution, log: SensorLog | None) -> SensorLog:
 
 
 def _comparison(sol: Solution, log: SensorLog, skip_s: float, until_s: float | str | None):  # noqa: ANN202
-    from .compare import compare, comparison_window
+    from .compare import compare, compare_over_window
     from .errors import NoUsableData
 
     if until_s == "auto":  # the window of replay --compare
-        win = comparison_window(sol, log, skip_s)
-        skip_s, until = win.skip_s, win.until_s
+        cmp, _ = compare_over_window(sol, log, skip_s)
     elif until_s is None or isinstance(until_s, (int, float)):
-        until = None if until_s is None else float(until_s)
+        cmp = compare(sol, log, skip_s=skip_s, until_s=None if until_s is None else float(until_s))
     else:
         raise InputError(f"until_s: expected 'auto', None or a time in seconds, got {until_s!r}")
-    cmp = compare(sol, log, skip_s=skip_s, until_s=until)
     if cmp is None:
         raise NoUsableData(f"{log.meta.get('path', 'log')}: the log has no onboard estimate to compare with")
     return cmp

@@ -131,7 +131,7 @@ def _process(path: Path, out: Path, opts: BatchOptions, row: dict[str, Any]) -> 
     import numpy as np
 
     from . import api
-    from .compare import compare, comparison_window
+    from .compare import compare_over_window
     from .ekf.state import FLAG_YAW_RESET
     from .output import write_solution_csv
 
@@ -173,8 +173,7 @@ def _process(path: Path, out: Path, opts: BatchOptions, row: dict[str, Any]) -> 
     row["yaw_resets"] = int(np.count_nonzero(sol.flags & FLAG_YAW_RESET))
     row["reinits"] = len(sol.meta.get("reinit_s") or [])
     # the window of replay --compare: the start skipped, the end before a violent event
-    win = comparison_window(sol, log)
-    cmp = compare(sol, log, skip_s=win.skip_s, until_s=win.until_s)
+    cmp, _ = compare_over_window(sol, log)
     if cmp is not None:
         st = cmp.stats()
         row["onboard"] = ",".join(f"{k}={v}" for k, v in cmp.sources.items())
@@ -183,10 +182,8 @@ def _process(path: Path, out: Path, opts: BatchOptions, row: dict[str, Any]) -> 
             if ch in st:
                 row[f"rms_{ch}"] = float(st[ch][0])
         inside = cmp.within(3.0)
-        if "yaw_deg" in inside and cmp.sd is not None:
-            sel = (cmp.t_s >= cmp.window[0]) & (cmp.t_s <= cmp.window[1]) & np.isfinite(cmp.diffs["yaw_deg"])
-            sd = cmp.sd["yaw_deg"][sel]
-            row["sd_yaw_deg"] = float(np.median(sd[np.isfinite(sd)]))
+        if "yaw_deg" in inside:
+            row["sd_yaw_deg"] = cmp.median_sd("yaw_deg")
             row["yaw_in_3sd"] = inside["yaw_deg"]
     if out.exists() and out.resolve() == path.resolve():
         raise InputError(f"{out}: refusing to overwrite the input log")

@@ -8,6 +8,7 @@ of the two filters differ, so positions are compared through lat/lon/alt, eqs.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,10 +81,14 @@ class Comparison:
     #: in the same units
     sd: dict[str, np.ndarray] | None = None
 
+    def in_window(self) -> np.ndarray:
+        """Which of ``t_s`` lie in the statistics' window (both ends included)."""
+        return (self.t_s >= self.window[0]) & (self.t_s <= self.window[1])
+
     def stats(self) -> dict[str, tuple[float, float, float, int]]:
         """channel -> (RMS, 95th percentile of |diff|, max |diff|, samples) in the window."""
         out = {}
-        sel = (self.t_s >= self.window[0]) & (self.t_s <= self.window[1])
+        sel = self.in_window()
         for name, d in self.diffs.items():
             v = d[sel]
             v = v[np.isfinite(v)]
@@ -101,7 +106,7 @@ class Comparison:
         out: dict[str, float] = {}
         if not self.sd:
             return out
-        sel = (self.t_s >= self.window[0]) & (self.t_s <= self.window[1])
+        sel = self.in_window()
         for name, d in self.diffs.items():
             sd = self.sd.get(name)
             if sd is None:
@@ -110,6 +115,15 @@ class Comparison:
             if ok.any():
                 out[name] = float(np.mean(np.abs(d[ok]) <= k * sd[ok]))
         return out
+
+    def median_sd(self, name: str) -> float:
+        """Median of strapnav's 1-sigma of channel ``name`` over the window's samples that
+        have a difference (NaN when there are none)."""
+        if not self.sd or name not in self.sd or name not in self.diffs:
+            return math.nan
+        sd = self.sd[name][self.in_window() & np.isfinite(self.diffs[name])]
+        sd = sd[np.isfinite(sd)]
+        return float(np.median(sd)) if sd.size else math.nan
 
 
 def _ordered(refs: dict[str, ReferenceSolution]) -> list[tuple[str, ReferenceSolution]]:
@@ -295,6 +309,14 @@ def comparison_window(sol, log: SensorLog, skip_s: float = 30.0) -> Window:  # n
     return Window(skip, until, notes)
 
 
+def compare_over_window(sol, log: SensorLog, skip_s: float = 30.0) -> tuple[Comparison | None, Window]:  # noqa: ANN001
+    """:func:`compare` over :func:`comparison_window`: the statistics ``replay --compare``,
+    the report, ``batch``, the API and ``docs/compare.md`` give. Returns the comparison
+    (None without an onboard estimate) and the window with its reasons."""
+    win = comparison_window(sol, log, skip_s)
+    return compare(sol, log, skip_s=win.skip_s, until_s=win.until_s), win
+
+
 def reference_problem(log: SensorLog) -> str | None:
     """Why ``--compare`` cannot work on ``log`` (None when it has an onboard estimate with
     position, velocity or attitude); checked before the filter runs, so nothing is written."""
@@ -332,7 +354,7 @@ def bias_tilt_lines(cmp: Comparison) -> list[str]:
     specific force, so its roll and pitch differ from strapnav's by about that tilt."""
     if cmp.bias_tilt is None or cmp.accel_bias is None or "roll_deg" not in cmp.diffs:
         return []
-    sel = (cmp.t_s >= cmp.window[0]) & (cmp.t_s <= cmp.window[1])
+    sel = cmp.in_window()
     d = np.column_stack([cmp.diffs["roll_deg"], cmp.diffs["pitch_deg"]])
     sel &= np.all(np.isfinite(d), axis=1) & np.all(np.isfinite(cmp.bias_tilt), axis=1)
     if not sel.any() or not np.any(cmp.accel_bias[sel] != 0.0):
@@ -377,10 +399,10 @@ def run_compare(sol, log: SensorLog, out_csv: Path, quiet: bool = False,  # noqa
     from .progress import note
 
     if until_s is None:
-        win = comparison_window(sol, log, skip_s)
+        cmp, win = compare_over_window(sol, log, skip_s)
     else:
         win = Window(skip_s, until_s, [])
-    cmp = compare(sol, log, skip_s=win.skip_s, until_s=win.until_s)
+        cmp = compare(sol, log, skip_s=skip_s, until_s=until_s)
     if cmp is None:
         note("compare: nothing compared: the onboard estimate does not overlap the solution", quiet)
         return []

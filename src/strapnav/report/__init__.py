@@ -262,7 +262,7 @@ def build_report(sol: Any, log: Any = None) -> str:
     from .. import __version__
     from ..api import require, utc_offset_us
     from ..commands.info import describe
-    from ..compare import compare, comparison_window, format_stats
+    from ..compare import compare_over_window, format_stats
     from ..output import summary_lines
 
     require("plotly", "the HTML report")
@@ -277,8 +277,7 @@ def build_report(sol: Any, log: Any = None) -> str:
     name = Path(log.meta.get("path", "log")).name
     # the window of `replay --compare` and docs/compare.md: the start skipped, the end
     # before a violent event (a crash), with the reasons printed
-    win = comparison_window(sol, log)
-    cmp = compare(sol, log, skip_s=win.skip_s, until_s=win.until_s)
+    cmp, win = compare_over_window(sol, log)
     cmp_text = "\n".join(format_stats(cmp, win.notes)) if cmp is not None else "the log has no onboard estimate"
     off = utc_offset_us(log.meta)
     utc = ""
