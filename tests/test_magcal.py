@@ -201,7 +201,7 @@ def test_ald_yaw_within_2_deg_of_ekf2_with_the_default_soft_iron_fit() -> None:
     import argparse
 
     from strapnav.commands.replay import soft_iron_step
-    from strapnav.compare import compare, comparison_window
+    from strapnav.compare import compare_over_window
     from strapnav.io import open_log
 
     log = open_log(shared_log("ALD_log_0036_mechanical_failure.bin"), quiet=True)
@@ -209,8 +209,7 @@ def test_ald_yaw_within_2_deg_of_ekf2_with_the_default_soft_iron_fit() -> None:
     assert p.mag.soft_iron_half_diff == pytest.approx(-0.062, abs=0.005)
     assert p.mag.soft_iron_xy == pytest.approx(-0.044, abs=0.005)
     sol = replay(log, p)
-    w = comparison_window(sol, log)
-    st = compare(sol, log, skip_s=w.skip_s, until_s=w.until_s).stats()
+    st = compare_over_window(sol, log)[0].stats()
     assert st["yaw_deg"][3] > 1000
     assert st["yaw_deg"][0] <= 2.0, f"ALD yaw vs NKF1 {st['yaw_deg'][0]:.2f} deg RMS with the soft iron fit"
 

@@ -457,12 +457,11 @@ def test_no_gsf_yaw_reset_on_sparse_imu(name: str, max_yaw: float) -> None:
     """Below 20 Hz (PHX 0.9 Hz, PXRS 8.6 Hz) the GSF's resets are off: with them the
     yaw ended 110 and 150 deg from the autopilot's (RMS), without them 48 and 18 deg
     (loosely bounded, as all attitude on these logs; the limits keep them from flipping)."""
-    from strapnav.compare import compare, comparison_window
+    from strapnav.compare import compare_over_window
 
     log, sol = replayed(name, whole=True)
     assert sol.yaw_resets == 0
-    w = comparison_window(sol, log)
-    yaw = compare(sol, log, skip_s=w.skip_s, until_s=w.until_s).stats()["yaw_deg"][0]
+    yaw = compare_over_window(sol, log)[0].stats()["yaw_deg"][0]
     assert yaw <= max_yaw, f"{name}: yaw RMS {yaw:.1f} deg"
 
 
@@ -509,14 +508,13 @@ def test_ald_yaw_within_2_deg_of_ekf2_after_tune() -> None:
     error. Measured one at a time (before the compass lag was compensated): the delay
     alone 2.03 deg, the motion terms at 0 alone 2.26. Horizontal position stays within
     0.5 m of the autopilot's. The fit measures the compass lag at 67.6 ms."""
-    from strapnav.compare import compare, comparison_window
+    from strapnav.compare import compare_over_window
     from strapnav.io import open_log
     from strapnav.pipeline import replay
 
     log = open_log(shared_log("ALD_log_0036_mechanical_failure.bin"), quiet=True)
     sol = replay(log, _tuned(ALD_TUNED))
-    w = comparison_window(sol, log)
-    st = compare(sol, log, skip_s=w.skip_s, until_s=w.until_s).stats()
+    st = compare_over_window(sol, log)[0].stats()
     assert st["yaw_deg"][3] > 1000
     assert st["yaw_deg"][0] <= 2.0, f"ALD yaw vs NKF1 {st['yaw_deg'][0]:.2f} deg RMS after tune"
     assert st["horiz_m"][0] <= 0.5
@@ -608,7 +606,7 @@ def test_a_widening_opens_the_height_when_the_barometer_disagrees_too() -> None:
     docs/compare.md's window). Put into the GPS error state, the 9 m stayed there for
     the whole flight, 9.4 m RMS from EKF1. (Scaling the rows by the 3-dof NIS, as
     before: 1.93 m down, 1.33 m horizontal RMS; now 0.90 and 0.61 m.)"""
-    from strapnav.compare import compare, comparison_window
+    from strapnav.compare import compare_over_window
     from strapnav.io import open_log
     from strapnav.pipeline import replay
 
@@ -622,8 +620,7 @@ def test_a_widening_opens_the_height_when_the_barometer_disagrees_too() -> None:
     assert off[i] > 5.0 and sol.ned[i, 2] - baro_down[i] > 5.0
     after = (t > 77.0) & (t < 90.0)
     assert np.abs(off[after]).max() < 1.0
-    w = comparison_window(sol, log)
-    st = compare(sol, log, skip_s=w.skip_s, until_s=w.until_s).stats()
+    st = compare_over_window(sol, log)[0].stats()
     assert st["down_m"][0] < 1.5 and st["horiz_m"][0] < 1.0
 
 
@@ -754,7 +751,7 @@ def test_without_compass_a_hover_does_not_make_the_yaw_surer_than_the_gsf(name: 
     within 3 sigma. In a hover the update now leaves the yaw variance at least
     min(before, (0.75 sigma_GSF)^2): measured 9.03 deg and 96.2 %; ALD_0036 1.32 ->
     0.97 deg (100 %), over docs/compare.md's windows."""
-    from strapnav.compare import compare, comparison_window
+    from strapnav.compare import compare_over_window
     from strapnav.io import open_log
     from strapnav.params import FilterParams
     from strapnav.pipeline import replay
@@ -763,8 +760,7 @@ def test_without_compass_a_hover_does_not_make_the_yaw_surer_than_the_gsf(name: 
     p = FilterParams()
     p.mag.use = False
     sol = replay(log, p, rate_hz=10.0)
-    w = comparison_window(sol, log)
-    c = compare(sol, log, skip_s=w.skip_s, until_s=w.until_s)
+    c, _ = compare_over_window(sol, log)
     rms = c.stats()["yaw_deg"][0]
     assert rms <= max_rms, f"{name}: yaw {rms:.2f} deg RMS from the onboard estimate"
     sel = (c.t_s >= c.window[0]) & (c.t_s <= c.window[1]) & np.isfinite(c.diffs["yaw_deg"])
